@@ -1,0 +1,5 @@
+import sys
+
+from bucketfill.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Hardware and simulated device backends (hardware SDKs are imported only inside their modules)."""

@@ -1,0 +1,1 @@
+"""bucketfill.experiments"""
