@@ -20,7 +20,7 @@ _COMMANDS: dict[str, str] = {
     "fit": "bucketfill.models.cli:fit",
     "evaluate": "bucketfill.models.cli:evaluate",
     "sim": "bucketfill.sim.cli:sim",
-    "train": "bucketfill.models.cli:train",
+    "train": "bucketfill.models.training:train",
     "experiment": "bucketfill.experiments.cli:experiment",
     "serve": "bucketfill.service.cli:serve",
     "demo": "bucketfill.experiments.demo:demo",
