@@ -1,0 +1,380 @@
+"""Device interfaces of the edge client and the registry of their backends.
+
+Layering as in LeRobot: an abstract device (``connect``/``disconnect``, context manager, features
+readable while disconnected), one module per backend under :mod:`bucketfill.client.backends`, and
+pure safety clamps (:mod:`bucketfill.client.safety`) between planning and sending. Hardware SDKs
+(``ur_rtde``, ``pyrealsense2``) are imported only inside their backend modules, lazily, so this
+module and everything that uses it run without them.
+
+Frames and units (metres, radians, kilograms, seconds):
+
+- The *world* frame: x forward (the drag direction), y lateral, z up; the camera backends return
+  points in it.
+- The *dig plane* is the world's x-z plane (y = 0); a bucket pose in it is :class:`BucketPose`
+  ``(x, z, theta)``: the bucket centre and its rotation, ``theta`` positive when the opening turns
+  upward (the curl of a scoop), as in :mod:`bucketfill.core.geometry`.
+
+Backends register themselves by name with :func:`register_camera` / :func:`register_robot`;
+:func:`make_camera` / :func:`make_robot` build one from a name and keyword configuration.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+
+from bucketfill.core.errors import DeviceError, InputError
+from bucketfill.core.geometry import ScoopTrajectory
+
+# ---------------------------------------------------------------------------------------------
+# Value types
+
+
+@dataclass(frozen=True)
+class BucketPose:
+    """A bucket pose in the dig plane: centre ``x`` (forward), ``z`` (up) in m, ``theta`` in rad."""
+
+    x: float
+    z: float
+    theta: float
+
+    def __post_init__(self) -> None:
+        for name in ("x", "z", "theta"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float | np.floating | np.integer) or not math.isfinite(
+                float(value)
+            ):
+                raise InputError(f"bucket pose {name} must be a finite number, got {value!r}",
+                                 field=name)
+            object.__setattr__(self, name, float(value))
+
+    def as_array(self) -> np.ndarray:
+        """Return ``[x, z, theta]`` (3,)."""
+        return np.array([self.x, self.z, self.theta])
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics of a depth image: size, focal lengths and principal point (pixels)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    ppx: float
+    ppy: float
+
+    def __post_init__(self) -> None:
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise InputError(f"image size must be positive, got {self.width}x{self.height}",
+                             field="intrinsics")
+        vals = (self.fx, self.fy, self.ppx, self.ppy)
+        if not all(math.isfinite(float(v)) for v in vals) or self.fx <= 0 or self.fy <= 0:
+            raise InputError(f"intrinsics must be finite with fx, fy > 0, got {vals}",
+                             field="intrinsics")
+
+    def as_array(self) -> np.ndarray:
+        """Return ``[fx, fy, ppx, ppy]`` (4,)."""
+        return np.array([self.fx, self.fy, self.ppx, self.ppy], dtype=float)
+
+
+def check_extrinsics(extrinsics: Any) -> np.ndarray:
+    """Validate a camera-to-world rigid transform: (4, 4), finite, rotation orthonormal, last row
+    ``[0, 0, 0, 1]``. Returns it as float64. Raises :class:`InputError` otherwise."""
+    t = np.asarray(extrinsics, dtype=float)
+    if t.shape != (4, 4):
+        raise InputError(f"extrinsics must be a 4x4 matrix, got shape {t.shape}",
+                         field="extrinsics")
+    if not np.all(np.isfinite(t)):
+        raise InputError("extrinsics must be finite", field="extrinsics")
+    if not np.allclose(t[3], [0.0, 0.0, 0.0, 1.0]):
+        raise InputError("extrinsics last row must be [0, 0, 0, 1]", field="extrinsics")
+    r = t[:3, :3]
+    if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+        raise InputError("extrinsics rotation must be a proper rotation matrix", field="extrinsics")
+    return t
+
+
+def transform_points(points_cam: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
+    """Map points (N, 3) from the camera frame into the world frame with a 4x4 camera-to-world."""
+    return points_cam @ extrinsics[:3, :3].T + extrinsics[:3, 3]
+
+
+@dataclass(frozen=True)
+class Capture:
+    """One camera capture.
+
+    ``points`` (N, 3) float64: valid (non-zero depth) points in the WORLD frame, metres.
+    ``depth`` (H, W) float32: the depth image in metres along the optical axis, 0 where invalid.
+    ``timestamp`` seconds (backend clock).
+    """
+
+    points: np.ndarray
+    depth: np.ndarray
+    timestamp: float
+
+
+@dataclass(frozen=True)
+class ScoopReport:
+    """What a robot did for one scoop: samples streamed, samples the safety clamp changed, the
+    commanded duration (s) and the measured wall time (s)."""
+
+    samples: int
+    clamped: int
+    duration_s: float
+    elapsed_s: float
+
+
+# ---------------------------------------------------------------------------------------------
+# Device interfaces
+
+
+class Device(ABC):
+    """A device: ``connect``/``disconnect`` and a context manager that always disconnects.
+
+    Features (``name`` and each backend's configuration) are readable while disconnected.
+    """
+
+    name: ClassVar[str] = "device"
+
+    @property
+    @abstractmethod
+    def is_connected(self) -> bool:
+        """Whether :meth:`connect` has succeeded and :meth:`disconnect` has not run since."""
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Open the device; raise :class:`DeviceError` within the backend's timeout on failure."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Release the device. Safe to call twice and after a failed connect."""
+
+    def _require_connected(self) -> None:
+        if not self.is_connected:
+            raise DeviceError(f"{self.name}: not connected (call connect() first)")
+
+    def __enter__(self: _D) -> _D:
+        self.connect()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.disconnect()
+
+
+_D = TypeVar("_D", bound=Device)
+
+
+class Camera(Device):
+    """A depth camera that sees the soil; :meth:`capture` returns world-frame points."""
+
+    name: ClassVar[str] = "camera"
+
+    @property
+    @abstractmethod
+    def intrinsics(self) -> CameraIntrinsics:
+        """The depth image's pinhole intrinsics (readable while disconnected)."""
+
+    @property
+    @abstractmethod
+    def extrinsics(self) -> np.ndarray:
+        """The camera-to-world rigid transform (4, 4) (readable while disconnected)."""
+
+    @abstractmethod
+    def capture(self) -> Capture:
+        """Capture one frame: world-frame points (N, 3) and the depth image (H, W) in metres."""
+
+
+class Robot(Device):
+    """An arm carrying the bucket, commanded in the dig plane (see the module docstring).
+
+    Motion commands block until the motion ends and raise :class:`DeviceError` if the arm
+    faults (protective stop, lost connection, watchdog); the arm is stopped before raising.
+    """
+
+    name: ClassVar[str] = "robot"
+
+    @abstractmethod
+    def bucket_pose(self) -> BucketPose:
+        """The current bucket pose in the dig plane."""
+
+    @abstractmethod
+    def move_to(self, pose: BucketPose) -> None:
+        """Move the bucket centre in a straight line to ``pose`` (after the workspace clamp)."""
+
+    @abstractmethod
+    def penetrate(self, depth: float) -> None:
+        """Move straight down by ``depth`` metres (>= 0) at the current x and theta."""
+
+    @abstractmethod
+    def drag(self, length: float) -> None:
+        """Move forward by ``length`` metres (>= 0) at constant height and rotation."""
+
+    @abstractmethod
+    def scoop(self, trajectory: ScoopTrajectory, duration: float) -> ScoopReport:
+        """Run a sampled scoop (from :func:`bucketfill.core.geometry.scoop_trajectory`) over
+        ``duration`` seconds."""
+
+    @abstractmethod
+    def tare(self) -> None:
+        """Zero the weighing (empty bucket, or the state to weigh against)."""
+
+    @abstractmethod
+    def weigh(self) -> float:
+        """The mass (kg) in the bucket relative to the last :meth:`tare`."""
+
+    @abstractmethod
+    def stop(self) -> None:
+        """Stop any motion now. Never raises for an arm that is already stopped."""
+
+    @abstractmethod
+    def is_protective_stopped(self) -> bool:
+        """Whether the arm is in a protective stop."""
+
+    @abstractmethod
+    def recover(self) -> None:
+        """Bring the arm back from a protective stop so it accepts commands again."""
+
+
+def check_trajectory(trajectory: ScoopTrajectory) -> None:
+    """Validate a sampled scoop (shapes equal, >= 2 samples, finite). Raises :class:`InputError`."""
+    if not isinstance(trajectory, ScoopTrajectory):
+        raise InputError("trajectory must be a ScoopTrajectory", field="trajectory")
+    arrays = [np.asarray(a, dtype=float) for a in
+              (trajectory.t, trajectory.x, trajectory.z, trajectory.theta)]
+    n = arrays[0].shape
+    if len(n) != 1 or n[0] < 2 or any(a.shape != n for a in arrays):
+        raise InputError("trajectory arrays must be 1-D, equally long, with >= 2 samples",
+                         field="trajectory")
+    if not all(np.all(np.isfinite(a)) for a in arrays):
+        raise InputError("trajectory must be finite", field="trajectory")
+
+
+def check_distance(value: float, field: str) -> float:
+    """Validate a non-negative finite distance in metres."""
+    if not isinstance(value, int | float | np.floating | np.integer) or not math.isfinite(
+        float(value)
+    ) or value < 0:
+        raise InputError(f"{field} must be a finite number >= 0 (metres), got {value!r}",
+                         field=field)
+    return float(value)
+
+
+# ---------------------------------------------------------------------------------------------
+# Registry
+
+_CAMERAS: dict[str, type[Camera]] = {}
+_ROBOTS: dict[str, type[Robot]] = {}
+
+#: Backend modules imported on first use of the registry (they register themselves on import;
+#: importing one never imports a hardware SDK). A module not installed yet is skipped.
+BUILTIN_BACKENDS: tuple[str, ...] = (
+    "bucketfill.client.backends.ur10e",
+    "bucketfill.client.backends.realsense",
+    "bucketfill.client.backends.replay",
+    "bucketfill.client.backends.sim",
+)
+_loaded = False
+
+_C = TypeVar("_C", bound=type[Camera])
+_R = TypeVar("_R", bound=type[Robot])
+
+
+def _load_builtins() -> None:
+    global _loaded
+    if _loaded:
+        return
+    _loaded = True
+    for module in BUILTIN_BACKENDS:
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name != module:
+                raise
+
+
+def register_camera(name: str) -> Callable[[_C], _C]:
+    """Class decorator: register a :class:`Camera` backend under ``name``."""
+
+    def deco(cls: _C) -> _C:
+        if not (isinstance(cls, type) and issubclass(cls, Camera)):
+            raise TypeError(f"{cls!r} is not a Camera subclass")
+        if name in _CAMERAS and _CAMERAS[name] is not cls:
+            raise ValueError(f"camera backend {name!r} is already registered")
+        cls.name = name
+        _CAMERAS[name] = cls
+        return cls
+
+    return deco
+
+
+def register_robot(name: str) -> Callable[[_R], _R]:
+    """Class decorator: register a :class:`Robot` backend under ``name``."""
+
+    def deco(cls: _R) -> _R:
+        if not (isinstance(cls, type) and issubclass(cls, Robot)):
+            raise TypeError(f"{cls!r} is not a Robot subclass")
+        if name in _ROBOTS and _ROBOTS[name] is not cls:
+            raise ValueError(f"robot backend {name!r} is already registered")
+        cls.name = name
+        _ROBOTS[name] = cls
+        return cls
+
+    return deco
+
+
+def available_cameras() -> list[str]:
+    """Names of the registered camera backends, sorted."""
+    _load_builtins()
+    return sorted(_CAMERAS)
+
+
+def available_robots() -> list[str]:
+    """Names of the registered robot backends, sorted."""
+    _load_builtins()
+    return sorted(_ROBOTS)
+
+
+def _build(kind: str, table: dict[str, type[Any]], name: str, cfg: dict[str, Any]) -> Any:
+    if not isinstance(name, str) or name not in table:
+        known = ", ".join(sorted(table)) or "none"
+        raise InputError(f"unknown {kind} backend {name!r} (known: {known})", field=kind)
+    cls = table[name]
+    try:
+        inspect.signature(cls).bind(**cfg)
+    except TypeError as err:
+        raise InputError(f"bad configuration for {kind} {name!r}: {err}", field=kind) from None
+    return cls(**cfg)
+
+
+def make_camera(name: str, **cfg: Any) -> Camera:
+    """Build the camera backend ``name`` with keyword configuration ``cfg`` (not connected).
+
+    Raises :class:`InputError` for an unknown name (listing the known ones) or bad configuration.
+    """
+    _load_builtins()
+    camera: Camera = _build("camera", _CAMERAS, name, cfg)
+    return camera
+
+
+def make_robot(name: str, **cfg: Any) -> Robot:
+    """Build the robot backend ``name`` with keyword configuration ``cfg`` (not connected).
+
+    Raises :class:`InputError` for an unknown name (listing the known ones) or bad configuration.
+    """
+    _load_builtins()
+    robot: Robot = _build("robot", _ROBOTS, name, cfg)
+    return robot
