@@ -1,0 +1,147 @@
+"""The app factory: ``create_app(settings=None)`` (uvicorn runs it with ``factory=True``).
+
+The lifespan limits torch's threads, sizes the worker-thread pool, loads every bundle set under
+the model directory (in a background thread by default, so liveness answers at once and
+readiness once loaded) and installs the SIGHUP handler that reloads every model.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+import anyio.to_thread
+import torch
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from bucketfill.service.errors import install_error_handlers
+from bucketfill.service.examples import add_examples
+from bucketfill.service.metrics import ServiceMetrics
+from bucketfill.service.middleware import (
+    BodySizeLimitMiddleware,
+    MetricsMiddleware,
+    RequestIDMiddleware,
+    ShieldMiddleware,
+    TimeoutMiddleware,
+)
+from bucketfill.service.registry import ModelRegistry
+from bucketfill.service.routes import router
+from bucketfill.service.settings import ServiceSettings, load_settings
+
+logger = logging.getLogger("bucketfill.service")
+
+API_VERSION = "1.0.0"
+DESCRIPTION = (
+    "The bucketfill model service: fill-factor and soil-state predictions, the optimal scoop and "
+    "the drag-or-scoop decision of the trained controller bundle sets. Fill factor is a fraction "
+    "(1.0 = struck capacity); lengths are metres. Every error is "
+    '`{"error": {"code", "message", "field"}}`.'
+)
+
+
+def _install_sighup(registry: ModelRegistry) -> Any:
+    """Reload every model on SIGHUP (main thread only); returns the previous handler."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(
+        signal, "SIGHUP"
+    ):
+        return None
+
+    def on_hup(signum: int, frame: Any) -> None:
+        logger.info("SIGHUP: reloading every model")
+        threading.Thread(target=registry.reload_all, name="bucketfill-reload", daemon=True).start()
+
+    return signal.signal(signal.SIGHUP, on_hup)
+
+
+def create_app(settings: ServiceSettings | None = None) -> FastAPI:
+    """Build the service app; ``settings`` default to the ``BUCKETFILL_*`` environment."""
+    settings = settings if settings is not None else load_settings()
+    metrics = ServiceMetrics()
+    registry = ModelRegistry(
+        settings.model_dir,
+        on_activate=metrics.set_active,
+        on_load=lambda name, ok: metrics.reloads.labels(
+            name=name, outcome="ok" if ok else "failed"
+        ).inc(),
+    )
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        torch.set_num_threads(settings.torch_threads)
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.thread_pool_size
+        previous = _install_sighup(registry)
+        loader: threading.Thread | None = None
+        if settings.load_in_background:
+            loader = threading.Thread(
+                target=_load_then_refresh, name="bucketfill-load", daemon=True
+            )
+            loader.start()
+        else:
+            await anyio.to_thread.run_sync(_load_then_refresh)
+        try:
+            yield
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGHUP, previous)
+            if loader is not None:
+                loader.join(timeout=60)
+
+    app = FastAPI(
+        title="bucketfill model service",
+        version=API_VERSION,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = metrics
+    app.state.registry = registry
+    install_error_handlers(app)
+    app.include_router(router)
+
+    # innermost first: FastAPI <- timeout <- body limit <- shield <- metrics <- request ID
+    app.add_middleware(TimeoutMiddleware, timeout_s=settings.request_timeout_s)
+    app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(ShieldMiddleware)
+    app.add_middleware(
+        MetricsMiddleware, metrics=metrics, templates=lambda: list(app.openapi()["paths"])
+    )
+    app.add_middleware(RequestIDMiddleware)
+
+    cache: dict[str, Any] = {}
+    lock = threading.Lock()
+
+    def invalidate_openapi() -> None:
+        with lock:
+            cache.clear()
+
+    def _load_then_refresh() -> None:
+        registry.load_all()
+        invalidate_openapi()
+
+    def openapi() -> dict[str, Any]:
+        active = registry.active_models()
+        default = active[0] if active else None
+        key = f"{default.name}/{default.version}" if default else ""
+        with lock:
+            if key in cache:
+                return dict(cache[key])
+        schema = get_openapi(
+            title=app.title,
+            version=app.version,
+            description=app.description,
+            routes=app.routes,
+        )
+        add_examples(schema, default)
+        with lock:
+            cache.clear()
+            cache[key] = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    app.state.invalidate_openapi = invalidate_openapi
+    return app

@@ -1,0 +1,77 @@
+"""Request examples for the OpenAPI document, taken from the model being served.
+
+An example must work against the model a client talks to, so each is built from the active
+default model: a soil state and scoop action from the fill model's own training data (a real
+point in the encoder's range and inside the action box), the drag step, and targets inside
+(0, 1.5]. Without a loaded model the document carries no request examples.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from bucketfill.service.registry import LoadedModel
+
+
+def training_point(model: LoadedModel) -> tuple[list[float], list[float]]:
+    """A (soil state, action) pair the fill model was trained on, the action kept in the box."""
+    bundle = model.bundle
+    n_s = len(bundle.soil_names)
+    bounds = np.asarray(bundle.action_bounds, dtype=np.float64)
+    X = getattr(bundle.fill_model, "train_X", None)
+    if X is not None:
+        X = np.asarray(X.detach().numpy() if hasattr(X, "detach") else X, dtype=np.float64)
+    if X is None or X.ndim != 2 or X.shape[0] == 0 or X.shape[1] != n_s + bounds.shape[0]:
+        return [0.0] * n_s, bounds.mean(axis=1).tolist()
+    row = X[X.shape[0] // 2]
+    action = np.clip(row[n_s:], bounds[:, 0], bounds[:, 1])
+    return [round(float(v), 6) for v in row[:n_s]], [round(float(v), 6) for v in action]
+
+
+def request_examples(model: LoadedModel) -> dict[tuple[str, str], dict[str, Any]]:
+    """(method, path) -> example request body for each endpoint that takes one."""
+    soil, action = training_point(model)
+    step = float(model.bundle.drag_step)
+    return {
+        ("post", "/v1/predict"): {
+            "fill": [{"soil_state": soil, "action": action}],
+            "soil": [{"soil_state": soil, "drag_length": step}],
+            "interval": 0.9,
+        },
+        ("post", "/v1/optimise-scoop"): {
+            "soil_state": soil,
+            "target_fill": 0.65,
+            "trajectory": {
+                "n_points": 5,
+                "start": [0.0, 0.0],
+                "theta_start": 0.0,
+                "theta_end": 1.2,
+            },
+        },
+        ("post", "/v1/decide-transition"): {
+            "soil_state": soil,
+            "target_fill": 0.65,
+            "remaining_stroke": 2 * step,
+            "samples": 16,
+        },
+    }
+
+
+def add_examples(schema: dict[str, Any], model: LoadedModel | None) -> dict[str, Any]:
+    """Put the request examples of ``model`` into an OpenAPI document (in place; returned)."""
+    if model is None:
+        return schema
+    for (method, path), body in request_examples(model).items():
+        operation = schema.get("paths", {}).get(path, {}).get(method)
+        if not operation or "requestBody" not in operation:
+            continue
+        media = operation["requestBody"]["content"]["application/json"]
+        media["examples"] = {
+            "default": {
+                "summary": f"against model {model.name} version {model.version}",
+                "value": body,
+            }
+        }
+    return schema

@@ -1,0 +1,494 @@
+"""The endpoints. They validate, call :class:`ControllerBundle` and shape the answer; no math.
+
+Model work runs in plain ``def`` endpoints, which FastAPI runs in its worker-thread pool, so the
+event loop never blocks. Model-dependent checks (soil-state length, depth-map size, action box,
+batch and sample limits) raise :class:`InputError` naming the field; the handlers in
+:mod:`bucketfill.service.errors` turn them into 422.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from statistics import NormalDist
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from fastapi import APIRouter, Depends, Request, Response
+
+from bucketfill.core.errors import InputError, ModelFitError
+from bucketfill.core.geometry import scoop_trajectory
+from bucketfill.service.auth import require_token
+from bucketfill.service.errors import ApiError
+from bucketfill.service.metrics import CONTENT_TYPE, ServiceMetrics
+from bucketfill.service.registry import LoadedModel, ModelRegistry
+from bucketfill.service.schemas import (
+    DecideTransitionRequest,
+    DecideTransitionResponse,
+    DragOptionOut,
+    DragOut,
+    ErrorResponse,
+    FillPredictionOut,
+    Interval,
+    LatentMoments,
+    LiveResponse,
+    ModelInfo,
+    ModelRef,
+    ModelsResponse,
+    OptimiseScoopRequest,
+    OptimiseScoopResponse,
+    PredictRequest,
+    PredictResponse,
+    ReadyResponse,
+    ReloadResponse,
+    ScoopOut,
+    SoilInput,
+    SoilPredictionOut,
+    TrajectoryOut,
+    VersionOut,
+)
+from bucketfill.service.settings import ServiceSettings
+
+if TYPE_CHECKING:
+    from bucketfill.models.control import ScoopResult
+
+
+def _err(description: str) -> dict[str, Any]:
+    return {"model": ErrorResponse, "description": description}
+
+
+_AUTH_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: _err("Authentication is on and the bearer token is missing."),
+    403: _err("Authentication is on and the bearer token is wrong."),
+}
+_MODEL_ERRORS: dict[int | str, dict[str, Any]] = {
+    **_AUTH_ERRORS,
+    404: _err("No active model of that name."),
+    413: _err("The request body is over the limit."),
+    422: _err("Invalid input (the field names which)."),
+    503: _err("Not ready (no model loaded) or the request timed out."),
+}
+
+router = APIRouter()
+v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_token)])
+
+
+# --------------------------------------------------------------------------- helpers
+def _registry(request: Request) -> ModelRegistry:
+    registry: ModelRegistry = request.app.state.registry
+    return registry
+
+
+def _settings(request: Request) -> ServiceSettings:
+    settings: ServiceSettings = request.app.state.settings
+    return settings
+
+
+def _metrics(request: Request) -> ServiceMetrics:
+    metrics: ServiceMetrics = request.app.state.metrics
+    return metrics
+
+
+def _use(request: Request, response: Response, name: str | None) -> LoadedModel:
+    """Resolve the model a request names and mark the response with its name and version."""
+    model = _registry(request).get(name)
+    request.state.model_ref = (model.name, model.version)
+    response.headers["X-Model-Name"] = model.name
+    response.headers["X-Model-Version"] = model.version
+    return model
+
+
+def _ref(model: LoadedModel) -> ModelRef:
+    return ModelRef(name=model.name, version=model.version)
+
+
+def _finite(value: Any, what: str) -> float:
+    x = float(value)
+    if not math.isfinite(x):
+        raise ModelFitError(f"the model gave a non-finite {what}", field=what)
+    return x
+
+
+def _finite_list(values: Any, what: str) -> list[float]:
+    return [_finite(v, what) for v in np.ravel(values)]
+
+
+def _or_none(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def _soil_rows(model: LoadedModel, items: Sequence[SoilInput], prefix: str) -> np.ndarray:
+    """Soil states (b, n_s) of the items, encoding the ones given as depth maps."""
+    bundle = model.bundle
+    n_s = len(bundle.soil_names)
+    rows, cols = bundle.depth_map_shape
+    S = np.zeros((len(items), n_s))
+    maps: list[list[list[float]]] = []
+    where: list[int] = []
+    for i, item in enumerate(items):
+        at = f"{prefix}{i}." if prefix else ""
+        if item.soil_state is not None:
+            if len(item.soil_state) != n_s:
+                raise InputError(
+                    f"soil_state must have {n_s} entries ({', '.join(bundle.soil_names)}) "
+                    f"for model {model.name}, got {len(item.soil_state)}",
+                    field=f"{at}soil_state",
+                )
+            S[i] = item.soil_state
+            continue
+        depth_map = item.depth_map or []
+        if len(depth_map) != rows or any(len(r) != cols for r in depth_map):
+            got_cols = sorted({len(r) for r in depth_map})
+            raise InputError(
+                f"depth_map must be {rows}×{cols} for model {model.name}, got {len(depth_map)} "
+                f"rows of {'/'.join(map(str, got_cols))} values",
+                field=f"{at}depth_map",
+            )
+        maps.append(depth_map)
+        where.append(i)
+    if maps:
+        S[where] = bundle.encode(np.asarray(maps, dtype=np.float64))
+    return S
+
+
+def _check_actions(model: LoadedModel, U: np.ndarray, prefix: str) -> None:
+    bounds = np.asarray(model.bundle.action_bounds, dtype=np.float64)
+    names = model.bundle.action_names
+    for i, u in enumerate(U):
+        for j, value in enumerate(u):
+            lo, hi = bounds[j]
+            if not lo <= value <= hi:
+                raise InputError(
+                    f"action {names[j]}={value:.6g} is outside model {model.name}'s bounds "
+                    f"[{lo:.6g}, {hi:.6g}]",
+                    field=f"{prefix}{i}.action.{j}",
+                )
+
+
+def _scoop_out(result: ScoopResult) -> ScoopOut:
+    return ScoopOut(
+        action=_finite_list(result.action, "action"),
+        mean=_finite(result.mean, "mean"),
+        variance=_finite(result.var, "variance"),
+        cost=_finite(result.cost, "cost"),
+        status=result.status,
+        iterations=int(result.iterations),
+    )
+
+
+def _count_optimiser(request: Request, model: LoadedModel, endpoint: str, status: str) -> None:
+    _metrics(request).record_optimiser(model.name, endpoint, status)
+
+
+def _world_angle(model: LoadedModel, key: str) -> float | None:
+    world = model.bundle.manifest.get("world") or {}
+    for source in (world, world.get("scoop") or {}, world.get("params") or {}):
+        if isinstance(source, dict) and isinstance(source.get(key), int | float):
+            return float(source[key])
+    return None
+
+
+# --------------------------------------------------------------------------- health
+@router.get("/healthz", response_model=LiveResponse, tags=["health"], summary="Liveness")
+@router.get("/v2/health/live", response_model=LiveResponse, tags=["health"], summary="Liveness")
+async def live() -> LiveResponse:
+    """The process answers. Always 200 while it runs."""
+    return LiveResponse()
+
+
+@router.get(
+    "/readyz",
+    response_model=ReadyResponse,
+    tags=["health"],
+    summary="Readiness",
+    responses={503: _err("No model is loaded (yet).")},
+)
+@router.get(
+    "/v2/health/ready",
+    response_model=ReadyResponse,
+    tags=["health"],
+    summary="Readiness",
+    responses={503: _err("No model is loaded (yet).")},
+)
+async def ready(request: Request) -> ReadyResponse:
+    """200 with the active models once at least one is loaded; 503 before."""
+    registry = _registry(request)
+    if not registry.ready:
+        raise ApiError(503, "not_ready", registry.not_ready_reason())
+    return ReadyResponse(models=[_ref(m) for m in registry.active_models()])
+
+
+@router.get(
+    "/metrics",
+    tags=["health"],
+    summary="Prometheus metrics",
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE.split(";")[0]: {"schema": {"type": "string"}}}}},
+)
+async def metrics(request: Request) -> Response:
+    """The service's metrics in Prometheus text format."""
+    return Response(_metrics(request).exposition(), media_type=CONTENT_TYPE)
+
+
+# --------------------------------------------------------------------------- models
+def _info(registry: ModelRegistry, model: LoadedModel) -> ModelInfo:
+    b = model.bundle
+    created = b.manifest.get("created_at")
+    return ModelInfo(
+        name=model.name,
+        version=model.version,
+        versions=[
+            VersionOut(version=r.version, status=r.status, error=r.error)
+            for r in registry.versions(model.name)
+        ],
+        soil_names=list(b.soil_names),
+        action_names=list(b.action_names),
+        action_bounds=np.asarray(b.action_bounds, dtype=float).tolist(),
+        drag_step=float(b.drag_step),
+        depth_map_shape=[int(b.depth_map_shape[0]), int(b.depth_map_shape[1])],
+        model_kind=str(b.manifest.get("model_kind", "unknown")),
+        metrics=_json_safe(b.metrics),
+        created_at=str(created) if created is not None else None,
+        loaded_at=model.loaded_at,
+    )
+
+
+def _json_safe(value: Any) -> Any:
+    """Metrics for JSON: non-finite numbers (e.g. NMSE of an empty held-out set) become null."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, bool | int | float | str) or value is None:
+        return value
+    return str(value)
+
+
+@v1.get(
+    "/models",
+    response_model=ModelsResponse,
+    tags=["models"],
+    summary="List the active models",
+    responses={**_AUTH_ERRORS, 503: _err("Not ready.")},
+)
+def list_models(request: Request) -> ModelsResponse:
+    """Every active model: versions found, input names and bounds, training metrics."""
+    registry = _registry(request)
+    active = registry.active_models()
+    if not active:
+        raise ApiError(503, "not_ready", registry.not_ready_reason())
+    return ModelsResponse(models=[_info(registry, m) for m in active])
+
+
+@v1.get(
+    "/models/{name}",
+    response_model=ModelInfo,
+    tags=["models"],
+    summary="One model",
+    responses={**_AUTH_ERRORS, 404: _err("No active model of that name."), 503: _err("Not ready.")},
+)
+def get_model(name: str, request: Request, response: Response) -> ModelInfo:
+    """The active version of model ``name``: versions, inputs, bounds, metrics."""
+    model = _use(request, response, name)
+    return _info(_registry(request), model)
+
+
+@v1.post(
+    "/models/{name}/reload",
+    response_model=ReloadResponse,
+    tags=["models"],
+    summary="Load the newest version of a model",
+    responses={
+        **_AUTH_ERRORS,
+        404: _err("No model of that name here or on disk."),
+        409: _err("The new version failed to load or to pass its checks; the old one serves."),
+    },
+)
+def reload_model(name: str, request: Request, response: Response) -> ReloadResponse:
+    """Load the newest version on disk beside the active one; swap it in if it passes."""
+    registry = _registry(request)
+    with_old = {m.name: m.version for m in registry.active_models()}.get(name)
+    if with_old is not None:
+        request.state.model_ref = (name, with_old)
+    outcome = registry.reload(name)
+    model = outcome.model
+    request.state.model_ref = (model.name, model.version)
+    response.headers["X-Model-Name"] = model.name
+    response.headers["X-Model-Version"] = model.version
+    request.app.state.invalidate_openapi()
+    return ReloadResponse(
+        model=_ref(model),
+        previous_version=outcome.previous_version,
+        loaded_at=model.loaded_at,
+        load_seconds=model.load_seconds,
+    )
+
+
+# --------------------------------------------------------------------------- predict
+@v1.post(
+    "/predict",
+    response_model=PredictResponse,
+    tags=["control"],
+    summary="Predict fill factors and soil states",
+    responses=_MODEL_ERRORS,
+)
+def predict(body: PredictRequest, request: Request, response: Response) -> PredictResponse:
+    """Fill-factor predictive moments of (soil, scoop action) pairs and soil-state predictions
+    of (soil, drag length) pairs."""
+    model = _use(request, response, body.model)
+    limit = _settings(request).max_batch
+    for name, items in (("fill", body.fill), ("soil", body.soil)):
+        if len(items) > limit:
+            raise InputError(f"{name} has {len(items)} items; at most {limit}", field=name)
+    fill_out: list[FillPredictionOut] = []
+    if body.fill:
+        S = _soil_rows(model, body.fill, "fill.")
+        U = np.asarray([q.action for q in body.fill], dtype=np.float64)
+        _check_actions(model, U, "fill.")
+        p = model.bundle.predict_fill(S, U)
+        z = NormalDist().inv_cdf(0.5 + body.interval / 2.0)
+        for i in range(len(body.fill)):
+            mean = _finite(p.mean[i], "mean")
+            var = _finite(p.var[i], "variance")
+            half = z * math.sqrt(max(var, 0.0))
+            fill_out.append(
+                FillPredictionOut(
+                    mean=mean,
+                    variance=var,
+                    latent=LatentMoments(
+                        a=_finite(p.a[i], "a"),
+                        c2=_finite(p.c2[i], "c2"),
+                        mu=_finite(p.mu[i], "mu"),
+                        s2=_finite(p.s2[i], "s2"),
+                    ),
+                    interval=Interval(
+                        probability=body.interval, lower=mean - half, upper=mean + half
+                    ),
+                )
+            )
+    soil_out: list[SoilPredictionOut] = []
+    if body.soil:
+        S = _soil_rows(model, body.soil, "soil.")
+        V = np.asarray([q.drag_length for q in body.soil], dtype=np.float64)
+        mean_s, var_s = model.bundle.predict_soil(S, V)
+        for i in range(len(body.soil)):
+            soil_out.append(
+                SoilPredictionOut(
+                    mean=_finite_list(mean_s[i], "mean"),
+                    variance=_finite_list(var_s[i], "variance"),
+                )
+            )
+    return PredictResponse(
+        model=_ref(model),
+        soil_names=list(model.bundle.soil_names),
+        fill=fill_out,
+        soil=soil_out,
+    )
+
+
+# --------------------------------------------------------------------------- optimise
+@v1.post(
+    "/optimise-scoop",
+    response_model=OptimiseScoopResponse,
+    tags=["control"],
+    summary="The optimal scoop action for a soil state",
+    responses=_MODEL_ERRORS,
+)
+def optimise_scoop(
+    body: OptimiseScoopRequest, request: Request, response: Response
+) -> OptimiseScoopResponse:
+    """Minimise the expected squared fill error to ``target_fill`` over the action box."""
+    model = _use(request, response, body.model)
+    traj_req = body.trajectory
+    if traj_req is not None:
+        limit = _settings(request).max_trajectory_points
+        if traj_req.n_points > limit:
+            raise InputError(
+                f"trajectory.n_points is {traj_req.n_points}; at most {limit}",
+                field="trajectory.n_points",
+            )
+    S = _soil_rows(model, [body], "")
+    result = model.bundle.optimise_scoop(S, body.target_fill, bounds=body.bounds)[0]
+    _count_optimiser(request, model, "optimise-scoop", result.status)
+    scoop = _scoop_out(result)
+    trajectory = None
+    if traj_req is not None:
+        theta_start = traj_req.theta_start
+        theta_end = traj_req.theta_end
+        if theta_start is None:
+            theta_start = _world_angle(model, "theta_start")
+        if theta_end is None:
+            theta_end = _world_angle(model, "theta_end")
+        if theta_start is None or theta_end is None:
+            raise InputError(
+                f"model {model.name} records no scoop angles: give trajectory.theta_start and "
+                "trajectory.theta_end",
+                field="trajectory.theta_start" if theta_start is None else "trajectory.theta_end",
+            )
+        tr = scoop_trajectory(
+            np.asarray(scoop.action),
+            (traj_req.start[0], traj_req.start[1]),
+            theta_start,
+            theta_end,
+            traj_req.n_points,
+        )
+        trajectory = TrajectoryOut(
+            t=_finite_list(tr.t, "trajectory"),
+            x=_finite_list(tr.x, "trajectory"),
+            z=_finite_list(tr.z, "trajectory"),
+            theta=_finite_list(tr.theta, "trajectory"),
+        )
+    return OptimiseScoopResponse(
+        model=_ref(model),
+        action_names=list(model.bundle.action_names),
+        target_fill=body.target_fill,
+        trajectory=trajectory,
+        **scoop.model_dump(),
+    )
+
+
+# --------------------------------------------------------------------------- decide
+@v1.post(
+    "/decide-transition",
+    response_model=DecideTransitionResponse,
+    tags=["control"],
+    summary="Scoop now or drag one more step",
+    responses=_MODEL_ERRORS,
+)
+def decide_transition(
+    body: DecideTransitionRequest, request: Request, response: Response
+) -> DecideTransitionResponse:
+    """Compare the cost of scooping now with the expected cost after each allowed drag."""
+    model = _use(request, response, body.model)
+    limit = _settings(request).max_samples
+    if body.samples is not None and body.samples > limit:
+        raise InputError(f"samples is {body.samples}; at most {limit}", field="samples")
+    S = _soil_rows(model, [body], "")
+    d = model.bundle.decide_transition(
+        S[0], body.target_fill, body.remaining_stroke, k=body.samples, bounds=body.bounds
+    )
+    _count_optimiser(request, model, "decide-transition", d.scoop.status)
+    _metrics(request).decisions.labels(model=model.name, outcome=d.decision).inc()
+    return DecideTransitionResponse(
+        model=_ref(model),
+        decision=d.decision,
+        scoop=_scoop_out(d.scoop),
+        drag=DragOut(step=_finite(d.drag_step, "drag_step")) if d.decision == "drag" else None,
+        scoop_cost=_finite(d.scoop_cost, "scoop_cost"),
+        drag_step=_finite(d.drag_step, "drag_step"),
+        drag_options=[
+            DragOptionOut(
+                length=_finite(o.length, "length"),
+                cost=_or_none(o.cost),
+                stderr=_or_none(o.stderr),
+                n_samples=int(o.n_samples),
+                ess=_or_none(o.ess),
+            )
+            for o in d.drag_options
+        ],
+    )
+
+
+router.include_router(v1)

@@ -1,0 +1,279 @@
+"""Request and response bodies of the HTTP API (pydantic v2).
+
+Units: metres (soil state is in the encoder's PCA coordinates of depth maps in metres, actions
+u1..u3 and drag lengths in metres), fill factor as a fraction (1.0 = struck capacity).
+
+What a schema can check without a model (finite numbers, types, lengths that do not depend on the
+model, target in (0, 1.5]) is checked here; what depends on the model (soil-state length n_s, the
+depth-map size H×W, the action box, the batch and sample limits of the settings) is checked by the
+routes against the model the request names. Both give 422 in the one error shape.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+"""A finite JSON number (integers accepted; NaN, ±Infinity, strings and booleans refused)."""
+
+ModelName = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")]
+
+MAX_SOIL_DIM = 64
+MAX_MAP_SIDE = 512
+MapRow = Annotated[list[Finite], Field(min_length=1, max_length=MAX_MAP_SIDE)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# --------------------------------------------------------------------------- errors
+class ErrorDetail(BaseModel):
+    code: str = Field(description="Machine-readable error code, e.g. invalid_input.")
+    message: str = Field(description="What was wrong, in a sentence.")
+    field: str | None = Field(description="The offending input (dotted path), when there is one.")
+
+
+class ErrorResponse(BaseModel):
+    """The one shape of every error response."""
+
+    error: ErrorDetail
+
+
+# --------------------------------------------------------------------------- shared
+class ModelRef(BaseModel):
+    name: str = Field(description="Name of the bundle set that answered.")
+    version: str = Field(description="Its version (the active one).")
+
+
+class SoilInput(_Strict):
+    """Soil as encoder coordinates (``soil_state``, n_s) or as a depth map (H×W, metres)."""
+
+    soil_state: list[Finite] | None = Field(
+        None,
+        min_length=1,
+        max_length=MAX_SOIL_DIM,
+        description="Soil state in the encoder's coordinates (n_s values).",
+    )
+    depth_map: list[MapRow] | None = Field(
+        None,
+        min_length=1,
+        max_length=MAX_MAP_SIDE,
+        description="Depth map (H rows of W values, metres relative to the bucket centre); "
+        "the service encodes it with the model's PCA.",
+    )
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> SoilInput:
+        if (self.soil_state is None) == (self.depth_map is None):
+            raise ValueError("give exactly one of soil_state and depth_map")
+        return self
+
+
+class FillQuery(SoilInput):
+    action: list[Finite] = Field(
+        min_length=3, max_length=3, description="Scoop action [u1, u2, u3] (m), inside the box."
+    )
+
+
+class SoilQuery(SoilInput):
+    drag_length: Finite = Field(ge=0, description="Drag length v (m).")
+
+
+BoundsRows = Annotated[
+    list[Annotated[list[Finite], Field(min_length=2, max_length=2)]],
+    Field(min_length=3, max_length=3),
+]
+
+
+# --------------------------------------------------------------------------- predict
+class PredictRequest(_Strict):
+    model: ModelName | None = Field(None, description="Model name; default the first active.")
+    fill: list[FillQuery] = Field(
+        default_factory=list, max_length=4096, description="(soil, scoop action) pairs."
+    )
+    soil: list[SoilQuery] = Field(
+        default_factory=list, max_length=4096, description="(soil, drag length) pairs."
+    )
+    interval: Annotated[float, Field(strict=True, gt=0.0, lt=1.0)] = Field(
+        0.95, description="Probability of the central fill interval."
+    )
+
+    @model_validator(mode="after")
+    def _something(self) -> PredictRequest:
+        if not self.fill and not self.soil:
+            raise ValueError("give at least one item in fill or soil")
+        return self
+
+
+class LatentMoments(BaseModel):
+    a: float = Field(description="Mean of the latent f (fill-factor units).")
+    c2: float = Field(description="Variance of f.")
+    mu: float = Field(description="Mean of the log noise variance g.")
+    s2: float = Field(description="Variance of g.")
+
+
+class Interval(BaseModel):
+    probability: float
+    lower: float
+    upper: float
+    method: Literal["normal-moments"] = Field(
+        "normal-moments",
+        description="mean ± z·sd from the exact predictive mean and variance.",
+    )
+
+
+class FillPredictionOut(BaseModel):
+    mean: float = Field(description="Predictive mean fill factor E[y*] (fraction).")
+    variance: float = Field(description="Predictive variance V[y*].")
+    latent: LatentMoments
+    interval: Interval
+
+
+class SoilPredictionOut(BaseModel):
+    mean: list[float] = Field(description="Predicted soil state after the drag (n_s).")
+    variance: list[float] = Field(description="Its variance per component (n_s).")
+
+
+class PredictResponse(BaseModel):
+    model: ModelRef
+    soil_names: list[str]
+    fill: list[FillPredictionOut]
+    soil: list[SoilPredictionOut]
+
+
+# --------------------------------------------------------------------------- optimise
+class TrajectoryRequest(_Strict):
+    n_points: int = Field(strict=True, ge=2, description="Samples along the scoop (≥ 2).")
+    start: list[Finite] = Field(
+        default_factory=lambda: [0.0, 0.0],
+        min_length=2,
+        max_length=2,
+        description="Bucket centre (x, z) at the start of the scoop (m).",
+    )
+    theta_start: Finite | None = Field(
+        None, description="Bucket angle at the start (rad); default the model's world value."
+    )
+    theta_end: Finite | None = Field(
+        None, description="Bucket angle at the end (rad); default the model's world value."
+    )
+
+
+class TrajectoryOut(BaseModel):
+    t: list[float] = Field(description="Phase in [0, 1].")
+    x: list[float] = Field(description="Bucket-centre x (m).")
+    z: list[float] = Field(description="Bucket-centre z (m).")
+    theta: list[float] = Field(description="Bucket angle (rad).")
+
+
+class OptimiseScoopRequest(SoilInput):
+    model: ModelName | None = Field(None, description="Model name; default the first active.")
+    target_fill: Annotated[float, Field(strict=True, gt=0.0, le=1.5, allow_inf_nan=False)] = (
+        Field(description="Target fill factor y_d (fraction), in (0, 1.5].")
+    )
+    bounds: BoundsRows | None = Field(
+        None, description="Tighter action box [[min, max]] × 3 (m), inside the model's."
+    )
+    trajectory: TrajectoryRequest | None = Field(
+        None, description="Ask for the bucket-centre trajectory of the chosen scoop."
+    )
+
+
+class ScoopOut(BaseModel):
+    action: list[float] = Field(description="Optimal scoop action [u1, u2, u3] (m).")
+    mean: float = Field(description="Predicted mean fill factor.")
+    variance: float = Field(description="Predicted fill variance.")
+    cost: float = Field(description="Expected squared error to the target C_s.")
+    status: Literal["converged", "max_iter", "failed"]
+    iterations: int
+
+
+class OptimiseScoopResponse(ScoopOut):
+    model: ModelRef
+    action_names: list[str]
+    target_fill: float
+    trajectory: TrajectoryOut | None = None
+
+
+# --------------------------------------------------------------------------- decide
+class DecideTransitionRequest(SoilInput):
+    model: ModelName | None = Field(None, description="Model name; default the first active.")
+    target_fill: Annotated[float, Field(strict=True, gt=0.0, le=1.5, allow_inf_nan=False)] = (
+        Field(description="Target fill factor y_d (fraction), in (0, 1.5].")
+    )
+    remaining_stroke: Annotated[float, Field(strict=True, ge=0.0, allow_inf_nan=False)] = Field(
+        description="Drag stroke left in the workspace L (m)."
+    )
+    samples: int | None = Field(
+        None, strict=True, ge=1, description="Importance samples per drag option k."
+    )
+    bounds: BoundsRows | None = Field(
+        None, description="Tighter action box [[min, max]] × 3 (m), inside the model's."
+    )
+
+
+class DragOptionOut(BaseModel):
+    length: float = Field(description="Drag length v (m).")
+    cost: float | None = Field(description="Expected cost after dragging v; null if no estimate.")
+    stderr: float | None = Field(description="Its Monte Carlo standard error; null if none.")
+    n_samples: int
+    ess: float | None = Field(description="Effective sample size of the importance weights.")
+
+
+class DragOut(BaseModel):
+    step: float = Field(description="Drag this far (m), then ask again.")
+
+
+class DecideTransitionResponse(BaseModel):
+    model: ModelRef
+    decision: Literal["scoop", "drag"]
+    scoop: ScoopOut = Field(description="The best scoop now (its action when decision=scoop).")
+    drag: DragOut | None = Field(description="Present when decision=drag.")
+    scoop_cost: float
+    drag_step: float
+    drag_options: list[DragOptionOut]
+
+
+# --------------------------------------------------------------------------- models
+class VersionOut(BaseModel):
+    version: str
+    status: Literal["active", "not_loaded", "invalid"]
+    error: str | None = None
+
+
+class ModelInfo(BaseModel):
+    name: str
+    version: str = Field(description="The active version.")
+    versions: list[VersionOut] = Field(description="Every version found, newest first.")
+    soil_names: list[str]
+    action_names: list[str]
+    action_bounds: list[list[float]] = Field(description="[[min, max]] per action (m).")
+    drag_step: float = Field(description="Drag step d (m).")
+    depth_map_shape: list[int] = Field(description="[H, W] of the depth maps it encodes.")
+    model_kind: str
+    metrics: dict[str, Any] = Field(description="Training metrics (NMSE, NLPD per model).")
+    created_at: str | None = None
+    loaded_at: str
+
+
+class ModelsResponse(BaseModel):
+    models: list[ModelInfo]
+
+
+class ReloadResponse(BaseModel):
+    model: ModelRef
+    previous_version: str | None
+    loaded_at: str
+    load_seconds: float
+
+
+# --------------------------------------------------------------------------- health
+class LiveResponse(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class ReadyResponse(BaseModel):
+    status: Literal["ready"] = "ready"
+    models: list[ModelRef]

@@ -1,0 +1,103 @@
+"""Settings of the model service, read from ``BUCKETFILL_*`` environment variables.
+
+Every knob of the service lives here (one settings object, no scattered literals). The names are
+the field names upper-cased with the ``BUCKETFILL_`` prefix, e.g. ``BUCKETFILL_MODEL_DIR``,
+``BUCKETFILL_AUTH_TOKENS`` (comma-separated or a JSON list). ``docs/http-api.md`` lists them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from bucketfill.core.errors import InputError
+
+
+class ServiceSettings(BaseSettings):
+    """Configuration of one service process (each uvicorn worker reads its own copy)."""
+
+    model_config = SettingsConfigDict(env_prefix="BUCKETFILL_", extra="ignore", frozen=True)
+
+    model_dir: Path = Field(
+        description="Root of the bundle sets, laid out as MODEL_DIR/<name>/<version>/."
+    )
+    host: str = Field("127.0.0.1", description="Interface uvicorn binds to.")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0 = any free port).")
+    workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes.")
+    log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = Field(
+        "info", description="uvicorn and service log level."
+    )
+    torch_threads: int = Field(
+        1, ge=1, le=256, description="torch intra-op threads per worker (torch.set_num_threads)."
+    )
+    thread_pool_size: int = Field(
+        8, ge=1, le=1024, description="Threads that run model work (endpoints) concurrently."
+    )
+    auth_tokens: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Bearer tokens accepted on /v1 (comma-separated); empty = authentication off.",
+    )
+    max_body_bytes: int = Field(
+        1_048_576, ge=1, description="Largest request body accepted (bytes); larger gets 413."
+    )
+    max_batch: int = Field(
+        256, ge=1, description="Most items in one /v1/predict batch (fill and soil each)."
+    )
+    max_samples: int = Field(
+        256, ge=1, description="Most importance samples a /v1/decide-transition may ask for."
+    )
+    max_trajectory_points: int = Field(
+        1000, ge=2, description="Most points of a scoop trajectory /v1/optimise-scoop samples."
+    )
+    request_timeout_s: float = Field(
+        30.0, gt=0, description="A request still running after this many seconds gets 503."
+    )
+    load_in_background: bool = Field(
+        True,
+        description="Load the bundles in a background thread at start (liveness answers at "
+        "once, readiness once loaded); false = load before accepting connections.",
+    )
+    keep_alive_s: int = Field(5, ge=1, description="HTTP keep-alive timeout (uvicorn).")
+
+    @field_validator("auth_tokens", mode="before")
+    @classmethod
+    def _split_tokens(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                import json
+
+                return json.loads(text)
+            return [t.strip() for t in text.split(",") if t.strip()]
+        return value
+
+    @field_validator("auth_tokens")
+    @classmethod
+    def _tokens_not_blank(cls, value: list[str]) -> list[str]:
+        for token in value:
+            if not token or token != token.strip() or len(token) < 8:
+                raise ValueError("every auth token must be at least 8 non-blank characters")
+        return value
+
+    @property
+    def auth_enabled(self) -> bool:
+        """True when at least one bearer token is configured."""
+        return bool(self.auth_tokens)
+
+
+def load_settings(**overrides: object) -> ServiceSettings:
+    """Read the settings from the environment, ``overrides`` taking precedence.
+
+    Raises :class:`InputError` naming the first invalid setting.
+    """
+    try:
+        return ServiceSettings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        name = ".".join(str(p) for p in err["loc"]) or "settings"
+        raise InputError(
+            f"invalid setting {name} (env BUCKETFILL_{name.upper()}): {err['msg']}", field=name
+        ) from exc
