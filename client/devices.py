@@ -10,9 +10,10 @@ Frames and units (metres, radians, kilograms, seconds):
 
 - The *world* frame: x forward (the drag direction), y lateral, z up; the camera backends return
   points in it.
-- The *dig plane* is the world's x-z plane (y = 0); a bucket pose in it is :class:`BucketPose`
-  ``(x, z, theta)``: the bucket centre and its rotation, ``theta`` positive when the opening turns
-  upward (the curl of a scoop), as in :mod:`bucketfill.core.geometry`.
+- The *dig plane* is the world's x-z plane; a bucket pose is
+  :class:`bucketfill.core.geometry.BucketPose` ``(x, z, theta, y=0)`` (re-exported here): the
+  bucket centre and its rotation, ``theta`` positive when the opening turns upward (the curl of
+  a scoop).
 
 Backends register themselves by name with :func:`register_camera` / :func:`register_robot`;
 :func:`make_camera` / :func:`make_robot` build one from a name and keyword configuration.
@@ -32,33 +33,19 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from bucketfill.core.errors import DeviceError, InputError
-from bucketfill.core.geometry import ScoopTrajectory
+from bucketfill.core.geometry import BucketPose, ScoopTrajectory
 
 # ---------------------------------------------------------------------------------------------
 # Value types
 
 
-@dataclass(frozen=True)
-class BucketPose:
-    """A bucket pose in the dig plane: centre ``x`` (forward), ``z`` (up) in m, ``theta`` in rad."""
-
-    x: float
-    z: float
-    theta: float
-
-    def __post_init__(self) -> None:
-        for name in ("x", "z", "theta"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float | np.floating | np.integer) or not math.isfinite(
-                float(value)
-            ):
-                raise InputError(f"bucket pose {name} must be a finite number, got {value!r}",
-                                 field=name)
-            object.__setattr__(self, name, float(value))
-
-    def as_array(self) -> np.ndarray:
-        """Return ``[x, z, theta]`` (3,)."""
-        return np.array([self.x, self.z, self.theta])
+def check_pose(pose: Any, field: str = "pose") -> BucketPose:
+    """Validate a :class:`~bucketfill.core.geometry.BucketPose` (finite x, y, z, theta)."""
+    if not isinstance(pose, BucketPose):
+        raise InputError(f"{field} must be a BucketPose, got {type(pose).__name__}", field=field)
+    if not np.all(np.isfinite(pose.as_array())):
+        raise InputError(f"{field} must be finite, got {pose!r}", field=field)
+    return pose
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bucketfill.client.devices import BucketPose
 from bucketfill.core.errors import InputError
+from bucketfill.core.geometry import BucketPose
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ def clamp_pose(pose: BucketPose, workspace: Workspace) -> tuple[BucketPose, bool
     x = min(max(pose.x, workspace.x_min), workspace.x_max)
     z = min(max(pose.z, workspace.z_min), workspace.z_max)
     theta = min(max(pose.theta, workspace.theta_min), workspace.theta_max)
-    clamped = BucketPose(x, z, theta)
+    clamped = BucketPose(x, z, theta, y=pose.y)
     return clamped, clamped != pose
 
 

@@ -3,8 +3,8 @@
 One file, stdlib :mod:`sqlite3`, in WAL mode. Every call that writes
 (:meth:`TrialStore.begin_trial`, :meth:`TrialStore.add_step`, :meth:`TrialStore.add_fault`,
 :meth:`TrialStore.end_trial`) is one transaction, committed before it returns, so a crash at any
-point loses at most the step in
-flight; the file reopens cleanly (SQLite rolls back a torn transaction from the WAL on open).
+point loses at most the step in flight; the file reopens cleanly (SQLite rolls back a torn
+transaction from the WAL on open).
 
 Durability choice: ``synchronous=FULL``. In WAL mode ``NORMAL`` already survives a *process* crash
 (SIGKILL), but a committed step may vanish on *power loss* (the last commits are not yet fsynced).

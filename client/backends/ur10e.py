@@ -6,7 +6,7 @@ The bucket centre is the TCP: configure the TCP offset on the controller (the in
 bucket centre before use. Dig-plane poses map to UR base-frame TCP poses with
 :class:`DigPlaneFrame`:
 
-- position ``p = origin + Rz(yaw) @ [x, 0, z]``: the dig plane's origin sits at ``origin`` in the
+- position ``p = origin + Rz(yaw) @ [x, y, z]``: the dig plane's origin sits at ``origin`` in the
   base frame, its forward axis is the base x axis turned by ``yaw`` about the base z axis, and its
   up axis is the base z axis (the base must be mounted level);
 - orientation ``R = Rz(yaw) @ Ry(-theta) @ R_tool``: ``R_tool`` (rotation vector ``tool_rotvec``,
@@ -44,16 +44,16 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bucketfill.client.devices import (
-    BucketPose,
     Robot,
     ScoopReport,
     check_distance,
+    check_pose,
     check_trajectory,
     register_robot,
 )
 from bucketfill.client.safety import Workspace, check_speed, clamp_path, clamp_pose
 from bucketfill.core.errors import DeviceError, InputError
-from bucketfill.core.geometry import ScoopTrajectory
+from bucketfill.core.geometry import BucketPose, ScoopTrajectory
 
 DASHBOARD_PORT = 29999
 RTDE_PORT = 30004
@@ -81,10 +81,13 @@ class DigPlaneFrame:
     def _rz(self) -> Rotation:
         return Rotation.from_rotvec([0.0, 0.0, self.yaw])
 
-    def to_tcp(self, x: np.ndarray, z: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        """Map dig-plane samples (each (n,)) to UR TCP poses (n, 6): position m, rotation vector."""
+    def to_tcp(
+        self, x: np.ndarray, z: np.ndarray, theta: np.ndarray, y: float = 0.0
+    ) -> np.ndarray:
+        """Map dig-plane samples (each (n,)) at lateral offset ``y`` to UR TCP poses (n, 6):
+        position (m) and rotation vector (rad)."""
         x, z, theta = (np.atleast_1d(np.asarray(a, dtype=float)) for a in (x, z, theta))
-        local = np.stack([x, np.zeros_like(x), z], axis=1)
+        local = np.stack([x, np.full_like(x, float(y)), z], axis=1)
         pos = np.asarray(self.origin) + self._rz().apply(local)
         curl = Rotation.from_rotvec(np.stack([np.zeros_like(theta), -theta,
                                               np.zeros_like(theta)], axis=1))
@@ -94,11 +97,11 @@ class DigPlaneFrame:
     def pose_to_tcp(self, pose: BucketPose) -> list[float]:
         """One dig-plane pose as a UR TCP pose [x, y, z, rx, ry, rz]."""
         out: list[float] = self.to_tcp(np.array([pose.x]), np.array([pose.z]),
-                                       np.array([pose.theta]))[0].tolist()
+                                       np.array([pose.theta]), pose.y)[0].tolist()
         return out
 
     def from_tcp(self, tcp: Any) -> BucketPose:
-        """The dig-plane pose of a UR TCP pose (its lateral offset and off-plane tilt ignored)."""
+        """The bucket pose of a UR TCP pose (any tilt out of the dig plane is ignored)."""
         t = np.asarray(tcp, dtype=float)
         if t.shape != (6,) or not np.all(np.isfinite(t)):
             raise DeviceError(f"controller reported a malformed TCP pose {tcp!r}")
@@ -107,7 +110,7 @@ class DigPlaneFrame:
              * Rotation.from_rotvec(self.tool_rotvec).inv()).as_matrix()
         # m = Ry(-theta): m[0, 2] = sin(-theta), m[0, 0] = cos(theta)
         theta = -math.atan2(m[0, 2], m[0, 0])
-        return BucketPose(float(local[0]), float(local[2]), theta)
+        return BucketPose(float(local[0]), float(local[2]), theta, y=float(local[1]))
 
     def task_frame(self, x: float, z: float) -> list[float]:
         """A force-mode task frame at (x, z) whose x axis is the digging (forward) direction."""
@@ -375,21 +378,19 @@ class UR10eRobot(Robot):
             time.sleep(0.002)
 
     def move_to(self, pose: BucketPose) -> None:
-        if not isinstance(pose, BucketPose):
-            raise InputError("pose must be a BucketPose", field="pose")
-        self._move_linear(pose, self.settings.move_speed, "move_to")
+        self._move_linear(check_pose(pose), self.settings.move_speed, "move_to")
 
     def penetrate(self, depth: float) -> None:
         d = check_distance(depth, "depth")
         cur = self.bucket_pose()
-        self._move_linear(BucketPose(cur.x, cur.z - d, cur.theta), self.settings.penetrate_speed,
-                          "penetrate")
+        target = BucketPose(cur.x, cur.z - d, cur.theta, y=cur.y)
+        self._move_linear(target, self.settings.penetrate_speed, "penetrate")
 
     def drag(self, length: float) -> None:
         d = check_distance(length, "length")
         cur = self.bucket_pose()
-        self._move_linear(BucketPose(cur.x + d, cur.z, cur.theta), self.settings.drag_speed,
-                          "drag")
+        target = BucketPose(cur.x + d, cur.z, cur.theta, y=cur.y)
+        self._move_linear(target, self.settings.drag_speed, "drag")
 
     def plan_scoop(
         self, trajectory: ScoopTrajectory, duration: float

@@ -16,6 +16,7 @@ from bucketfill.client.devices import (
     CameraIntrinsics,
     Capture,
     check_extrinsics,
+    check_pose,
     make_camera,
     make_robot,
     register_camera,
@@ -102,9 +103,11 @@ def test_register_camera_makes_a_backend_buildable_by_name() -> None:
     devices._CAMERAS.pop("test-constant")
 
 
-def test_bucket_pose_rejects_non_finite_values() -> None:
-    with pytest.raises(InputError, match="theta"):
-        BucketPose(0.0, 0.0, math.nan)
+def test_check_pose_rejects_non_finite_values() -> None:
+    with pytest.raises(InputError, match="finite"):
+        check_pose(BucketPose(0.0, 0.0, math.nan))
+    with pytest.raises(InputError, match="BucketPose"):
+        check_pose((0.0, 0.0, 0.0))
 
 
 def test_extrinsics_must_be_a_rigid_transform() -> None:

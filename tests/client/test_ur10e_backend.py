@@ -88,7 +88,7 @@ def test_frame_positive_theta_turns_the_forward_axis_up() -> None:
 
 def test_frame_round_trips_dig_plane_poses() -> None:
     frame = DigPlaneFrame(origin=(0.4, 0.1, 0.2), yaw=-1.1, tool_rotvec=(math.pi, 0.0, 0.0))
-    for pose in (BucketPose(0.2, -0.1, 0.0), BucketPose(-0.3, 0.4, 1.2),
+    for pose in (BucketPose(0.2, -0.1, 0.0), BucketPose(-0.3, 0.4, 1.2, y=0.15),
                  BucketPose(0.0, 0.0, -0.7)):
         back = frame.from_tcp(frame.pose_to_tcp(pose))
         np.testing.assert_allclose(back.as_array(), pose.as_array(), atol=1e-12)
