@@ -1,0 +1,805 @@
+"""The heteroscedastic GP (VHGPR, METHOD.md §2) and its homoscedastic baseline.
+
+Both models take raw units: X (n, d) float64 array of inputs in whatever units the caller uses
+(metres, radians, PCA scores, ...), y (n,) outputs (e.g. a fill factor as a fraction). Inputs are
+standardised per dimension and outputs standardised inside the model; everything returned is in
+raw units again.
+
+Latent moments at a test input x* (METHOD.md [3.7–3.10]), returned by :meth:`latent` as
+:class:`LatentMoments` in raw output units:
+
+- ``a``, ``c2``: the mean and variance of f(x*), in y units and y units²;
+- ``mu``, ``s2``: g(x*) ~ N(mu, s2) where exp(g) is the noise variance in y units²
+  (the homoscedastic GP has mu = log noise variance, s2 = 0).
+
+Predictive mean and variance of y* are a and c2 + exp(mu + s2/2) [3.13–3.14]; the predictive
+density is a Gauss–Hermite quadrature over g* (``NumericalSettings.quadrature_nodes`` nodes).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, ClassVar, NamedTuple, TypeVar
+
+import gpytorch
+import numpy as np
+import scipy.optimize
+import torch
+from gpytorch.constraints import Positive
+
+from bucketfill.core.errors import BundleError, InputError, ModelFitError
+
+from .bundle import read_bundle, write_bundle
+from .likelihood import (
+    LOG_2PI,
+    SignalGP,
+    VHGPRLikelihood,
+    VHGPRMarginalLogLikelihood,
+    _GaussianLogLik,
+    dense_kernel,
+    robust_cholesky,
+)
+from .settings import NumericalSettings
+
+__all__ = ["VHGPR", "HomoscedasticGP", "LatentMoments", "data_sha256"]
+
+T = TypeVar("T", bound="_GPModel")
+
+
+class LatentMoments(NamedTuple):
+    """Latent moments at m test inputs, torch float64 (m,), raw output units.
+
+    a, c2: mean and variance of f (y units, y units²); mu, s2: mean and variance of g, where
+    exp(g) is the noise variance in y units².
+    """
+
+    a: torch.Tensor
+    c2: torch.Tensor
+    mu: torch.Tensor
+    s2: torch.Tensor
+
+
+def data_sha256(x: np.ndarray, y: np.ndarray) -> str:
+    """sha256 of the float64 C-order bytes of X followed by those of y (the training-data hash)."""
+    digest = hashlib.sha256()
+    digest.update(np.ascontiguousarray(x, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(y, dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+# --------------------------------------------------------------------------- input validation
+
+
+def _as_array(value: Any, name: str) -> np.ndarray:
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name} must be numeric: {exc}", field=name) from exc
+    return arr
+
+
+def _check_matrix(value: Any, name: str, d: int | None) -> np.ndarray:
+    arr = _as_array(value, name)
+    if arr.ndim != 2:
+        raise InputError(f"{name} must be a 2-D array (n, d), got shape {arr.shape}", field=name)
+    if d is not None and arr.shape[1] != d:
+        raise InputError(
+            f"{name} must have {d} columns (one per input), got {arr.shape[1]}", field=name
+        )
+    if arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise InputError(f"{name} is empty (shape {arr.shape})", field=name)
+    if not np.isfinite(arr).all():
+        bad = int((~np.isfinite(arr)).any(axis=1).nonzero()[0][0])
+        raise InputError(f"{name} has NaN or infinite values (first in row {bad})", field=name)
+    return arr
+
+
+def _check_vector(value: Any, name: str, n: int) -> np.ndarray:
+    arr = _as_array(value, name)
+    if arr.ndim == 2 and arr.shape[1] == 1:
+        arr = arr[:, 0]
+    if arr.ndim != 1:
+        raise InputError(f"{name} must be a 1-D array (n,), got shape {arr.shape}", field=name)
+    if arr.shape[0] != n:
+        raise InputError(f"{name} has {arr.shape[0]} values but X has {n} rows", field=name)
+    if not np.isfinite(arr).all():
+        bad = int((~np.isfinite(arr)).nonzero()[0][0])
+        raise InputError(f"{name} has NaN or infinite values (first at index {bad})", field=name)
+    return arr
+
+
+def _check_tensor(value: Any, name: str, d: int | None, ndim: int) -> torch.Tensor:
+    if not isinstance(value, torch.Tensor):
+        raise InputError(f"{name} must be a torch.Tensor, got {type(value).__name__}", field=name)
+    if value.ndim != ndim:
+        raise InputError(f"{name} must be {ndim}-D, got shape {tuple(value.shape)}", field=name)
+    if ndim == 2 and d is not None and value.shape[1] != d:
+        raise InputError(f"{name} must have {d} columns, got {value.shape[1]}", field=name)
+    if not value.is_floating_point():
+        raise InputError(f"{name} must be a floating-point tensor", field=name)
+    if not bool(torch.isfinite(value.detach()).all()):
+        raise InputError(f"{name} has NaN or infinite values", field=name)
+    return value.to(torch.float64)
+
+
+# --------------------------------------------------------------------------- optimiser
+
+
+class _Box(NamedTuple):
+    param: torch.nn.Parameter
+    low: torch.Tensor
+    high: torch.Tensor
+
+
+def _box(param: torch.nn.Parameter, low: float, high: float) -> _Box:
+    return _Box(
+        param,
+        torch.full_like(param.detach(), float(low)),
+        torch.full_like(param.detach(), float(high)),
+    )
+
+
+def _raw_box(param: torch.nn.Parameter, constraint: Positive, bounds: tuple[float, float]) -> _Box:
+    """Bounds on a raw (softplus) gpytorch parameter from bounds on its constrained value."""
+    lo, hi = (float(constraint.inverse_transform(torch.tensor(b, dtype=torch.float64)))
+              for b in bounds)
+    return _box(param, lo, hi)
+
+
+def _minimise(
+    boxes: Sequence[_Box], loss_fn: Callable[[], torch.Tensor], maxiter: int,
+    settings: NumericalSettings,
+) -> dict[str, Any]:
+    """Minimise ``loss_fn`` over the given parameters with scipy L-BFGS-B (torch gradients).
+
+    Keeps the best finite point seen; a non-finite loss is reported to the line search as a large
+    value so that it backtracks. Returns a dict with the final loss, iterations, evaluations and
+    scipy's message. Raises ``ModelFitError`` when no finite loss was ever reached.
+    """
+    params = [b.param for b in boxes]
+    shapes = [p.shape for p in params]
+    sizes = [p.numel() for p in params]
+    x0 = torch.cat([p.detach().reshape(-1) for p in params]).numpy().copy()
+    low = torch.cat([b.low.reshape(-1) for b in boxes]).numpy()
+    high = torch.cat([b.high.reshape(-1) for b in boxes]).numpy()
+    x0 = np.clip(x0, low, high)
+    best: dict[str, Any] = {"loss": math.inf, "x": None, "error": None}
+
+    def assign(x: np.ndarray) -> None:
+        offset = 0
+        with torch.no_grad():
+            for p, shape, size in zip(params, shapes, sizes, strict=True):
+                p.copy_(torch.from_numpy(x[offset:offset + size].copy()).reshape(shape))
+                offset += size
+
+    def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
+        assign(x)
+        for p in params:
+            p.grad = None
+        try:
+            loss = loss_fn()
+        except ModelFitError as exc:
+            best["error"] = str(exc)
+            return 1e300, np.zeros_like(x)
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            best["error"] = "the bound evaluated to a non-finite value"
+            return 1e300, np.zeros_like(x)
+        grads = torch.autograd.grad(loss, params, allow_unused=True)
+        g = torch.cat([
+            (gr if gr is not None else torch.zeros_like(p)).reshape(-1)
+            for gr, p in zip(grads, params, strict=True)
+        ]).numpy()
+        if not np.isfinite(g).all():
+            best["error"] = "the gradient of the bound is not finite"
+            return 1e300, np.zeros_like(x)
+        if value < best["loss"]:
+            best["loss"], best["x"] = value, x.copy()
+        return value, g
+
+    result = scipy.optimize.minimize(
+        fun, x0, jac=True, method="L-BFGS-B", bounds=list(zip(low, high, strict=True)),
+        options={"maxiter": maxiter, "ftol": settings.ftol, "gtol": settings.gtol,
+                 "maxcor": 20},
+    )
+    if best["x"] is None:
+        reason = best["error"] or "no finite value of the objective"
+        raise ModelFitError(f"fit failed at the initial point: {reason}")
+    assign(best["x"])
+    return {"loss": best["loss"], "iterations": int(result.nit), "evaluations": int(result.nfev),
+            "message": str(result.message), "last_error": best["error"]}
+
+
+# --------------------------------------------------------------------------- base model
+
+
+class _GPModel:
+    """Shared raw-unit interface: validation, normalisation, prediction, bundles."""
+
+    kind: ClassVar[str] = ""
+
+    def __init__(
+        self,
+        seed: int = 0,
+        settings: NumericalSettings | None = None,
+        restarts: int = 0,
+        input_names: Sequence[str] | None = None,
+    ) -> None:
+        if not isinstance(seed, int | np.integer) or isinstance(seed, bool):
+            raise InputError(f"seed must be an integer, got {seed!r}", field="seed")
+        if not isinstance(restarts, int | np.integer) or isinstance(restarts, bool) or restarts < 0:
+            raise InputError(f"restarts must be a non-negative integer, got {restarts!r}",
+                             field="restarts")
+        if settings is not None and not isinstance(settings, NumericalSettings):
+            raise InputError("settings must be a NumericalSettings", field="settings")
+        self.seed = int(seed)
+        self.restarts = int(restarts)
+        self.settings = settings or NumericalSettings()
+        self._names_given = None if input_names is None else [str(n) for n in input_names]
+        if self._names_given is not None and len(set(self._names_given)) != len(self._names_given):
+            raise InputError("input_names must be unique", field="input_names")
+        self.input_names: list[str] = list(self._names_given or [])
+        self.n_inputs: int = len(self.input_names)
+        self.train_X: np.ndarray | None = None
+        self.train_y: np.ndarray | None = None
+        self.bound_: float = math.nan
+        self.fit_info_: dict[str, Any] = {}
+        self.manifest_: dict[str, Any] = {}
+        self._fitted = False
+        h, w = np.polynomial.hermite.hermgauss(self.settings.quadrature_nodes)
+        self._gh_nodes = torch.from_numpy(h)
+        self._gh_logw = torch.from_numpy(np.log(w) - 0.5 * math.log(math.pi))
+
+    # ---- fitting
+
+    def fit(self: T, X: Any, y: Any) -> T:
+        """Fit to raw-unit data X (n, d), y (n,); n >= 2. Returns self.
+
+        Raises ``InputError`` on bad data, ``ModelFitError`` when the fit fails numerically.
+        """
+        d = len(self._names_given) if self._names_given is not None else None
+        x_arr = _check_matrix(X, "X", d)
+        y_arr = _check_vector(y, "y", x_arr.shape[0])
+        if x_arr.shape[0] < 2:
+            raise InputError(f"at least 2 training points are needed, got {x_arr.shape[0]}",
+                             field="X")
+        n, d = x_arr.shape
+        self.input_names = self._names_given or [f"x{i}" for i in range(d)]
+        self.n_inputs = d
+        self.train_X, self.train_y = x_arr.copy(), y_arr.copy()
+        x_mean, x_std = x_arr.mean(axis=0), x_arr.std(axis=0)
+        x_std = np.where(x_std > 0, x_std, 1.0)
+        y_mean, y_std = float(y_arr.mean()), float(y_arr.std())
+        y_std = y_std if y_std > 0 else 1.0
+        self._set_normalisation(x_mean, x_std, y_mean, y_std)
+        started = time.perf_counter()
+        xn, yn = self._normalised_train()
+        self._build_modules(d, n)
+        info = self._fit_normalised(xn, yn)
+        info["seconds"] = time.perf_counter() - started
+        self._freeze()
+        self._build_cache()
+        if not math.isfinite(self.bound_):
+            raise ModelFitError("the fitted bound is not finite")
+        self.fit_info_ = info
+        self._fitted = True
+        return self
+
+    def _set_normalisation(
+        self, x_mean: np.ndarray, x_std: np.ndarray, y_mean: float, y_std: float
+    ) -> None:
+        self._x_mean = np.asarray(x_mean, dtype=np.float64)
+        self._x_std = np.asarray(x_std, dtype=np.float64)
+        self._y_mean, self._y_std = float(y_mean), float(y_std)
+        self._x_mean_t = torch.from_numpy(self._x_mean.copy())
+        self._x_std_t = torch.from_numpy(self._x_std.copy())
+        self._log_y_var = 2.0 * math.log(self._y_std)
+
+    def _normalised_train(self) -> tuple[torch.Tensor, torch.Tensor]:
+        assert self.train_X is not None and self.train_y is not None
+        xn = torch.from_numpy((self.train_X - self._x_mean) / self._x_std)
+        yn = torch.from_numpy((self.train_y - self._y_mean) / self._y_std)
+        return xn, yn
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        raise NotImplementedError
+
+    def _build_modules(self, d: int, n: int) -> None:
+        raise NotImplementedError
+
+    def _fit_normalised(self, xn: torch.Tensor, yn: torch.Tensor) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _build_cache(self) -> None:
+        raise NotImplementedError
+
+    def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
+        raise NotImplementedError
+
+    def hyperparameters(self) -> dict[str, Any]:
+        """Human-readable hyperparameters (normalised units), JSON-ready."""
+        raise NotImplementedError
+
+    def _freeze(self) -> None:
+        for module in self._modules().values():
+            for p in module.parameters():
+                p.requires_grad_(False)
+
+    # ---- prediction
+
+    def _require_fitted(self) -> None:
+        if not self._fitted:
+            raise InputError(f"this {type(self).__name__} is not fitted; call fit() first")
+
+    def latent(self, X: torch.Tensor) -> LatentMoments:
+        """Latent moments at raw-unit test inputs X (m, d) torch float64 (may require grad).
+
+        Returns :class:`LatentMoments` (a, c2, mu, s2), each torch (m,), raw output units,
+        differentiable in X.
+        """
+        self._require_fitted()
+        x = _check_tensor(X, "X", self.n_inputs, 2)
+        xn = (x - self._x_mean_t) / self._x_std_t
+        lat = self._latent_normalised(xn)
+        return LatentMoments(
+            a=lat.a * self._y_std + self._y_mean,
+            c2=lat.c2 * self._y_std**2,
+            mu=lat.mu + self._log_y_var,
+            s2=lat.s2,
+        )
+
+    def log_density(self, X: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """log p(y* | x*, D) (m,) by Gauss–Hermite quadrature over g*; raw units, differentiable.
+
+        p(y*) ≈ π^{-½} Σ_j w_j N(y* | a*, c*² + exp(μ* + √2 σ* t_j)), summed with log-sum-exp.
+        """
+        self._require_fitted()
+        yt = _check_tensor(y, "y", None, 1)
+        if yt.shape[0] != X.shape[0]:
+            raise InputError(f"y has {yt.shape[0]} values but X has {X.shape[0]} rows", field="y")
+        lat = self.latent(X)
+        return self._gh_log_density(lat, yt)
+
+    def _gh_log_density(self, lat: LatentMoments, y: torch.Tensor) -> torch.Tensor:
+        floor = self.settings.min_variance
+        s = torch.sqrt(lat.s2.clamp_min(floor)) if bool((lat.s2 > 0).any()) else lat.s2
+        g = lat.mu[:, None] + math.sqrt(2.0) * s[:, None] * self._gh_nodes[None, :]
+        var = (lat.c2[:, None] + torch.exp(g)).clamp_min(floor)
+        resid2 = (y - lat.a)[:, None] ** 2
+        log_n = -0.5 * (LOG_2PI + torch.log(var) + resid2 / var)
+        return torch.logsumexp(log_n + self._gh_logw[None, :], dim=1)
+
+    def predict(self, X: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Predictive mean and variance of y* at raw X (m, d): numpy (m,), (m,) [3.13–3.14]."""
+        self._require_fitted()
+        x = torch.from_numpy(_check_matrix(X, "X", self.n_inputs))
+        with torch.no_grad():
+            lat = self.latent(x)
+            var = lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2)
+        return lat.a.numpy().copy(), var.numpy().copy()
+
+    def log_predictive_density(self, X: Any, y: Any) -> np.ndarray:
+        """Per-point log p(y* | x*, D) at raw X (m, d), y (m,): numpy (m,)."""
+        self._require_fitted()
+        x_arr = _check_matrix(X, "X", self.n_inputs)
+        y_arr = _check_vector(y, "y", x_arr.shape[0])
+        with torch.no_grad():
+            out = self.log_density(torch.from_numpy(x_arr), torch.from_numpy(y_arr))
+        return out.numpy().copy()
+
+    # ---- bundles
+
+    def save(self, path: str | Path, metrics: dict[str, Any] | None = None) -> Path:
+        """Write the fitted model as a bundle directory (safetensors + manifest.json)."""
+        self._require_fitted()
+        assert self.train_X is not None and self.train_y is not None
+        arrays: dict[str, np.ndarray] = {
+            "train_X": self.train_X, "train_y": self.train_y,
+            "x_mean": self._x_mean, "x_std": self._x_std,
+            "y_norm": np.array([self._y_mean, self._y_std]),
+        }
+        for prefix, module in self._modules().items():
+            for key, value in module.state_dict().items():
+                arrays[f"param.{prefix}.{key}"] = value.detach().numpy().copy()
+        manifest = {
+            "input_names": self.input_names,
+            "n_inputs": self.n_inputs,
+            "n_train": int(self.train_X.shape[0]),
+            "normalisation": {
+                "x_mean": self._x_mean.tolist(), "x_std": self._x_std.tolist(),
+                "y_mean": self._y_mean, "y_std": self._y_std,
+            },
+            "hyperparameters": self.hyperparameters(),
+            "bound": self.bound_,
+            "training_data_sha256": data_sha256(self.train_X, self.train_y),
+            "metrics": dict(metrics or {}),
+            "settings": self.settings.to_dict(),
+            "seed": self.seed,
+            "restarts": self.restarts,
+            "fit_info": _jsonable(self.fit_info_),
+        }
+        return write_bundle(path, self.kind, arrays, manifest)
+
+    @classmethod
+    def load(cls: type[T], path: str | Path) -> T:
+        """Load a bundle written by :meth:`save`; raises ``BundleError`` naming the problem."""
+        arrays, manifest = read_bundle(path, cls.kind)
+        try:
+            settings = NumericalSettings.from_dict(manifest["settings"])
+            model = cls(seed=int(manifest["seed"]), settings=settings,
+                        restarts=int(manifest["restarts"]),
+                        input_names=list(manifest["input_names"]))
+            norm = manifest["normalisation"]
+            n_inputs, n_train = int(manifest["n_inputs"]), int(manifest["n_train"])
+        except (KeyError, TypeError, ValueError, InputError) as exc:
+            raise BundleError(f"bundle manifest is missing or has bad fields: {exc}") from exc
+        for name in ("train_X", "train_y", "x_mean", "x_std", "y_norm"):
+            if name not in arrays:
+                raise BundleError(f"bundle has no array {name!r}")
+        x, y = arrays["train_X"], arrays["train_y"]
+        if x.shape != (n_train, n_inputs) or y.shape != (n_train,):
+            raise BundleError(
+                f"training arrays have shapes {x.shape}, {y.shape} but the manifest says "
+                f"n_train={n_train}, n_inputs={n_inputs}"
+            )
+        if len(model.input_names) != n_inputs:
+            raise BundleError("manifest input_names disagree with n_inputs")
+        if data_sha256(x, y) != manifest.get("training_data_sha256"):
+            raise BundleError("training data do not match the manifest's training_data_sha256")
+        y_norm = arrays["y_norm"]
+        if (arrays["x_mean"].tolist() != norm.get("x_mean")
+                or arrays["x_std"].tolist() != norm.get("x_std")
+                or y_norm.shape != (2,)
+                or [float(y_norm[0]), float(y_norm[1])] != [norm.get("y_mean"),
+                                                            norm.get("y_std")]):
+            raise BundleError("normalisation arrays disagree with the manifest's normalisation")
+        model.train_X, model.train_y = x.copy(), y.copy()
+        model.n_inputs = n_inputs
+        model._set_normalisation(arrays["x_mean"], arrays["x_std"], float(y_norm[0]),
+                                 float(y_norm[1]))
+        model._build_modules(n_inputs, n_train)
+        for prefix, module in model._modules().items():
+            state = {}
+            for key, ref in module.state_dict().items():
+                name = f"param.{prefix}.{key}"
+                if name not in arrays:
+                    raise BundleError(f"bundle has no array {name!r}")
+                if arrays[name].shape != tuple(ref.shape):
+                    raise BundleError(
+                        f"array {name!r} has shape {arrays[name].shape}, expected "
+                        f"{tuple(ref.shape)}"
+                    )
+                state[key] = torch.from_numpy(arrays[name].copy())
+            module.load_state_dict(state)
+        model._freeze()
+        try:
+            model._build_cache()
+        except ModelFitError as exc:
+            raise BundleError(f"bundle parameters do not give a valid model: {exc}") from exc
+        model.fit_info_ = dict(manifest.get("fit_info") or {})
+        model.manifest_ = manifest
+        model._fitted = True
+        return model
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _kernel_hypers(kernel: gpytorch.kernels.ScaleKernel) -> dict[str, Any]:
+    return {
+        "lengthscales": kernel.base_kernel.lengthscale.detach().reshape(-1).tolist(),
+        "outputscale": float(kernel.outputscale.detach()),
+    }
+
+
+def _kernel_boxes(
+    kernel: gpytorch.kernels.ScaleKernel,
+    lengthscale_bounds: tuple[float, float],
+    outputscale_bounds: tuple[float, float],
+) -> list[_Box]:
+    base = kernel.base_kernel
+    return [
+        _raw_box(base.raw_lengthscale, base.raw_lengthscale_constraint, lengthscale_bounds),
+        _raw_box(kernel.raw_outputscale, kernel.raw_outputscale_constraint, outputscale_bounds),
+    ]
+
+
+def _clamped(value: torch.Tensor, bounds: tuple[float, float]) -> torch.Tensor:
+    return value.clamp(bounds[0] * (1 + 1e-9), bounds[1] * (1 - 1e-9))
+
+
+# --------------------------------------------------------------------------- homoscedastic GP
+
+
+class HomoscedasticGP(_GPModel):
+    """Exact GP regression with one noise variance, the baseline of VHGPR.
+
+    f ~ GP(0, ScaleKernel(RBFKernel(ard))) on standardised data; Gaussian likelihood with noise
+    variance σ²; hyperparameters by L-BFGS-B on the exact log marginal likelihood (bounded
+    iterations, ``settings.homoscedastic_maxiter``). ``latent`` gives mu = log σ² (raw y units²)
+    and s2 = 0.
+    """
+
+    kind: ClassVar[str] = "homoscedastic"
+
+    def _build_modules(self, d: int, n: int) -> None:
+        self.gp = SignalGP(d)
+        self.likelihood = gpytorch.likelihoods.GaussianLikelihood(
+            noise_constraint=Positive()
+        ).double()
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        return {"gp": self.gp, "likelihood": self.likelihood}
+
+    def _mll(self, xn: torch.Tensor, yn: torch.Tensor) -> torch.Tensor:
+        n = yn.shape[0]
+        k = dense_kernel(self.gp.covar_module, xn, xn)
+        noise = self.likelihood.noise.reshape(())
+        out: torch.Tensor = _GaussianLogLik.apply(k + noise * torch.eye(n, dtype=k.dtype), yn,
+                                                  self.settings)
+        return out
+
+    def _initialise(self, xn: torch.Tensor, lengthscale_scale: torch.Tensor | None = None) -> None:
+        s = self.settings
+        d = xn.shape[1]
+        with torch.no_grad():
+            ls = torch.ones(1, d, dtype=torch.float64)
+            if lengthscale_scale is not None:
+                ls = ls * lengthscale_scale
+            self.gp.covar_module.base_kernel.lengthscale = _clamped(ls, s.lengthscale_bounds)
+            self.gp.covar_module.outputscale = torch.tensor(1.0, dtype=torch.float64)
+            self.likelihood.noise = _clamped(torch.tensor([0.1], dtype=torch.float64),
+                                             s.noise_variance_bounds)
+
+    def _boxes(self) -> list[_Box]:
+        s = self.settings
+        lik = self.likelihood.noise_covar
+        return [
+            *_kernel_boxes(self.gp.covar_module, s.lengthscale_bounds, s.outputscale_bounds),
+            _raw_box(lik.raw_noise, lik.raw_noise_constraint, s.noise_variance_bounds),
+        ]
+
+    def _fit_normalised(self, xn: torch.Tensor, yn: torch.Tensor) -> dict[str, Any]:
+        gen = torch.Generator().manual_seed(self.seed)
+        best: tuple[float, dict[str, torch.Tensor]] | None = None
+        runs = []
+        for attempt in range(self.restarts + 1):
+            scale = None
+            if attempt > 0:
+                scale = torch.exp(self.settings.restart_log_spread
+                                  * torch.randn(1, xn.shape[1], generator=gen,
+                                                dtype=torch.float64))
+            self._initialise(xn, scale)
+            try:
+                res = _minimise(self._boxes(), lambda: -self._mll(xn, yn),
+                                self.settings.homoscedastic_maxiter, self.settings)
+            except ModelFitError as exc:
+                runs.append({"attempt": attempt, "error": str(exc)})
+                continue
+            runs.append({"attempt": attempt, **res})
+            if best is None or -res["loss"] > best[0]:
+                best = (-res["loss"], self._state())
+        if best is None:
+            raise ModelFitError(f"homoscedastic GP fit failed: {runs[-1].get('error')}")
+        self._load_state(best[1])
+        self.bound_ = best[0] - yn.shape[0] * math.log(self._y_std)
+        return {"bound_normalised": best[0], "runs": runs}
+
+    def _state(self) -> dict[str, torch.Tensor]:
+        return {f"{p}.{k}": v.detach().clone()
+                for p, m in self._modules().items() for k, v in m.state_dict().items()}
+
+    def _load_state(self, state: dict[str, torch.Tensor]) -> None:
+        for p, m in self._modules().items():
+            m.load_state_dict({k: state[f"{p}.{k}"] for k in m.state_dict()})
+
+    def _build_cache(self) -> None:
+        xn, yn = self._normalised_train()
+        n = yn.shape[0]
+        with torch.no_grad():
+            k = dense_kernel(self.gp.covar_module, xn, xn)
+            noise = self.likelihood.noise.reshape(())
+            chol, _ = robust_cholesky(k + noise * torch.eye(n, dtype=k.dtype), self.settings,
+                                      "K_f + σ²I")
+            eye = torch.eye(n, dtype=torch.float64)
+            self._xn = xn
+            self._alpha = torch.cholesky_solve(yn[:, None], chol).squeeze(-1)
+            self._chol_inv = torch.linalg.solve_triangular(chol, eye, upper=False)
+            self._signal_var = self.gp.covar_module.outputscale.detach().reshape(())
+            self._log_noise = torch.log(noise)
+            if math.isnan(self.bound_):
+                self.bound_ = float(self._mll(xn, yn)) - n * math.log(self._y_std)
+
+    def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
+        k_star = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)
+        a = k_star @ self._alpha
+        v = k_star @ self._chol_inv.T  # rows: L^{-1} k*
+        c2 = (self._signal_var - v.pow(2).sum(dim=1)).clamp_min(0.0)
+        mu = self._log_noise.expand_as(a)
+        return LatentMoments(a=a, c2=c2, mu=mu, s2=torch.zeros_like(a))
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {"f": _kernel_hypers(self.gp.covar_module),
+                "noise_variance": float(self.likelihood.noise.detach().reshape(()))}
+
+
+# --------------------------------------------------------------------------- VHGPR
+
+
+class VHGPR(_GPModel):
+    """Variational heteroscedastic GP regression (Lázaro-Gredilla & Titsias 2011; METHOD.md §2).
+
+    Training (settings give the iteration caps): a homoscedastic GP initialises k_f and
+    μ0 = its log noise variance, λ_i = ½ (so μ starts at μ0); L-BFGS-B then maximises the bound F
+    over Λ alone with the hyperparameters held, then over everything jointly. With
+    ``restarts`` > 0, further runs start from randomly scaled lengthscales (seeded) and the
+    largest F is kept. ``bound_`` is F in raw units (F_normalised − N log s_y).
+    """
+
+    kind: ClassVar[str] = "vhgpr"
+
+    def _build_modules(self, d: int, n: int) -> None:
+        self.gp = SignalGP(d)
+        self.likelihood = VHGPRLikelihood(n, d)
+        self.mll = VHGPRMarginalLogLikelihood(self.likelihood, self.gp, self.settings)
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        return {"gp": self.gp, "likelihood": self.likelihood}
+
+    def _state(self) -> dict[str, torch.Tensor]:
+        return {f"{p}.{k}": v.detach().clone()
+                for p, m in self._modules().items() for k, v in m.state_dict().items()}
+
+    def _load_state(self, state: dict[str, torch.Tensor]) -> None:
+        for p, m in self._modules().items():
+            m.load_state_dict({k: state[f"{p}.{k}"] for k in m.state_dict()})
+
+    def _initialise_from(self, homo: HomoscedasticGP, scale: torch.Tensor | None,
+                         scale_g: torch.Tensor | None) -> None:
+        s = self.settings
+        with torch.no_grad():
+            self.gp.load_state_dict(homo.gp.state_dict())
+            kf = self.gp.covar_module.base_kernel
+            if scale is not None:
+                kf.lengthscale = _clamped(kf.lengthscale * scale, s.lengthscale_bounds)
+            kg = self.likelihood.noise_kernel
+            ls_g = torch.ones_like(kf.lengthscale)
+            if scale_g is not None:
+                ls_g = ls_g * scale_g
+            kg.base_kernel.lengthscale = _clamped(ls_g, s.lengthscale_bounds)
+            kg.outputscale = _clamped(torch.tensor(1.0, dtype=torch.float64),
+                                      s.noise_outputscale_bounds)
+            mu0 = torch.log(homo.likelihood.noise.detach().reshape(()))
+            self.likelihood.mu0.copy_(mu0.clamp(*s.mu0_bounds))
+            self.likelihood.raw_log_lambda.fill_(math.log(0.5))
+
+    def _boxes(self, lambda_only: bool) -> list[_Box]:
+        s = self.settings
+        lam = _box(self.likelihood.raw_log_lambda, math.log(s.lambda_bounds[0]),
+                   math.log(s.lambda_bounds[1]))
+        if lambda_only:
+            return [lam]
+        return [
+            lam,
+            _box(self.likelihood.mu0, *s.mu0_bounds),
+            *_kernel_boxes(self.gp.covar_module, s.lengthscale_bounds, s.outputscale_bounds),
+            *_kernel_boxes(self.likelihood.noise_kernel, s.lengthscale_bounds,
+                           s.noise_outputscale_bounds),
+        ]
+
+    def _fit_normalised(self, xn: torch.Tensor, yn: torch.Tensor) -> dict[str, Any]:
+        s = self.settings
+        homo = HomoscedasticGP(seed=self.seed, settings=s)
+        homo._build_modules(xn.shape[1], xn.shape[0])
+        homo._initialise(xn)
+        homo_res = _minimise(homo._boxes(), lambda: -homo._mll(xn, yn),
+                             s.homoscedastic_maxiter, s)
+        self.likelihood.set_train_inputs(xn)
+        gen = torch.Generator().manual_seed(self.seed)
+        d = xn.shape[1]
+
+        def loss() -> torch.Tensor:
+            return -self.mll(xn, yn)
+
+        best: tuple[float, dict[str, torch.Tensor]] | None = None
+        runs: list[dict[str, Any]] = []
+        for attempt in range(self.restarts + 1):
+            scale = scale_g = None
+            if attempt > 0:
+                scale, scale_g = (
+                    torch.exp(s.restart_log_spread
+                              * torch.randn(1, d, generator=gen, dtype=torch.float64))
+                    for _ in range(2)
+                )
+            self._initialise_from(homo, scale, scale_g)
+            try:
+                stage1 = _minimise(self._boxes(True), loss, s.lambda_maxiter, s)
+                stage2 = _minimise(self._boxes(False), loss,
+                                   s.joint_maxiter if attempt == 0 else s.restart_maxiter, s)
+            except ModelFitError as exc:
+                runs.append({"attempt": attempt, "error": str(exc)})
+                continue
+            bound = -stage2["loss"]
+            runs.append({"attempt": attempt, "lambda_stage": stage1, "joint_stage": stage2,
+                         "bound_normalised": bound})
+            if best is None or bound > best[0]:
+                best = (bound, self._state())
+        if best is None:
+            raise ModelFitError(f"VHGPR fit failed in every run: {runs[-1].get('error')}")
+        self._load_state(best[1])
+        self.bound_ = best[0] - yn.shape[0] * math.log(self._y_std)
+        return {"bound_normalised": best[0], "homoscedastic_init": homo_res, "runs": runs}
+
+    def _build_cache(self) -> None:
+        xn, yn = self._normalised_train()
+        self.likelihood.set_train_inputs(xn)
+        with torch.no_grad():
+            terms = self.mll.terms(xn, yn)
+            if not bool(torch.isfinite(terms.bound)):
+                raise ModelFitError("the bound F is not finite at the fitted parameters")
+            n = yn.shape[0]
+            eye = torch.eye(n, dtype=torch.float64)
+            self._xn = xn
+            k_f = dense_kernel(self.gp.covar_module, xn, xn)
+            k_g = dense_kernel(self.likelihood.noise_kernel, xn, xn)
+            chol_f, _ = robust_cholesky(k_f + torch.diag(terms.r), self.settings, "K_f + R")
+            self._alpha = torch.cholesky_solve(yn[:, None], chol_f).squeeze(-1)
+            self._chol_f_inv = torch.linalg.solve_triangular(chol_f, eye, upper=False)
+            # (K_g + Λ^{-1})^{-1} = Λ^½ B^{-1} Λ^½ = Mᵀ M with M = chol(B)^{-1} Λ^½
+            sqrt_lam = self.likelihood.lam.detach().sqrt()
+            b = eye + sqrt_lam[:, None] * k_g * sqrt_lam[None, :]
+            chol_b, _ = robust_cholesky(b, self.settings, "B = I + Λ^½ K_g Λ^½")
+            self._m_g = (torch.linalg.solve_triangular(chol_b, eye, upper=False)
+                         * sqrt_lam[None, :])
+            self._beta = terms.beta
+            self._mu0 = self.likelihood.mu0.detach().clone()
+            self._signal_var = self.gp.covar_module.outputscale.detach().reshape(())
+            self._noise_signal_var = self.likelihood.noise_kernel.outputscale.detach().reshape(())
+            self._terms = terms
+            self.bound_ = float(terms.bound) - n * math.log(self._y_std)
+
+    def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
+        k_f = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)
+        k_g = dense_kernel(self.likelihood.noise_kernel, xn, self._xn)
+        a = k_f @ self._alpha
+        v = k_f @ self._chol_f_inv.T
+        c2 = (self._signal_var - v.pow(2).sum(dim=1)).clamp_min(0.0)
+        mu = k_g @ self._beta + self._mu0
+        w = k_g @ self._m_g.T
+        s2 = (self._noise_signal_var - w.pow(2).sum(dim=1)).clamp_min(0.0)
+        return LatentMoments(a=a, c2=c2, mu=mu, s2=s2)
+
+    @property
+    def lambda_(self) -> np.ndarray:
+        """The fitted variational parameters λ (N,)."""
+        return self.likelihood.lam.detach().numpy().copy()
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {
+            "f": _kernel_hypers(self.gp.covar_module),
+            "g": _kernel_hypers(self.likelihood.noise_kernel),
+            "mu0": float(self.likelihood.mu0.detach()),
+        }
+
+    def fixed_point_residual(self) -> np.ndarray:
+        """λ_i − [½ − ½ R_ii((K_f + R)^{-1}_ii − α_i²)] (N,): zero at a stationary point in Λ."""
+        self._require_fitted()
+        terms = self._terms
+        a_inv_diag = self._chol_f_inv.pow(2).sum(dim=0)
+        target = 0.5 - 0.5 * terms.r * (a_inv_diag - self._alpha.pow(2))
+        return (self.likelihood.lam.detach() - target).numpy().copy()

@@ -1,0 +1,118 @@
+"""The one place for the numerical settings of the GP models.
+
+Every jitter, node count, iteration cap and bound used by :mod:`bucketfill.models.gp` comes from a
+:class:`NumericalSettings` instance, so a fit is reproducible from its settings and seed alone (the
+settings travel in a model bundle's manifest).
+
+Bounds on hyperparameters are in *normalised* units: inputs are standardised per dimension (zero
+mean, unit standard deviation over the training set) and outputs are standardised likewise before
+fitting. They keep fits sane (a lengthscale far below the spacing of standardised data or far
+above its range is never a useful optimum) and keep the L-BFGS-B line search away from overflow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from bucketfill.core.errors import InputError
+
+
+@dataclass(frozen=True)
+class NumericalSettings:
+    """Numerical settings of the GP models (all dimensionless, normalised units).
+
+    Attributes:
+        jitter: added to the diagonal of every matrix before its Cholesky factorisation
+            (K_f + R, B = I + Λ^½ K_g Λ^½, K_f + σ²I).
+        max_jitter: the largest jitter tried; on a failed factorisation the jitter is multiplied
+            by 10 until it reaches this value, then the fit fails with ``ModelFitError``.
+        quadrature_nodes: Gauss–Hermite nodes for the predictive density over g*.
+        homoscedastic_maxiter: L-BFGS-B iterations for the homoscedastic GP (also VHGPR's
+            initialisation).
+        lambda_maxiter: L-BFGS-B iterations of VHGPR's first stage (Λ alone, hyperparameters
+            held).
+        joint_maxiter: L-BFGS-B iterations of VHGPR's second stage (everything jointly).
+        restart_maxiter: joint iterations for each extra random restart.
+        ftol, gtol: L-BFGS-B relative-reduction and projected-gradient tolerances.
+        lengthscale_bounds: bounds of every ARD lengthscale (both kernels).
+        outputscale_bounds: bounds of the signal variance σ0² of k_f.
+        noise_outputscale_bounds: bounds of the signal variance of k_g (log-noise units²).
+        noise_variance_bounds: bounds of the homoscedastic noise variance.
+        lambda_bounds: bounds of each variational parameter λ_i.
+        mu0_bounds: bounds of the prior mean μ0 of the log noise variance.
+        restart_log_spread: random restarts draw each log-lengthscale as the initial value plus
+            Normal(0, restart_log_spread²).
+        log_noise_clip: the effective log noise variance log R_ii = μ_i − Σ_ii/2 of VHGPR's bound
+            is clipped to ±log_noise_clip (normalised units, i.e. relative to var(y)) so that a
+            wild line-search trial gives a finite, very poor bound instead of an overflow; the
+            clip is far from any fitted value (e^{±30}).
+        min_variance: floor applied to predictive variances before a square root or a log.
+        mc_samples: Monte Carlo sample count for checks of the quadrature (tests, diagnostics).
+    """
+
+    jitter: float = 1e-8
+    max_jitter: float = 1e-3
+    quadrature_nodes: int = 32
+    homoscedastic_maxiter: int = 100
+    lambda_maxiter: int = 30
+    joint_maxiter: int = 150
+    restart_maxiter: int = 100
+    ftol: float = 1e-10
+    gtol: float = 1e-6
+    lengthscale_bounds: tuple[float, float] = (1e-2, 1e2)
+    outputscale_bounds: tuple[float, float] = (1e-4, 1e2)
+    noise_outputscale_bounds: tuple[float, float] = (1e-4, 1e2)
+    noise_variance_bounds: tuple[float, float] = (1e-6, 10.0)
+    lambda_bounds: tuple[float, float] = (1e-6, 1e3)
+    mu0_bounds: tuple[float, float] = (-20.0, 5.0)
+    restart_log_spread: float = 0.7
+    log_noise_clip: float = 30.0
+    min_variance: float = 1e-300
+    mc_samples: int = 200_000
+
+    def __post_init__(self) -> None:
+        positive = ("jitter", "max_jitter", "ftol", "gtol", "restart_log_spread", "min_variance",
+                    "log_noise_clip")
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise InputError(f"{name} must be a finite positive number, got {value!r}",
+                                 field=name)
+        if self.max_jitter < self.jitter:
+            raise InputError("max_jitter must be >= jitter", field="max_jitter")
+        counts = ("quadrature_nodes", "homoscedastic_maxiter", "lambda_maxiter",
+                  "joint_maxiter", "restart_maxiter", "mc_samples")
+        for name in counts:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise InputError(f"{name} must be a positive integer, got {value!r}", field=name)
+        bounds = ("lengthscale_bounds", "outputscale_bounds", "noise_outputscale_bounds",
+                  "noise_variance_bounds", "lambda_bounds", "mu0_bounds")
+        for name in bounds:
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise InputError(f"{name} must be finite (low, high) with low < high", field=name)
+            if name != "mu0_bounds" and lo <= 0:
+                raise InputError(f"{name} must be positive", field=name)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict (tuples as lists) that :meth:`from_dict` turns back."""
+        out = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> NumericalSettings:
+        """Rebuild settings from :meth:`to_dict` output; unknown keys raise ``InputError``."""
+        if not isinstance(data, dict):
+            raise InputError("settings must be a mapping", field="settings")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise InputError(f"unknown settings: {sorted(unknown)}", field="settings")
+        kwargs: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+        }
+        return cls(**kwargs)
