@@ -146,7 +146,7 @@ class WorldParams:
     floor_margin: float = 0.01
     depth_min: float = 0.005
     depth_max: float = 0.06
-    scoop_box: tuple[tuple[float, float], ...] = ((0.0, 0.05), (0.0, 0.10), (0.0, 0.08))
+    scoop_box: tuple[tuple[float, float], ...] = ((0.0, 0.03), (0.0, 0.06), (0.0, 0.06))
     theta_end: float = 0.75
     scoop_substeps: int = 24
     penetrate_entry: float = 0.25

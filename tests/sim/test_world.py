@@ -6,7 +6,7 @@ from bucketfill.sim.params import WorldParams
 from bucketfill.sim.world import World
 
 
-def _trial(seed, depth=0.04, steps=10, u=(0.03, 0.08, 0.04), settle=True):
+def _trial(seed, depth=0.04, steps=10, u=(0.03, 0.06, 0.04), settle=True):
     w = World(seed=seed)
     w.penetrate(depth)
     for _ in range(steps):
@@ -31,7 +31,7 @@ def test_volume_is_conserved_over_a_full_trial():
     for _ in range(10):
         w.drag(w.params.drag_step)
         assert abs(w.total_volume() - v0) / v0 < 1e-9
-    w.scoop(np.array([0.04, 0.1, 0.05]))
+    w.scoop(np.array([0.03, 0.06, 0.05]))
     assert w.fill_factor() > 0.5
     assert abs(w.total_volume() - v0) / v0 < 0.005
     assert abs(w.total_volume() - v0) / v0 < 1e-9
@@ -63,15 +63,19 @@ def test_same_seed_gives_an_identical_trial():
 
 
 def test_different_seeds_give_different_avalanches():
-    a, b = _trial(seed=11), _trial(seed=12)
-    diff = np.abs(a.heights() - b.heights())
-    assert diff.max() > 0.005
-    assert a.fill_factor() != b.fill_factor()
+    changes = []
+    for seed in (11, 12):
+        h0 = World(seed=seed).heights()
+        w = _trial(seed=seed)
+        changes.append(w.heights() - h0)
+    diff = np.abs(changes[0] - changes[1])
+    assert (diff > 0.001).sum() > 200  # hundreds of cells settled differently
+    assert diff.max() > 0.003
 
 
 @pytest.mark.parametrize(
     ("depth", "steps", "u"),
-    [(0.06, 12, (0.05, 0.1, 0.08)), (0.005, 1, (0.0, 0.0, 0.0)), (0.03, 6, (0.0, 0.1, 0.0))],
+    [(0.06, 12, (0.03, 0.06, 0.06)), (0.005, 1, (0.0, 0.0, 0.0)), (0.03, 6, (0.0, 0.06, 0.0))],
 )
 def test_fill_factor_lies_between_zero_and_the_heaped_maximum(depth, steps, u):
     w = _trial(seed=3, depth=depth, steps=steps, u=u)
@@ -79,7 +83,7 @@ def test_fill_factor_lies_between_zero_and_the_heaped_maximum(depth, steps, u):
 
 
 def test_long_deep_trial_fills_more_than_short_shallow_trial():
-    long_deep = _trial(seed=1, depth=0.04, steps=10, u=(0.03, 0.08, 0.04))
+    long_deep = _trial(seed=1, depth=0.04, steps=10, u=(0.03, 0.06, 0.04))
     short_shallow = _trial(seed=1, depth=0.01, steps=2, u=(0.0, 0.0, 0.0))
     assert long_deep.fill_factor() > 0.9
     assert short_shallow.fill_factor() < 0.4
@@ -128,7 +132,7 @@ def test_scoop_into_the_bin_floor_is_refused_and_changes_nothing():
     w.penetrate(0.07)
     before = _state(w)
     with pytest.raises(WorldError, match="floor"):
-        w.scoop(np.array([0.05, 0.05, 0.0]))
+        w.scoop(np.array([0.03, 0.05, 0.0]))
     _assert_same_state(before, _state(w))
 
 

@@ -1,0 +1,333 @@
+"""The on-disk trial data set (written by ``bucketfill sim collect`` and the edge client's
+export, read by training).
+
+A data set is a directory::
+
+    DIR/
+      dataset.json       the manifest (JSON object, written once, atomically):
+                           {"format": "bucketfill-trials", "version": 1,
+                            "seed": int | null, "world": {...} (world parameters or rig notes),
+                            "scoop_box": [[min, max]] * 3 (m), "drag_step": d (m),
+                            "depth_map": DepthMapSpec.to_dict(), "bucket": BucketGeometry.to_dict()}
+      trials/000017.npz  one file per finished trial (numpy savez, no pickle):
+                           maps (k+1, H, W) float64: depth maps (m, height above the bucket
+                             centre) observed after penetration and after each drag step,
+                           drag_lengths (k,) (m), u (3,) (m), scalars trial_id, seed,
+                           drag_depth (m), fill_factor (fraction), meta (JSON text)
+      index.jsonl        one JSON line per finished trial, appended after its .npz:
+                           {"trial_id", "seed", "file", "fill_factor", "n_steps", "sha256"}
+
+Append safety: the .npz is written to a temporary name, fsync'd and ``os.replace``'d into
+place; only then is its index line appended and fsync'd. A crash therefore loses at most the
+trial in progress: a trial without an index line is not part of the data set (its file is
+overwritten on resume), and a truncated last index line (no newline or bad JSON) is dropped and
+rewritten when the writer reopens the directory. Trial ``i`` of a seeded collection uses
+``trial_seed(seed, i)``, so a resumed collection produces exactly the trials an uninterrupted
+one would.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bucketfill.core.errors import InputError
+
+FORMAT = "bucketfill-trials"
+VERSION = 1
+MANIFEST = "dataset.json"
+INDEX = "index.jsonl"
+TRIALS = "trials"
+_MANIFEST_KEYS = ("world", "scoop_box", "drag_step", "depth_map", "bucket")
+
+
+def trial_seed(seed: int, trial_id: int) -> int:
+    """The seed of trial ``trial_id`` of a collection seeded ``seed`` (a 63-bit integer)."""
+    if seed < 0 or trial_id < 0:
+        raise InputError("seed and trial_id must be non-negative", field="seed")
+    state = np.random.SeedSequence([int(seed), int(trial_id)]).generate_state(2, np.uint32)
+    return int((int(state[0]) << 31) ^ int(state[1]))
+
+
+@dataclass
+class TrialRecord:
+    """One excavation trial: penetrate, ``k`` drag steps, one scoop, one weighing.
+
+    - ``maps`` (k+1, H, W): depth maps (m) after penetration and after each drag step; the last
+      one is the soil state before the scoop.
+    - ``drag_lengths`` (k,): the length of each drag step (m).
+    - ``u`` (3,): the scoop action (m); ``fill_factor``: measured fill (fraction).
+    - ``drag_depth``: penetration depth (m); ``meta``: JSON-ready extras.
+    """
+
+    trial_id: int
+    seed: int
+    drag_depth: float
+    drag_lengths: np.ndarray
+    maps: np.ndarray
+    u: np.ndarray
+    fill_factor: float
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.drag_lengths = np.asarray(self.drag_lengths, dtype=float).reshape(-1)
+        self.maps = np.asarray(self.maps, dtype=float)
+        self.u = np.asarray(self.u, dtype=float)
+        if int(self.trial_id) < 0:
+            raise InputError("trial_id must be >= 0", field="trial_id")
+        if self.maps.ndim != 3 or self.maps.shape[0] != len(self.drag_lengths) + 1:
+            raise InputError(
+                f"maps must be (k+1, H, W) for k={len(self.drag_lengths)} drag steps, got "
+                f"{self.maps.shape}", field="maps")
+        if self.u.shape != (3,):
+            raise InputError(f"u must have shape (3,), got {self.u.shape}", field="u")
+        for name, arr in (("maps", self.maps), ("u", self.u), ("drag_lengths", self.drag_lengths)):
+            if not np.all(np.isfinite(arr)):
+                raise InputError(f"{name} must be finite", field=name)
+        if np.any(self.drag_lengths <= 0):
+            raise InputError("drag lengths must be > 0", field="drag_lengths")
+        if not np.isfinite(self.fill_factor) or not np.isfinite(self.drag_depth):
+            raise InputError("fill_factor and drag_depth must be finite", field="fill_factor")
+        try:
+            json.dumps(self.meta)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"meta must be JSON-serialisable: {exc}", field="meta") from exc
+
+    @property
+    def n_steps(self) -> int:
+        """Number of drag steps k."""
+        return len(self.drag_lengths)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _read_manifest(path: Path) -> dict[str, Any]:
+    try:
+        manifest = json.loads((path / MANIFEST).read_text())
+    except FileNotFoundError as exc:
+        raise InputError(f"{path} is not a trial data set (no {MANIFEST})", field="path") from exc
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path / MANIFEST} is not valid JSON: {exc}", field="path") from exc
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise InputError(f"{path / MANIFEST} is not a {FORMAT} manifest", field="path")
+    if manifest.get("version") != VERSION:
+        raise InputError(f"unsupported data-set version {manifest.get('version')}",
+                         field="version")
+    return manifest
+
+
+def _read_index(path: Path) -> tuple[list[dict[str, Any]], int]:
+    """Good index entries and the byte length of the good prefix of the index file."""
+    entries: list[dict[str, Any]] = []
+    good = 0
+    try:
+        data = (path / INDEX).read_bytes()
+    except FileNotFoundError:
+        return entries, 0
+    pos = 0
+    while pos < len(data):
+        nl = data.find(b"\n", pos)
+        if nl < 0:
+            break  # truncated last line
+        try:
+            entry = json.loads(data[pos:nl])
+        except json.JSONDecodeError:
+            break
+        if not isinstance(entry, dict) or "trial_id" not in entry or "file" not in entry:
+            break
+        entries.append(entry)
+        pos = nl + 1
+        good = pos
+    return entries, good
+
+
+def make_manifest(*, world: dict[str, Any], scoop_box: object, drag_step: float,
+                  depth_map: dict[str, Any], bucket: dict[str, Any],
+                  seed: int | None) -> dict[str, Any]:
+    """Build a manifest dictionary (see the module docstring)."""
+    box = np.asarray(scoop_box, dtype=float)
+    if box.shape != (3, 2):
+        raise InputError(f"scoop_box must be (3, 2), got {box.shape}", field="scoop_box")
+    return {"format": FORMAT, "version": VERSION, "seed": seed, "world": world,
+            "scoop_box": box.tolist(), "drag_step": float(drag_step), "depth_map": depth_map,
+            "bucket": bucket}
+
+
+class TrialWriter:
+    """Appends trials to a data-set directory; creates it with ``manifest`` if new.
+
+    Reopening an existing directory requires the same manifest (else InputError: a data set
+    never mixes worlds); a truncated last index line is cut off.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], manifest: dict[str, Any]) -> None:
+        self.path = Path(path)
+        for key in _MANIFEST_KEYS:
+            if key not in manifest:
+                raise InputError(f"manifest lacks {key!r}", field="manifest")
+        manifest = {**manifest, "format": FORMAT, "version": VERSION}
+        manifest = json.loads(json.dumps(manifest))
+        (self.path / TRIALS).mkdir(parents=True, exist_ok=True)
+        if (self.path / MANIFEST).exists():
+            existing = _read_manifest(self.path)
+            if existing != manifest:
+                diff = sorted(k for k in set(existing) | set(manifest)
+                              if existing.get(k) != manifest.get(k))
+                raise InputError(f"{self.path} holds a data set with a different manifest "
+                                 f"(differs in {diff})", field="manifest")
+        else:
+            tmp = self.path / (MANIFEST + ".tmp")
+            with open(tmp, "w") as fh:
+                json.dump(manifest, fh, indent=1, sort_keys=True)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.path / MANIFEST)
+            _fsync_dir(self.path)
+        self.manifest = manifest
+        entries, good = _read_index(self.path)
+        index = self.path / INDEX
+        if index.exists() and index.stat().st_size != good:
+            with open(index, "r+b") as fh:
+                fh.truncate(good)
+                fh.flush()
+                os.fsync(fh.fileno())
+        self._done = {int(e["trial_id"]) for e in entries}
+
+    def completed_ids(self) -> set[int]:
+        """The trial ids already in the data set."""
+        return set(self._done)
+
+    def append(self, record: TrialRecord) -> None:
+        """Write ``record`` durably; raises InputError for a duplicate id or a wrong map shape."""
+        if not isinstance(record, TrialRecord):
+            raise InputError("append takes a TrialRecord", field="record")
+        tid = int(record.trial_id)
+        if tid in self._done:
+            raise InputError(f"trial {tid} is already in {self.path}", field="trial_id")
+        spec = self.manifest["depth_map"]
+        shape = (int(spec["rows"]), int(spec["cols"]))
+        if record.maps.shape[1:] != shape:
+            raise InputError(f"maps are {record.maps.shape[1:]}, the data set's are {shape}",
+                             field="maps")
+        buf = io.BytesIO()
+        np.savez(buf, maps=record.maps, drag_lengths=record.drag_lengths, u=record.u,
+                 trial_id=np.int64(tid), seed=np.uint64(record.seed),
+                 drag_depth=np.float64(record.drag_depth),
+                 fill_factor=np.float64(record.fill_factor),
+                 meta=np.array(json.dumps(record.meta)))
+        payload = buf.getvalue()
+        name = f"{TRIALS}/{tid:06d}.npz"
+        tmp = self.path / (name + ".tmp")
+        with open(tmp, "wb") as fh:
+            fh.write(payload)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.path / name)
+        _fsync_dir(self.path / TRIALS)
+        line = json.dumps({"trial_id": tid, "seed": int(record.seed), "file": name,
+                           "fill_factor": float(record.fill_factor),
+                           "n_steps": record.n_steps,
+                           "sha256": hashlib.sha256(payload).hexdigest()}) + "\n"
+        with open(self.path / INDEX, "ab") as fh:
+            fh.write(line.encode())
+            fh.flush()
+            os.fsync(fh.fileno())
+        self._done.add(tid)
+
+
+class TrialDataset:
+    """Read a trial data set directory: iterate :class:`TrialRecord` in index order."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self.manifest = _read_manifest(self.path)
+        self.entries, _ = _read_index(self.path)
+        spec = self.manifest["depth_map"]
+        self.map_shape = (int(spec["rows"]), int(spec["cols"]))
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    @property
+    def drag_step(self) -> float:
+        """The data set's drag step d (m)."""
+        return float(self.manifest["drag_step"])
+
+    @property
+    def scoop_box(self) -> np.ndarray:
+        """The scoop-action box (3, 2) (m)."""
+        return np.asarray(self.manifest["scoop_box"], dtype=float)
+
+    def _load(self, entry: dict[str, Any]) -> TrialRecord:
+        file = self.path / str(entry["file"])
+        try:
+            payload = file.read_bytes()
+        except FileNotFoundError as exc:
+            raise InputError(f"trial file {file} listed in the index is missing",
+                             field="path") from exc
+        if "sha256" in entry and hashlib.sha256(payload).hexdigest() != entry["sha256"]:
+            raise InputError(f"trial file {file} does not match its checksum", field="path")
+        with np.load(io.BytesIO(payload), allow_pickle=False) as z:
+            return TrialRecord(
+                trial_id=int(z["trial_id"]), seed=int(z["seed"]),
+                drag_depth=float(z["drag_depth"]), drag_lengths=z["drag_lengths"],
+                maps=z["maps"], u=z["u"], fill_factor=float(z["fill_factor"]),
+                meta=json.loads(str(z["meta"])))
+
+    def __iter__(self) -> Iterator[TrialRecord]:
+        for entry in self.entries:
+            yield self._load(entry)
+
+    def __getitem__(self, i: int) -> TrialRecord:
+        return self._load(self.entries[i])
+
+    def to_scoop_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """D_s: maps before the scoop (n, H, W), scoop actions U (n, 3), fills y (n,)."""
+        maps, us, ys = [], [], []
+        for rec in self:
+            maps.append(rec.maps[-1])
+            us.append(rec.u)
+            ys.append(rec.fill_factor)
+        h, w = self.map_shape
+        return (np.asarray(maps).reshape(-1, h, w), np.asarray(us).reshape(-1, 3),
+                np.asarray(ys, dtype=float))
+
+    def to_drag_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """D_d from every pair of steps i < j of each trial: maps_from (m, H, W), the dragged
+        length between them v (m,) (m), maps_to (m, H, W)."""
+        src, vs, dst = [], [], []
+        for rec in self:
+            travelled = np.concatenate([[0.0], np.cumsum(rec.drag_lengths)])
+            for i in range(len(rec.maps)):
+                for j in range(i + 1, len(rec.maps)):
+                    src.append(rec.maps[i])
+                    vs.append(travelled[j] - travelled[i])
+                    dst.append(rec.maps[j])
+        h, w = self.map_shape
+        return (np.asarray(src).reshape(-1, h, w), np.asarray(vs, dtype=float),
+                np.asarray(dst).reshape(-1, h, w))
+
+    def all_maps(self) -> np.ndarray:
+        """Every depth map of every trial (N, H, W), for fitting the encoder."""
+        h, w = self.map_shape
+        maps = [rec.maps for rec in self]
+        return np.concatenate(maps).reshape(-1, h, w) if maps else np.zeros((0, h, w))

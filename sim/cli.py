@@ -1,0 +1,45 @@
+"""``bucketfill sim``: collect training data in the simulated world; the variance study."""
+
+from __future__ import annotations
+
+import click
+
+from bucketfill.core.trials import TrialDataset
+from bucketfill.sim.collector import collect as _collect
+from bucketfill.sim.collector import explained_variance_ratio, hetero_study
+
+
+@click.group()
+def sim() -> None:
+    """The simulated soil bin: data collection and studies."""
+
+
+@sim.command("collect")
+@click.option("--trials", type=click.IntRange(min=0), required=True, help="Number of trials.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False), required=True,
+              help="Data-set directory (created, or resumed if it exists).")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def collect_cmd(trials: int, seed: int, out: str, progress: bool) -> None:
+    """Run random trials into a resumable data set; print the PCA explained variance."""
+    res = _collect(out, trials, seed, progress=progress)
+    ds = TrialDataset(out)
+    click.echo(f"{res.written} trials written, {res.skipped} already present; "
+               f"{len(ds)} in {out}")
+    maps = ds.all_maps()
+    if len(maps) >= 3:
+        ratio = explained_variance_ratio(maps)
+        click.echo(f"PCA of {len(maps)} depth maps: first component {ratio[0]:.1%}, first two "
+                   f"{ratio[:2].sum():.1%}, first three {ratio[:3].sum():.1%} of the variance")
+        _, _, y = ds.to_scoop_data()
+        click.echo(f"fill factor: mean {y.mean():.3f}, range [{y.min():.3f}, {y.max():.3f}]")
+
+
+@sim.command("hetero")
+@click.option("--repeats", type=click.IntRange(min=2), default=30, show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def hetero_cmd(repeats: int, seed: int, progress: bool) -> None:
+    """Long/short drag x deep/shallow scoop, repeated; pairwise F-tests of the fill variances."""
+    res = hetero_study(repeats=repeats, seed=seed, progress=progress)
+    click.echo(res.table())

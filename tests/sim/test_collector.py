@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bucketfill.core.errors import InputError
+from bucketfill.core.trials import TrialDataset
+from bucketfill.sim.cli import sim
+from bucketfill.sim.collector import CollectSettings, collect, explained_variance_ratio
+
+SETTINGS = CollectSettings(max_steps=3)
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def _stop_after(n):
+    def hook(i):
+        if i == n - 1:
+            raise _Interrupt
+    return hook
+
+
+def test_interrupted_collection_resumes_without_duplicates_or_losses(tmp_path):
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    collect(full, 5, seed=3, settings=SETTINGS, progress=False)
+    with pytest.raises(_Interrupt):
+        collect(cut, 5, seed=3, settings=SETTINGS, progress=False, on_trial=_stop_after(2))
+    assert len(TrialDataset(cut)) == 2
+    res = collect(cut, 5, seed=3, settings=SETTINGS, progress=False)
+    assert (res.written, res.skipped) == (3, 2)
+    a, b = list(TrialDataset(full)), list(TrialDataset(cut))
+    assert [r.trial_id for r in b] == [0, 1, 2, 3, 4]
+    for ra, rb in zip(a, b, strict=True):
+        assert ra.seed == rb.seed and ra.fill_factor == rb.fill_factor
+        np.testing.assert_array_equal(ra.maps, rb.maps)
+
+
+def test_collected_trials_have_one_map_per_step_and_fills_in_range(tmp_path):
+    collect(tmp_path, 4, seed=1, settings=SETTINGS, progress=False)
+    ds = TrialDataset(tmp_path)
+    for rec in ds:
+        assert rec.maps.shape == (rec.n_steps + 1, *ds.map_shape)
+        assert -0.05 < rec.fill_factor < 1.3
+        assert rec.fill_factor == pytest.approx(rec.meta["true_fill_factor"], abs=0.02)
+    assert ds.manifest["drag_step"] == pytest.approx(0.03)
+
+
+def test_negative_trial_count_is_refused(tmp_path):
+    with pytest.raises(InputError):
+        collect(tmp_path, -1, seed=0, progress=False)
+
+
+@pytest.mark.slow
+def test_two_components_explain_ninety_percent_of_collected_maps(tmp_path):
+    collect(tmp_path, 30, seed=5, progress=False)
+    ratio = explained_variance_ratio(TrialDataset(tmp_path).all_maps())
+    assert ratio[:2].sum() >= 0.9
+
+
+def test_cli_collect_writes_and_reports(tmp_path):
+    out = tmp_path / "ds"
+    r = CliRunner().invoke(sim, ["collect", "--trials", "3", "--seed", "0", "--out", str(out),
+                                 "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "3 trials written" in r.output and "PCA" in r.output
+    assert len(TrialDataset(out)) == 3
+
+
+@pytest.mark.slow
+def test_hetero_study_shows_input_dependent_variance():
+    r = CliRunner().invoke(sim, ["hetero", "--repeats", "30", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    line = next(x for x in r.output.splitlines() if "pairs differ" in x)
+    assert int(line.split()[0]) >= 4
