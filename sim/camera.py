@@ -62,14 +62,9 @@ class SimCamera:
         ok = (z > p.min_range) & (z < p.max_range) & (iu >= 0) & (iu < p.width) \
             & (iv >= 0) & (iv < p.height)
         pix = (iv[ok] * p.width + iu[ok]).astype(np.int64)
-        zs = z[ok]
-        # one sort on pixel-major, depth-minor keys: the first entry per pixel is the nearest
-        order = np.argsort(pix + zs / (1.01 * p.max_range), kind="stable")
-        pix_s = pix[order]
-        first = np.ones(len(pix_s), dtype=bool)
-        first[1:] = pix_s[1:] != pix_s[:-1]
-        depth = np.full(p.width * p.height, np.nan)
-        depth[pix_s[first]] = zs[order][first]
+        depth = np.full(p.width * p.height, np.inf)
+        np.minimum.at(depth, pix, z[ok])  # the z-buffer: nearest point per pixel
+        depth[np.isinf(depth)] = np.nan
         return depth.reshape(p.height, p.width)
 
     def capture_depth(self) -> np.ndarray:
