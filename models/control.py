@@ -1,0 +1,468 @@
+"""Optimal bucket-filling control (METHOD.md §3): pure functions over fitted models.
+
+- :func:`scoop_cost`: ``C_s(s, u) = c*² + exp(μ* + σ*²/2) + (a* − y_d)²``, the expected squared
+  error of the fill factor to the target, differentiable in ``u`` (torch).
+- :func:`optimise_scoop`: ``u_opt(s) = argmin_u C_s(s, u)`` over a box, for many soil states at
+  once, by a batched projected Newton method on autograd gradients and Hessians, multi-started
+  from representative training samples.
+- :func:`decide_transition`: scoop now, or drag one more step, comparing ``C_s(s, u_opt(s))``
+  with the importance-sampled expected cost ``C_d(ξ)`` of every drag length the stroke allows.
+
+Units: soil state in encoder coordinates, actions in metres (``u = [u1, u2, u3]``), drag lengths
+in metres, fill factor as a fraction.
+
+Any object with ``latent(X) -> LatentMoments`` (torch, raw units, differentiable),
+``log_density(X, y)`` (for the soil models), ``train_X`` and ``train_y`` serves as a model here:
+:class:`~bucketfill.models.VHGPR`, :class:`~bucketfill.models.HomoscedasticGP` and the
+volume-swept heuristic of :mod:`bucketfill.models.heuristic` all do.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import torch
+
+from bucketfill.core.errors import InputError
+
+Status = Literal["converged", "max_iter", "failed"]
+
+
+class _Moments(Protocol):
+    a: torch.Tensor
+    c2: torch.Tensor
+    mu: torch.Tensor
+    s2: torch.Tensor
+
+
+class FillModel(Protocol):
+    """What the controller needs of a fill-factor model over ``x = [s, u]``."""
+
+    train_X: np.ndarray
+    train_y: np.ndarray
+
+    def latent(self, X: torch.Tensor) -> Any: ...
+
+
+class SoilModel(Protocol):
+    """What the controller needs of one soil-state component model over ``ξ = [s′, v]``."""
+
+    def latent(self, X: torch.Tensor) -> Any: ...
+
+    def log_density(self, X: torch.Tensor, y: torch.Tensor) -> torch.Tensor: ...
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """Numerical settings of the controller (one place for every count and tolerance)."""
+
+    n_starts: int = 3
+    """Multi-start count per soil state: the nearest training samples in soil state, plus the
+    sample among the ``neighbours`` nearest whose fill was closest to the target."""
+    neighbours: int = 20
+    max_iter: int = 30
+    """Projected-Newton iterations at most."""
+    gtol: float = 1e-7
+    """Converged when the projected gradient (normalised action coordinates) is below this."""
+    ftol: float = 1e-10
+    """... or when no step size decreases the cost by more than this."""
+    max_step: float = 0.5
+    """Longest Newton step in normalised action coordinates (the box is [0, 1]³)."""
+    line_search: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03)
+    samples: int = 64
+    """k, importance samples per drag option."""
+    max_samples: int = 2048
+    proposal_widening: float = 1.5
+    """Standard-deviation factor of the moment-matched Gaussian proposal q."""
+    seed: int = 0
+    """Seed of the importance-sampling draws (common random numbers across drag options)."""
+
+
+@dataclass(frozen=True)
+class ScoopResult:
+    """The optimal scoop for one soil state."""
+
+    action: np.ndarray
+    """u_opt, shape (3,), metres."""
+    mean: float
+    """Predicted mean fill factor E[y*]."""
+    var: float
+    """Predicted variance V[y*]."""
+    cost: float
+    """C_s(s, u_opt)."""
+    status: Status
+    iterations: int
+
+
+@dataclass(frozen=True)
+class DragOption:
+    """The expected cost of dragging ``length`` more and then scooping optimally."""
+
+    length: float
+    cost: float
+    stderr: float
+    """Monte Carlo standard error of ``cost`` (self-normalised importance sampling)."""
+    n_samples: int
+    ess: float
+    """Effective sample size of the importance weights."""
+
+
+@dataclass(frozen=True)
+class TransitionDecision:
+    decision: Literal["scoop", "drag"]
+    scoop: ScoopResult
+    """The best scoop from the current soil state."""
+    scoop_cost: float
+    drag_step: float
+    drag_options: list[DragOption] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------------------
+# validation helpers
+
+
+def _as_2d(name: str, value: Any, cols: int | None = None) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2:
+        raise InputError(f"{name} must be a 2-D array, got shape {arr.shape}", field=name)
+    if cols is not None and arr.shape[1] != cols:
+        raise InputError(f"{name} must have {cols} columns, got {arr.shape[1]}", field=name)
+    if arr.shape[0] == 0:
+        raise InputError(f"{name} is empty", field=name)
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} contains NaN or infinite values", field=name)
+    return arr
+
+
+def check_bounds(bounds: Any, n: int = 3) -> np.ndarray:
+    """Validate an action box: shape (n, 2), finite, min <= max per row."""
+    b = np.asarray(bounds, dtype=np.float64)
+    if b.shape != (n, 2):
+        raise InputError(f"bounds must have shape ({n}, 2), got {b.shape}", field="bounds")
+    if not np.all(np.isfinite(b)):
+        raise InputError("bounds must be finite", field="bounds")
+    if np.any(b[:, 0] > b[:, 1]):
+        raise InputError("bounds need min <= max in every row", field="bounds")
+    return b
+
+
+def check_target(y_d: float) -> float:
+    y = float(y_d)
+    if not math.isfinite(y) or not 0.0 < y <= 1.5:
+        raise InputError(f"target fill must be in (0, 1.5], got {y_d}", field="target_fill")
+    return y
+
+
+# ---------------------------------------------------------------------------------------------
+# the scoop cost
+
+
+def scoop_cost(
+    model: FillModel, S: torch.Tensor, U: torch.Tensor, y_d: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``C_s``, predictive mean and variance for soil states ``S`` (b, n_s), actions ``U`` (b, 3).
+
+    Returns torch tensors (b,), differentiable in ``U`` (and ``S``).
+    """
+    lat = model.latent(torch.cat([S, U], dim=-1))
+    var = lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2)
+    cost = var + (lat.a - y_d) ** 2
+    return cost, lat.a, var
+
+
+# ---------------------------------------------------------------------------------------------
+# a batched projected Newton method on the unit box
+
+
+@dataclass(frozen=True)
+class BoxResult:
+    z: torch.Tensor
+    """Minimisers, (b, p), in [0, 1]."""
+    f: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+
+
+def minimise_on_unit_box(
+    fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    z0: torch.Tensor,
+    settings: ControlSettings,
+) -> BoxResult:
+    """Minimise ``b`` independent smooth functions of ``p`` variables over ``[0, 1]^p``.
+
+    ``fn(z, idx)`` evaluates the functions of the problems ``idx`` (long (r,)) at ``z`` (r, p)
+    and returns (r,). Each iteration takes, for every problem still running, a saddle-free
+    Newton step (Hessian eigenvalues replaced by their absolute values, floored) on the free
+    variables (those not held at a bound by the gradient), then the best of a few step sizes
+    in one batched evaluation. Problems stop independently.
+    """
+    b, p = z0.shape
+    z = z0.detach().clone().clamp(0.0, 1.0)
+    all_idx = torch.arange(b)
+    f = fn(z, all_idx).detach()
+    iters = torch.zeros(b, dtype=torch.long)
+    done = torch.zeros(b, dtype=torch.bool)
+    alphas = torch.tensor(settings.line_search, dtype=z.dtype)
+    n_alpha = alphas.numel()
+    eye = torch.eye(p, dtype=z.dtype)
+    for _ in range(settings.max_iter):
+        idx = all_idx[~done]
+        if idx.numel() == 0:
+            break
+        zi = z[idx].clone().requires_grad_(True)
+        fi = fn(zi, idx)
+        (g,) = torch.autograd.grad(fi.sum(), zi, create_graph=True)
+        rows = [torch.autograd.grad(g[:, k].sum(), zi, retain_graph=k < p - 1)[0] for k in range(p)]
+        H = torch.stack(rows, dim=1).detach()
+        H = 0.5 * (H + H.transpose(1, 2))
+        g = g.detach()
+        zd = zi.detach()
+        held = ((zd <= 1e-12) & (g > 0)) | ((zd >= 1.0 - 1e-12) & (g < 0))
+        free = (~held).to(z.dtype)
+        g_free = g * free
+        pg = g_free.abs().amax(dim=1)
+        conv_now = pg < settings.gtol
+        # restrict the Hessian to the free variables: identity on held ones
+        mask = free[:, :, None] * free[:, None, :]
+        Hf = H * mask + eye * (1.0 - free)[:, :, None]
+        evals, evecs = torch.linalg.eigh(Hf)
+        scale = evals.abs().amax(dim=1, keepdim=True).clamp_min(1e-12)
+        evals = evals.abs().clamp_min(1e-6 * scale)
+        step = -(evecs @ ((evecs.transpose(1, 2) @ g_free[:, :, None]) / evals[:, :, None]))[..., 0]
+        step = step * free
+        norm = step.norm(dim=1, keepdim=True)
+        step = step * torch.clamp(settings.max_step / norm.clamp_min(1e-300), max=1.0)
+        cand = (zd[:, None, :] + alphas[None, :, None] * step[:, None, :]).clamp(0.0, 1.0)
+        with torch.no_grad():
+            fc = fn(cand.reshape(-1, p), idx.repeat_interleave(n_alpha)).reshape(-1, n_alpha)
+        fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, math.inf))
+        best_f, best_k = fc.min(dim=1)
+        improved = best_f < f[idx] - settings.ftol
+        new_z = cand[torch.arange(idx.numel()), best_k]
+        z[idx] = torch.where(improved[:, None], new_z, zd)
+        f[idx] = torch.where(improved, best_f, f[idx])
+        iters[idx] += 1
+        done[idx] = conv_now | ~improved
+    return BoxResult(z=z, f=f, iterations=iters, converged=done)
+
+
+# ---------------------------------------------------------------------------------------------
+# the scoop optimiser
+
+
+def _starts(
+    model: FillModel, S: np.ndarray, y_d: float, bounds: np.ndarray, settings: ControlSettings
+) -> np.ndarray:
+    """Initial actions (b, m, 3) from representative training samples (see ControlSettings)."""
+    X = np.asarray(model.train_X, dtype=np.float64)
+    y = np.asarray(model.train_y, dtype=np.float64)
+    n_s = S.shape[1]
+    S_tr, U_tr = X[:, :n_s], X[:, n_s:]
+    scale = S_tr.std(axis=0)
+    scale[scale <= 0] = 1.0
+    d2 = (((S[:, None, :] - S_tr[None, :, :]) / scale) ** 2).sum(-1)  # (b, n)
+    k = min(settings.neighbours, X.shape[0])
+    near = (
+        np.argpartition(d2, k - 1, axis=1)[:, :k]
+        if k < X.shape[0]
+        else np.tile(np.arange(X.shape[0]), (S.shape[0], 1))
+    )
+    order = np.take_along_axis(d2, near, axis=1).argsort(axis=1)
+    near = np.take_along_axis(near, order, axis=1)
+    m_near = max(settings.n_starts - 1, 1)
+    chosen = [near[:, :m_near]]
+    if settings.n_starts > 1:
+        err = (y[near] - y_d) ** 2
+        chosen.append(np.take_along_axis(near, err.argmin(axis=1)[:, None], axis=1))
+    idx = np.concatenate(chosen, axis=1)
+    starts = U_tr[idx]
+    return np.clip(starts, bounds[:, 0], bounds[:, 1])
+
+
+def optimise_scoop(
+    model: FillModel,
+    S: Any,
+    y_d: float,
+    bounds: Any,
+    settings: ControlSettings | None = None,
+    starts: np.ndarray | None = None,
+) -> list[ScoopResult]:
+    """``u_opt`` for each soil state in ``S`` (b, n_s) within ``bounds`` (3, 2), batched.
+
+    ``starts`` (b, m, 3) overrides the starts drawn from the training data (warm starts).
+    """
+    settings = settings or ControlSettings()
+    y_d = check_target(y_d)
+    bounds = check_bounds(bounds)
+    n_s = getattr(model, "n_soil", None) or np.asarray(model.train_X).shape[1] - 3
+    S = _as_2d("soil_state", S, n_s)
+    b = S.shape[0]
+    if starts is None:
+        U0 = _starts(model, S, y_d, bounds, settings)
+    else:
+        U0 = np.clip(
+            np.asarray(starts, dtype=np.float64).reshape(b, -1, 3), bounds[:, 0], bounds[:, 1]
+        )
+    m = U0.shape[1]
+    lo = torch.as_tensor(bounds[:, 0])
+    width = torch.as_tensor(bounds[:, 1] - bounds[:, 0])
+    span = torch.where(width > 0, width, torch.ones_like(width))
+    S_rep = torch.as_tensor(np.repeat(S, m, axis=0))
+
+    def fn(z: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        U = lo + z * width
+        return scoop_cost(model, S_rep[idx], U, y_d)[0]
+
+    z0 = (torch.as_tensor(U0.reshape(-1, 3)) - lo) / span
+    res = minimise_on_unit_box(fn, z0, settings)
+    f = res.f.reshape(b, m)
+    f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf))
+    best = f.argmin(dim=1)
+    flat = torch.arange(b) * m + best
+    U_best = lo + res.z[flat] * width
+    with torch.no_grad():
+        cost, mean, var = scoop_cost(model, torch.as_tensor(S), U_best, y_d)
+    out: list[ScoopResult] = []
+    for i in range(b):
+        c = float(cost[i])
+        status: Status
+        if not math.isfinite(c):
+            status = "failed"
+        elif bool(res.converged[flat[i]]):
+            status = "converged"
+        else:
+            status = "max_iter"
+        out.append(
+            ScoopResult(
+                action=U_best[i].numpy().copy(),
+                mean=float(mean[i]),
+                var=float(var[i]),
+                cost=c,
+                status=status,
+                iterations=int(res.iterations[flat[i]]),
+            )
+        )
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the transition decision
+
+
+def drag_options(remaining_stroke: float, drag_step: float) -> np.ndarray:
+    """The drag lengths ``{d, 2d, …, n d}`` with ``n d <= L`` [2.1] (metres)."""
+    L = float(remaining_stroke)
+    d = float(drag_step)
+    if not math.isfinite(L) or L < 0:
+        raise InputError(
+            f"remaining stroke must be finite and >= 0, got {remaining_stroke}",
+            field="remaining_stroke",
+        )
+    if not math.isfinite(d) or d <= 0:
+        raise InputError(f"drag step must be > 0, got {drag_step}", field="drag_step")
+    n = math.floor(L / d + 1e-9)
+    return d * np.arange(1, n + 1, dtype=np.float64)
+
+
+def soil_predictive(
+    soil_models: Sequence[SoilModel], Xi: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Predictive mean and variance (r, n_s) of the soil state after drag inputs Xi (r, n_s+1)."""
+    means, vars_ = [], []
+    for mdl in soil_models:
+        lat = mdl.latent(Xi)
+        means.append(lat.a)
+        vars_.append(lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2))
+    return torch.stack(means, dim=-1), torch.stack(vars_, dim=-1)
+
+
+def decide_transition(
+    fill_model: FillModel,
+    soil_models: Sequence[SoilModel],
+    s: Any,
+    y_d: float,
+    remaining_stroke: float,
+    drag_step: float,
+    bounds: Any,
+    k: int | None = None,
+    settings: ControlSettings | None = None,
+) -> TransitionDecision:
+    """Scoop now, or drag one step ``d`` (METHOD [3.28–3.30]).
+
+    For every allowed drag length v, ``k`` soil states are drawn from a proposal ``q`` (a
+    Gaussian moment-matched to the soil models' predictive distribution, its standard deviation
+    widened by ``settings.proposal_widening``), weighted by ``P(s*|ξ)/q(s*)`` with ``P`` from the
+    soil models' Gauss–Hermite densities, and scored by their optimal scoop cost; all samples of
+    all v are optimised in one batched call. The draws are common across v.
+    """
+    settings = settings or ControlSettings()
+    y_d = check_target(y_d)
+    bounds = check_bounds(bounds)
+    n_s = len(soil_models)
+    if n_s == 0:
+        raise InputError("at least one soil model is needed", field="soil_models")
+    s_now = _as_2d("soil_state", s, n_s)
+    if s_now.shape[0] != 1:
+        raise InputError("decide_transition takes one soil state", field="soil_state")
+    k = settings.samples if k is None else int(k)
+    if not 1 <= k <= settings.max_samples:
+        raise InputError(
+            f"samples must be in [1, {settings.max_samples}], got {k}", field="samples"
+        )
+    lengths = drag_options(remaining_stroke, drag_step)
+    n_v = lengths.size
+    samples = np.empty((0, n_s))
+    log_w = torch.empty(0, dtype=torch.float64)
+    if n_v:
+        Xi = torch.as_tensor(np.column_stack([np.repeat(s_now, n_v, axis=0), lengths]))
+        with torch.no_grad():
+            mean, var = soil_predictive(soil_models, Xi)  # (n_v, n_s)
+            sd_q = settings.proposal_widening * var.sqrt()
+            gen = torch.Generator().manual_seed(settings.seed)
+            eps = torch.randn((k, n_s), generator=gen, dtype=torch.float64)
+            draws = mean[:, None, :] + sd_q[:, None, :] * eps[None, :, :]  # (n_v, k, n_s)
+            log_q = (-0.5 * eps**2 - torch.log(sd_q[:, None, :]) - 0.5 * math.log(2 * math.pi)).sum(
+                -1
+            )
+            Xi_rep = Xi.repeat_interleave(k, dim=0)
+            flat = draws.reshape(-1, n_s)
+            log_p = torch.stack(
+                [mdl.log_density(Xi_rep, flat[:, j]) for j, mdl in enumerate(soil_models)]
+            ).sum(0).reshape(n_v, k)
+            log_w = log_p - log_q
+        samples = flat.numpy()
+    results = optimise_scoop(
+        fill_model, np.vstack([s_now, samples]), y_d, bounds, settings=settings
+    )
+    now = results[0]
+    options: list[DragOption] = []
+    if n_v:
+        costs = torch.tensor([r.cost for r in results[1:]], dtype=torch.float64).reshape(n_v, k)
+        for i in range(n_v):
+            lw = log_w[i]
+            finite = torch.isfinite(lw) & torch.isfinite(costs[i])
+            if not bool(finite.any()):
+                options.append(DragOption(float(lengths[i]), math.inf, math.inf, k, 0.0))
+                continue
+            lw = torch.where(finite, lw, torch.full_like(lw, -math.inf))
+            w = torch.softmax(lw, dim=0)
+            c = torch.where(finite, costs[i], torch.zeros_like(costs[i]))
+            est = float((w * c).sum())
+            se = float(torch.sqrt((w**2 * (c - est) ** 2).sum()))
+            ess = float(1.0 / (w**2).sum())
+            options.append(DragOption(float(lengths[i]), est, se, k, ess))
+    best_drag = min((o.cost for o in options), default=math.inf)
+    decision: Literal["scoop", "drag"] = "drag" if best_drag < now.cost else "scoop"
+    return TransitionDecision(
+        decision=decision,
+        scoop=now,
+        scoop_cost=now.cost,
+        drag_step=float(drag_step),
+        drag_options=options,
+    )

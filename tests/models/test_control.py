@@ -1,0 +1,229 @@
+"""Control (METHOD §3) on fitted models: optimiser, cost gradients, importance sampling, decision."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bucketfill.core.errors import InputError
+from bucketfill.models import VHGPR
+from bucketfill.models.control import (
+    ControlSettings,
+    decide_transition,
+    drag_options,
+    optimise_scoop,
+    scoop_cost,
+    soil_predictive,
+)
+
+BOUNDS = np.array([[0.0, 0.04], [0.0, 0.12], [0.0, 0.08]])
+DRAG_STEP = 0.025
+
+
+def _fill_truth(S, U):
+    """A fill world: more soil in front (s0) and a longer forward stroke (u2) fill more."""
+    mean = S[:, 0] * (0.5 + 2.5 * U[:, 1]) + 1.5 * U[:, 0]
+    sd = 0.02 + 0.04 * S[:, 0]
+    return mean, sd
+
+
+@pytest.fixture(scope="module")
+def models():
+    rng = np.random.default_rng(3)
+    n = 160
+    S = np.column_stack([rng.uniform(0, 1.6, n), rng.normal(0, 0.3, n)])
+    U = rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], size=(n, 3))
+    mean, sd = _fill_truth(S, U)
+    fill = VHGPR(seed=0).fit(np.hstack([S, U]), mean + sd * rng.normal(size=n))
+    m = 220
+    S0 = np.column_stack([rng.uniform(0, 1.2, m), rng.normal(0, 0.3, m)])
+    v = DRAG_STEP * rng.integers(1, 9, m)
+    Xi = np.column_stack([S0, v])
+    s0_after = S0[:, 0] + 5.0 * v + (0.02 + 0.1 * v) * rng.normal(size=m)
+    s1_after = S0[:, 1] + 0.03 * rng.normal(size=m)
+    soil = [VHGPR(seed=1).fit(Xi, s0_after), VHGPR(seed=2).fit(Xi, s1_after)]
+    return fill, soil
+
+
+def _grid_min(fill, s, y_d, bounds, n=17):
+    axes = [np.linspace(lo, hi, n) for lo, hi in bounds]
+    G = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    with torch.no_grad():
+        c, _, _ = scoop_cost(
+            fill, torch.as_tensor(np.repeat(s[None], len(G), 0)), torch.as_tensor(G), y_d
+        )
+    return float(c.min()), G[int(c.argmin())]
+
+
+@pytest.mark.parametrize("s0", [0.4, 0.9, 1.3])
+@pytest.mark.parametrize("y_d", [0.4, 0.65, 0.95])
+def test_optimiser_is_no_worse_than_a_dense_grid_search(models, s0, y_d):
+    fill, _ = models
+    s = np.array([s0, 0.1])
+    res = optimise_scoop(fill, s[None], y_d, BOUNDS)[0]
+    grid_cost, _ = _grid_min(fill, s, y_d, BOUNDS)
+    assert res.cost <= grid_cost + 1e-4
+    assert np.all(res.action >= BOUNDS[:, 0]) and np.all(res.action <= BOUNDS[:, 1])
+    assert res.status in ("converged", "max_iter")
+
+
+def test_optimiser_respects_tighter_bounds(models):
+    fill, _ = models
+    tight = BOUNDS.copy()
+    tight[1] = [0.02, 0.05]
+    res = optimise_scoop(fill, np.array([[1.2, 0.0]]), 0.95, tight)[0]
+    assert tight[1, 0] - 1e-12 <= res.action[1] <= tight[1, 1] + 1e-12
+    grid_cost, _ = _grid_min(fill, np.array([1.2, 0.0]), 0.95, tight)
+    assert res.cost <= grid_cost + 1e-4
+
+
+def test_batched_optimisation_equals_one_state_at_a_time(models):
+    fill, _ = models
+    S = np.array([[0.5, 0.0], [1.0, 0.2], [1.4, -0.2]])
+    batch = optimise_scoop(fill, S, 0.65, BOUNDS)
+    single = [optimise_scoop(fill, s[None], 0.65, BOUNDS)[0] for s in S]
+    for b, s in zip(batch, single, strict=True):
+        assert b.cost == pytest.approx(s.cost, rel=1e-6, abs=1e-9)
+
+
+def test_result_reports_the_predicted_moments_of_its_action(models):
+    fill, _ = models
+    res = optimise_scoop(fill, np.array([[1.0, 0.0]]), 0.65, BOUNDS)[0]
+    with torch.no_grad():
+        lat = fill.latent(torch.as_tensor(np.concatenate([[1.0, 0.0], res.action])[None]))
+    var = float(lat.c2[0] + torch.exp(lat.mu[0] + lat.s2[0] / 2))
+    assert res.mean == pytest.approx(float(lat.a[0]))
+    assert res.var == pytest.approx(var)
+    assert res.cost == pytest.approx(var + (float(lat.a[0]) - 0.65) ** 2)
+
+
+def test_scoop_cost_gradient_matches_finite_differences(models):
+    fill, _ = models
+    S = torch.tensor([[0.8, 0.1]], dtype=torch.float64)
+    U = torch.tensor([[0.02, 0.06, 0.04]], dtype=torch.float64, requires_grad=True)
+    cost, _, _ = scoop_cost(fill, S, U, 0.65)
+    (grad,) = torch.autograd.grad(cost.sum(), U)
+    h = 1e-6
+    fd = []
+    for j in range(3):
+        e = torch.zeros_like(U)
+        e[0, j] = h
+        with torch.no_grad():
+            cp = scoop_cost(fill, S, U + e, 0.65)[0]
+            cm = scoop_cost(fill, S, U - e, 0.65)[0]
+        fd.append(float((cp - cm) / (2 * h)))
+    np.testing.assert_allclose(grad[0].numpy(), fd, rtol=1e-4, atol=1e-6)
+
+
+def _plain_monte_carlo(fill, soil, s, v, y_d, n, seed):
+    """C_d by ancestral sampling: g ~ N(mu, s2), then s* ~ N(a, c2 + exp(g)), per component."""
+    rng = np.random.default_rng(seed)
+    Xi = torch.as_tensor(np.tile(np.concatenate([s, [v]]), (n, 1)))
+    comps = []
+    with torch.no_grad():
+        for mdl in soil:
+            lat = mdl.latent(Xi[:1])
+            g = float(lat.mu[0]) + math.sqrt(float(lat.s2[0])) * rng.normal(size=n)
+            sd = np.sqrt(float(lat.c2[0]) + np.exp(g))
+            comps.append(float(lat.a[0]) + sd * rng.normal(size=n))
+    samples = np.column_stack(comps)
+    costs = np.array([r.cost for r in optimise_scoop(fill, samples, y_d, BOUNDS)])
+    return costs.mean(), costs.std(ddof=1) / math.sqrt(n)
+
+
+def test_importance_sampled_drag_cost_agrees_with_plain_monte_carlo(models):
+    fill, soil = models
+    s = np.array([0.3, 0.0])
+    dec = decide_transition(
+        fill,
+        soil,
+        s,
+        0.65,
+        2 * DRAG_STEP,
+        DRAG_STEP,
+        BOUNDS,
+        k=400,
+        settings=ControlSettings(max_samples=4096),
+    )
+    assert len(dec.drag_options) == 2
+    for opt in dec.drag_options:
+        mc, mc_se = _plain_monte_carlo(fill, soil, s, opt.length, 0.65, 3000, seed=11)
+        assert opt.stderr > 0
+        assert abs(opt.cost - mc) <= 4 * math.hypot(opt.stderr, mc_se), (opt, mc, mc_se)
+
+
+def test_decision_scoops_when_the_soil_state_is_already_ideal(models):
+    fill, soil = models
+    dec = decide_transition(fill, soil, np.array([1.0, 0.0]), 0.65, 0.2, DRAG_STEP, BOUNDS)
+    assert dec.decision == "scoop"
+    assert dec.scoop_cost <= min(o.cost for o in dec.drag_options)
+    assert abs(dec.scoop.mean - 0.65) < 0.05
+
+
+def test_decision_drags_when_the_bucket_would_be_nearly_empty(models):
+    fill, soil = models
+    dec = decide_transition(fill, soil, np.array([0.05, 0.0]), 0.65, 0.2, DRAG_STEP, BOUNDS)
+    assert dec.decision == "drag"
+    assert dec.scoop.mean < 0.3
+    assert min(o.cost for o in dec.drag_options) < dec.scoop_cost
+    assert [o.length for o in dec.drag_options] == pytest.approx(DRAG_STEP * np.arange(1, 9))
+
+
+def test_no_stroke_left_means_scoop(models):
+    fill, soil = models
+    dec = decide_transition(fill, soil, np.array([0.05, 0.0]), 0.65, 0.01, DRAG_STEP, BOUNDS)
+    assert dec.decision == "scoop" and dec.drag_options == []
+
+
+def test_drag_options_follow_the_discrete_set():
+    np.testing.assert_allclose(drag_options(0.1, 0.025), [0.025, 0.05, 0.075, 0.1])
+    np.testing.assert_allclose(drag_options(0.099, 0.025), [0.025, 0.05, 0.075])
+    assert drag_options(0.0, 0.025).size == 0
+
+
+def test_soil_predictive_variance_adds_latent_and_noise_parts(models):
+    _, soil = models
+    Xi = torch.tensor([[0.4, 0.0, 0.05]], dtype=torch.float64)
+    mean, var = soil_predictive(soil, Xi)
+    m0, v0 = soil[0].predict(Xi.numpy())
+    assert float(mean[0, 0]) == pytest.approx(float(m0[0]))
+    assert float(var[0, 0]) == pytest.approx(float(v0[0]), rel=1e-8)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"y_d": 0.0}, "target_fill"),
+        ({"y_d": 1.6}, "target_fill"),
+        ({"y_d": float("nan")}, "target_fill"),
+        ({"k": 0}, "samples"),
+        ({"k": 10**6}, "samples"),
+        ({"remaining_stroke": -1.0}, "remaining_stroke"),
+        ({"s": np.array([np.inf, 0.0])}, "soil_state"),
+        ({"s": np.array([0.1, 0.0, 0.0])}, "soil_state"),
+        ({"bounds": np.array([[0.1, 0.0], [0, 1], [0, 1]])}, "bounds"),
+    ],
+)
+def test_bad_inputs_to_the_decision_are_refused(models, kwargs, field):
+    fill, soil = models
+    args = {
+        "s": np.array([0.5, 0.0]),
+        "y_d": 0.65,
+        "remaining_stroke": 0.1,
+        "bounds": BOUNDS,
+        "k": 8,
+    }
+    args.update(kwargs)
+    with pytest.raises(InputError) as err:
+        decide_transition(
+            fill,
+            soil,
+            args["s"],
+            args["y_d"],
+            args["remaining_stroke"],
+            DRAG_STEP,
+            args["bounds"],
+            k=args["k"],
+        )
+    assert err.value.field == field
