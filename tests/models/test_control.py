@@ -1,4 +1,4 @@
-"""Control (METHOD §3) on fitted models: optimiser, cost gradients, importance sampling, decision."""
+"""Control (METHOD §3) on fitted models: optimiser, gradients, importance sampling, decision."""
 
 import math
 
