@@ -1,0 +1,541 @@
+"""The edge client's HTTP client of the model service (httpx).
+
+It sends the requests of ``service/schemas.py`` and reads **only** the fields of the edge
+client's consumer contract (the pact of ``tests/contract/test_contract_edge_pact.py``; the same
+list is in ``docs/http-api.md`` under "What the edge client relies on"):
+
+- ``GET /readyz``: the status code only (200 = ready).
+- ``POST /v1/decide-transition``: ``decision``, ``scoop.action``, ``scoop_cost``, ``drag_step``,
+  ``drag_options[].length``, ``drag_options[].cost``, ``model.version``.
+- ``POST /v1/optimise-scoop``: ``action``, ``mean``, ``variance``, ``status``, ``model.version``.
+- ``POST /v1/predict``: ``fill[].mean``, ``fill[].variance``.
+
+Every call has a deadline (:attr:`ServiceClientSettings.deadline_s`, or the ``deadline_s`` given
+to the call): the attempts, their timeouts and the pauses between them all fit inside it, and the
+caller gets an answer or an error by then even if the server trickles its answer (each attempt
+runs in a worker thread that the caller waits on for at most the time left). The control calls
+are pure computations on the server, so they are idempotent and retried (at most
+:attr:`ServiceClientSettings.retries` times, with exponential back-off) on transport errors,
+timeouts and 429/502/503/504 answers. Errors:
+
+- :class:`ServiceUnavailable`: unreachable, timed out, or not ready, after the retries (the dig
+  loop's fallback takes over).
+- :class:`ServiceRejected`: the service refused the request (4xx: bad input, bad token, unknown
+  model), with its error message and field.
+- :class:`ServiceContractError`: the answer lacks a field of the contract or has the wrong type.
+
+All three are :class:`~bucketfill.core.errors.ServiceError`. A malformed base URL or setting
+raises :class:`~bucketfill.core.errors.InputError` at construction.
+
+Units: depth maps and actions in metres, fill factor as a fraction.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, TypeVar
+from urllib.parse import urlsplit
+
+import httpx
+import numpy as np
+
+from bucketfill.core.errors import InputError, ServiceError
+
+_T = TypeVar("_T")
+
+RETRY_STATUSES = frozenset({429, 502, 503, 504})
+
+
+class ServiceUnavailable(ServiceError):
+    """The service did not answer in time or is not ready (after the bounded retries)."""
+
+
+class ServiceRejected(ServiceError):
+    """The service refused the request (HTTP 4xx); ``status`` and ``code`` are the service's."""
+
+    def __init__(self, message: str, *, status: int, code: str | None = None,
+                 field: str | None = None) -> None:
+        super().__init__(message, field=field)
+        self.status = status
+        self.code = code
+
+
+class ServiceContractError(ServiceError):
+    """The service answered outside the contract (a field missing or of the wrong type)."""
+
+
+@dataclass(frozen=True)
+class ServiceClientSettings:
+    """Timeouts (s), retries and back-off of the service client.
+
+    - ``connect_timeout_s``: TCP/TLS connect timeout of one attempt.
+    - ``read_timeout_s``: read/write timeout of one attempt (the decision is CPU work on the
+      server: allow it time).
+    - ``deadline_s``: default total time of one call, attempts and pauses included.
+    - ``retries``: further attempts of an idempotent call after the first (0 = none).
+    - ``backoff_s``: pause before the first retry, doubled for each next one.
+    - ``probe_timeout_s``: how long :meth:`ServiceClient.probe` waits for readiness.
+    """
+
+    connect_timeout_s: float = 2.0
+    read_timeout_s: float = 15.0
+    deadline_s: float = 30.0
+    retries: int = 2
+    backoff_s: float = 0.25
+    probe_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        for name in ("connect_timeout_s", "read_timeout_s", "deadline_s", "probe_timeout_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                    or v <= 0:
+                raise InputError(f"{name} must be a finite number > 0 (s), got {v!r}",
+                                 field=name)
+        if isinstance(self.retries, bool) or not isinstance(self.retries, int) \
+                or not 0 <= self.retries <= 10:
+            raise InputError(f"retries must be an integer in [0, 10], got {self.retries!r}",
+                             field="retries")
+        b = self.backoff_s
+        if isinstance(b, bool) or not isinstance(b, int | float) or not math.isfinite(b) or b < 0:
+            raise InputError(f"backoff_s must be a finite number >= 0, got {b!r}",
+                             field="backoff_s")
+
+
+@dataclass(frozen=True)
+class TransitionAnswer:
+    """``/v1/decide-transition``: ``decision`` in ``{"scoop", "drag"}``, the best scoop action
+    now (3,) (m), its cost, the drag step d (m), ``drag_costs`` ``[(length m, cost | None)]`` and
+    the answering model's version."""
+
+    decision: str
+    action: np.ndarray
+    scoop_cost: float
+    drag_step: float
+    drag_costs: list[tuple[float, float | None]]
+    model_version: str
+
+    def to_log(self) -> dict[str, Any]:
+        """JSON-ready record of the decision and its costs (for the trial log)."""
+        return {"decision": self.decision, "action": self.action.tolist(),
+                "scoop_cost": self.scoop_cost, "drag_step": self.drag_step,
+                "drag_costs": [[v, c] for v, c in self.drag_costs],
+                "model_version": self.model_version}
+
+
+@dataclass(frozen=True)
+class ScoopAnswer:
+    """``/v1/optimise-scoop``: action (3,) (m), predicted fill mean and variance, optimiser
+    status and the answering model's version."""
+
+    action: np.ndarray
+    mean: float
+    variance: float
+    status: str
+    model_version: str
+
+    def to_log(self) -> dict[str, Any]:
+        """JSON-ready record of the answer (for the trial log)."""
+        return {"action": self.action.tolist(), "mean": self.mean, "variance": self.variance,
+                "status": self.status, "model_version": self.model_version}
+
+
+@dataclass(frozen=True)
+class FillAnswer:
+    """One ``/v1/predict`` fill prediction: mean fill factor (fraction) and its variance."""
+
+    mean: float
+    variance: float
+
+
+def check_base_url(url: Any) -> str:
+    """Validate a service base URL (``http(s)://host[:port][/prefix]``); returns it without a
+    trailing slash. Raises :class:`InputError` naming what is wrong."""
+    if not isinstance(url, str) or not url.strip():
+        raise InputError("service URL must be a non-empty string", field="service")
+    text = url.strip()
+    try:
+        parts = urlsplit(text)
+        port = parts.port
+    except ValueError as err:
+        raise InputError(f"malformed service URL {text!r}: {err}", field="service") from None
+    if parts.scheme not in ("http", "https"):
+        raise InputError(f"malformed service URL {text!r}: the scheme must be http or https",
+                         field="service")
+    if not parts.hostname:
+        raise InputError(f"malformed service URL {text!r}: no host", field="service")
+    if port == 0:
+        raise InputError(f"malformed service URL {text!r}: port 0", field="service")
+    if parts.query or parts.fragment:
+        raise InputError(f"malformed service URL {text!r}: no query or fragment allowed",
+                         field="service")
+    return text.rstrip("/")
+
+
+# ------------------------------------------------------------------------------ parsing
+
+
+def _get(data: Any, path: str) -> Any:
+    cur = data
+    for key in path.split("."):
+        if not isinstance(cur, dict) or key not in cur:
+            raise ServiceContractError(f"the service's answer lacks {path!r}", field=path)
+        cur = cur[key]
+    return cur
+
+
+def _number(value: Any, path: str, *, nullable: bool = False) -> float | None:
+    if value is None and nullable:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) \
+            or not math.isfinite(float(value)):
+        raise ServiceContractError(f"the service's {path!r} is not a finite number: {value!r}",
+                                   field=path)
+    return float(value)
+
+
+def _num(data: Any, path: str) -> float:
+    return float(_number(_get(data, path), path) or 0.0)
+
+
+def _action(value: Any, path: str) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != 3:
+        raise ServiceContractError(f"the service's {path!r} is not 3 numbers: {value!r}",
+                                   field=path)
+    return np.array([_number(v, f"{path}.{i}") for i, v in enumerate(value)], dtype=float)
+
+
+def _choice(data: Any, path: str, allowed: Sequence[str]) -> str:
+    v = _get(data, path)
+    if v not in allowed:
+        raise ServiceContractError(f"the service's {path!r} is {v!r}, not one of {list(allowed)}",
+                                   field=path)
+    return str(v)
+
+
+def _text(data: Any, path: str) -> str:
+    v = _get(data, path)
+    if not isinstance(v, str):
+        raise ServiceContractError(f"the service's {path!r} is not a string", field=path)
+    return v
+
+
+def _soil(depth_map: Any, soil_state: Any) -> dict[str, Any]:
+    """The soil part of a request: exactly one of a depth map (H, W) or a soil state (n_s,)."""
+    if (depth_map is None) == (soil_state is None):
+        raise InputError("give exactly one of depth_map and soil_state", field="depth_map")
+    if depth_map is not None:
+        dm = np.asarray(depth_map, dtype=float)
+        if dm.ndim != 2 or dm.size == 0 or not np.all(np.isfinite(dm)):
+            raise InputError(f"depth_map must be a finite non-empty 2-D array, got shape "
+                             f"{dm.shape}", field="depth_map")
+        return {"depth_map": dm.tolist()}
+    s = np.asarray(soil_state, dtype=float)
+    if s.ndim != 1 or s.size == 0 or not np.all(np.isfinite(s)):
+        raise InputError("soil_state must be a finite non-empty 1-D array", field="soil_state")
+    return {"soil_state": s.tolist()}
+
+
+def _finite_arg(value: Any, field: str, lo: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer) \
+            or not math.isfinite(float(value)) or (lo is not None and value < lo):
+        limit = f" >= {lo}" if lo is not None else ""
+        raise InputError(f"{field} must be a finite number{limit}, got {value!r}", field=field)
+    return float(value)
+
+
+# ------------------------------------------------------------------------------ client
+
+
+class ServiceClient:
+    """Client of the model service at ``base_url`` (``http://host:port``).
+
+    ``token``: bearer token for ``/v1`` (when the service has authentication on); ``model``: the
+    bundle-set name to ask (default the service's first active one); ``settings``:
+    :class:`ServiceClientSettings`; ``transport``: an httpx transport (tests).
+    """
+
+    def __init__(
+        self,
+        base_url: str,
+        *,
+        token: str | None = None,
+        model: str | None = None,
+        settings: ServiceClientSettings | None = None,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        self.base_url = check_base_url(base_url)
+        if token is not None and (not isinstance(token, str) or not token.strip()):
+            raise InputError("token must be a non-empty string", field="token")
+        if model is not None and (not isinstance(model, str) or not model.strip()):
+            raise InputError("model must be a non-empty string", field="model")
+        if settings is not None and not isinstance(settings, ServiceClientSettings):
+            raise InputError("settings must be a ServiceClientSettings", field="settings")
+        self.settings = settings or ServiceClientSettings()
+        self.model = model
+        headers = {"Accept": "application/json"}
+        if token is not None:
+            headers["Authorization"] = f"Bearer {token.strip()}"
+        self._http = httpx.Client(base_url=self.base_url, headers=headers, transport=transport,
+                                  follow_redirects=False)
+        self.calls = 0
+        self.last_latency_s: float | None = None
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Close the connection pool. Safe to call twice."""
+        self._http.close()
+
+    def __enter__(self) -> ServiceClient:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # -- transport --------------------------------------------------------------------------
+
+    def _timeout(self, left: float) -> httpx.Timeout:
+        s = self.settings
+        read = max(1e-3, min(s.read_timeout_s, left))
+        conn = max(1e-3, min(s.connect_timeout_s, left))
+        return httpx.Timeout(connect=conn, read=read, write=read, pool=conn)
+
+    def _attempt(self, method: str, path: str, body: dict[str, Any] | None,
+                 left: float) -> httpx.Response:
+        """One request, waited on for at most ``left`` seconds (in a worker thread)."""
+        fut: Future[httpx.Response] = Future()
+
+        def work() -> None:
+            try:
+                fut.set_result(self._http.request(method, path, json=body,
+                                                  timeout=self._timeout(left)))
+            except BaseException as err:  # handed to the waiting caller
+                fut.set_exception(err)
+
+        threading.Thread(target=work, name="bucketfill-service-call", daemon=True).start()
+        try:
+            return fut.result(timeout=left)
+        except TimeoutError:
+            raise httpx.ReadTimeout(f"no answer within {left:.3g} s") from None
+
+    def _call(self, method: str, path: str, body: dict[str, Any] | None, *,
+              idempotent: bool, deadline_s: float | None,
+              parse: Callable[[Any], _T]) -> _T:
+        s = self.settings
+        budget = s.deadline_s if deadline_s is None else _finite_arg(deadline_s, "deadline_s",
+                                                                     1e-3)
+        t0 = time.monotonic()
+        end = t0 + budget
+        attempts = 1 + (s.retries if idempotent else 0)
+        pause = s.backoff_s
+        last = "no attempt made"
+        for k in range(attempts):
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            self.calls += 1
+            try:
+                resp = self._attempt(method, path, body, left)
+            except httpx.TimeoutException as err:
+                last = f"timed out ({err})"
+            except httpx.TransportError as err:
+                last = f"unreachable ({type(err).__name__}: {err})"
+            else:
+                if resp.status_code < 400:
+                    self.last_latency_s = time.monotonic() - t0
+                    try:
+                        data = resp.json()
+                    except ValueError:
+                        raise ServiceContractError(
+                            f"{method} {path}: the answer is not JSON") from None
+                    return parse(data)
+                code, message, fld = _error_fields(resp)
+                last = f"HTTP {resp.status_code} {code or ''}: {message}".replace("  ", " ")
+                if resp.status_code not in RETRY_STATUSES:
+                    if resp.status_code < 500:
+                        raise ServiceRejected(f"{method} {path} refused: {last}",
+                                              status=resp.status_code, code=code, field=fld)
+                    raise ServiceError(f"{method} {path} failed: {last}", field=fld)
+            if k + 1 < attempts:
+                if end - time.monotonic() <= pause:
+                    break
+                time.sleep(pause)
+                pause *= 2
+        raise ServiceUnavailable(
+            f"service {self.base_url} gave no answer to {method} {path} within {budget:g} s: "
+            f"{last}")
+
+    # -- calls ------------------------------------------------------------------------------
+
+    def is_ready(self, deadline_s: float | None = None) -> bool:
+        """One readiness check (``GET /readyz``): True on 200, False on a 503 "not ready".
+
+        Raises :class:`ServiceUnavailable` if the service does not answer at all.
+        """
+        budget = self.settings.probe_timeout_s if deadline_s is None else deadline_s
+        try:
+            return self._call("GET", "/readyz", None, idempotent=False, deadline_s=budget,
+                              parse=lambda _data: True)
+        except ServiceUnavailable as err:
+            if "HTTP 503" in str(err):
+                return False
+            raise
+
+    def probe(self, timeout_s: float | None = None) -> None:
+        """Wait until the service is ready, at most ``timeout_s`` (default
+        ``probe_timeout_s``); raise :class:`ServiceUnavailable` naming why not."""
+        budget = self.settings.probe_timeout_s if timeout_s is None else _finite_arg(
+            timeout_s, "timeout_s", 1e-3)
+        end = time.monotonic() + budget
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise ServiceUnavailable(f"service {self.base_url} is not ready after "
+                                         f"{budget:g} s (GET /readyz answers 503)")
+            try:
+                if self.is_ready(deadline_s=left):
+                    return
+            except ServiceUnavailable as err:
+                raise ServiceUnavailable(f"service {self.base_url} is unreachable: "
+                                         f"{err.message.split(': ', 1)[-1]}") from None
+            time.sleep(min(0.2, max(0.0, end - time.monotonic())))
+
+    def _with_model(self, body: dict[str, Any]) -> dict[str, Any]:
+        if self.model is not None:
+            body["model"] = self.model
+        return body
+
+    def decide_transition(
+        self,
+        *,
+        target_fill: float,
+        remaining_stroke: float,
+        depth_map: Any = None,
+        soil_state: Any = None,
+        samples: int | None = None,
+        deadline_s: float | None = None,
+    ) -> TransitionAnswer:
+        """Scoop now or drag one more step, for a depth map (H, W) (m) or a soil state (n_s,);
+        ``target_fill`` a fraction, ``remaining_stroke`` (m)."""
+        body = _soil(depth_map, soil_state)
+        body["target_fill"] = _finite_arg(target_fill, "target_fill")
+        body["remaining_stroke"] = _finite_arg(remaining_stroke, "remaining_stroke", 0.0)
+        if samples is not None:
+            if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+                raise InputError(f"samples must be an integer >= 1, got {samples!r}",
+                                 field="samples")
+            body["samples"] = samples
+        return self._call("POST", "/v1/decide-transition", self._with_model(body),
+                          idempotent=True, deadline_s=deadline_s, parse=_parse_transition)
+
+    def optimise_scoop(
+        self,
+        *,
+        target_fill: float,
+        depth_map: Any = None,
+        soil_state: Any = None,
+        deadline_s: float | None = None,
+    ) -> ScoopAnswer:
+        """The optimal scoop for a depth map (H, W) (m) or a soil state (n_s,)."""
+        body = _soil(depth_map, soil_state)
+        body["target_fill"] = _finite_arg(target_fill, "target_fill")
+        return self._call("POST", "/v1/optimise-scoop", self._with_model(body),
+                          idempotent=True, deadline_s=deadline_s, parse=_parse_scoop)
+
+    def predict_fill(
+        self,
+        actions: Any,
+        *,
+        depth_maps: Sequence[Any] | None = None,
+        soil_states: Sequence[Any] | None = None,
+        deadline_s: float | None = None,
+    ) -> list[FillAnswer]:
+        """Predicted fill (mean, variance) of each (soil, action (3,)) pair."""
+        acts = np.asarray(actions, dtype=float)
+        if acts.ndim != 2 or acts.shape[1] != 3 or len(acts) == 0 \
+                or not np.all(np.isfinite(acts)):
+            raise InputError(f"actions must be finite (n, 3), got shape {acts.shape}",
+                             field="actions")
+        soils = depth_maps if depth_maps is not None else soil_states
+        if (depth_maps is None) == (soil_states is None) or soils is None \
+                or len(soils) != len(acts):
+            raise InputError("give depth_maps or soil_states, one per action", field="actions")
+        items = []
+        for soil, u in zip(soils, acts, strict=True):
+            item = _soil(soil if depth_maps is not None else None,
+                         soil if soil_states is not None else None)
+            item["action"] = u.tolist()
+            items.append(item)
+        n = len(items)
+        return self._call("POST", "/v1/predict", self._with_model({"fill": items}),
+                          idempotent=True, deadline_s=deadline_s,
+                          parse=lambda data: _parse_predict(data, n))
+
+
+def _error_fields(resp: httpx.Response) -> tuple[str | None, str, str | None]:
+    """``(code, message, field)`` of the service's one error shape, or the raw text."""
+    try:
+        err = resp.json().get("error")
+        return (str(err.get("code")) if err.get("code") else None, str(err["message"]),
+                err.get("field") if isinstance(err.get("field"), str) else None)
+    except (ValueError, AttributeError, KeyError, TypeError):
+        text = resp.text.strip().splitlines()[0][:200] if resp.text.strip() else ""
+        return None, text or resp.reason_phrase, None
+
+
+def _parse_transition(data: Any) -> TransitionAnswer:
+    options = _get(data, "drag_options")
+    if not isinstance(options, list):
+        raise ServiceContractError("the service's 'drag_options' is not a list",
+                                   field="drag_options")
+    costs: list[tuple[float, float | None]] = []
+    for i, o in enumerate(options):
+        length = float(_number(_get(o, "length"), f"drag_options.{i}.length") or 0.0)
+        costs.append((length, _number(_get(o, "cost"), f"drag_options.{i}.cost",
+                                      nullable=True)))
+    return TransitionAnswer(
+        decision=_choice(data, "decision", ("scoop", "drag")),
+        action=_action(_get(data, "scoop.action"), "scoop.action"),
+        scoop_cost=_num(data, "scoop_cost"),
+        drag_step=_num(data, "drag_step"),
+        drag_costs=costs,
+        model_version=_text(data, "model.version"),
+    )
+
+
+def _parse_scoop(data: Any) -> ScoopAnswer:
+    return ScoopAnswer(
+        action=_action(_get(data, "action"), "action"),
+        mean=_num(data, "mean"),
+        variance=_num(data, "variance"),
+        status=_choice(data, "status", ("converged", "max_iter", "failed")),
+        model_version=_text(data, "model.version"),
+    )
+
+
+def _parse_predict(data: Any, n: int) -> list[FillAnswer]:
+    fill = _get(data, "fill")
+    if not isinstance(fill, list) or len(fill) != n:
+        raise ServiceContractError(f"the service's 'fill' is not a list of {n} predictions",
+                                   field="fill")
+    return [FillAnswer(mean=_num(f, "mean"), variance=_num(f, "variance")) for f in fill]
+
+
+__all__ = [
+    "FillAnswer",
+    "ScoopAnswer",
+    "ServiceClient",
+    "ServiceClientSettings",
+    "ServiceContractError",
+    "ServiceRejected",
+    "ServiceUnavailable",
+    "TransitionAnswer",
+    "check_base_url",
+]
