@@ -357,7 +357,8 @@ class ServiceClient:
                             f"{method} {path}: the answer is not JSON") from None
                     return parse(data)
                 code, message, fld = _error_fields(resp)
-                last = f"HTTP {resp.status_code} {code or ''}: {message}".replace("  ", " ")
+                last = f"HTTP {resp.status_code}" + (f" {code}" if code else "") + \
+                    f": {message}"
                 if resp.status_code not in RETRY_STATUSES:
                     if resp.status_code < 500:
                         raise ServiceRejected(f"{method} {path} refused: {last}",
@@ -403,8 +404,11 @@ class ServiceClient:
                 if self.is_ready(deadline_s=left):
                     return
             except ServiceUnavailable as err:
+                detail = err.message.split(": ", 1)[-1]
+                if detail.startswith("unreachable (") and detail.endswith(")"):
+                    detail = detail[len("unreachable ("):-1]
                 raise ServiceUnavailable(f"service {self.base_url} is unreachable: "
-                                         f"{err.message.split(': ', 1)[-1]}") from None
+                                         f"{detail}") from None
             time.sleep(min(0.2, max(0.0, end - time.monotonic())))
 
     def _with_model(self, body: dict[str, Any]) -> dict[str, Any]:

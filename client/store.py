@@ -22,6 +22,9 @@ Schema (version :data:`SCHEMA_VERSION`, stored in ``PRAGMA user_version``):
   ``duration_s``, ``depth_map`` (float32 C-order blob) with ``depth_rows``/``depth_cols``,
   ``action`` (JSON list of floats), ``decision`` (JSON object: the service's decision with its
   costs), ``data`` (JSON object: anything else, e.g. ``{"mass_kg": ...}`` for a weighing).
+
+Export (:meth:`TrialStore.export`, ``bucketfill-edge export``) turns the finished trials into the
+training data set of :mod:`bucketfill.core.trials`, so trials from the rig retrain the models.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from bucketfill.core.errors import InputError
+from bucketfill.core.trials import TrialRecord, TrialWriter
 
 SCHEMA_VERSION = 1
 STEP_KINDS = ("penetrate", "observe", "decide", "drag", "scoop", "weigh")
@@ -105,6 +109,17 @@ class StepRow:
     action: list[float] | None
     decision: dict[str, Any] | None
     data: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What :meth:`TrialStore.export` did: the data-set directory, trials written now, trials
+    already there, and the trials skipped ``(trial id, reason)``."""
+
+    path: Path
+    written: int
+    present: int
+    skipped: list[tuple[int, str]]
 
 
 def _json(value: Any, field: str) -> str:
@@ -404,6 +419,101 @@ class TrialStore:
                 decision=None if r[9] is None else json.loads(r[9]),
                 data=None if r[10] is None else json.loads(r[10]),
             )
+
+    # -- export ---------------------------------------------------------------------------
+
+    def export(self, out_dir: str | Path, statuses: Sequence[str] = ("ok", "degraded"),
+               trial_ids: Sequence[int] | None = None) -> ExportResult:
+        """Write the finished trials with a status in ``statuses`` into the trial data set
+        ``out_dir`` (:mod:`bucketfill.core.trials`; created, or appended to: trials already
+        there are kept, so a re-export adds only the new ones).
+
+        A trial is exported when its config holds the data-set manifest (``config["dataset"]``,
+        written by the dig loop), it has a penetration, one depth map after it and after each
+        drag step, one scoop and a final weighing (``data["phase"] == "final"``). Its data-set
+        ``trial_id`` is its log id. Trials whose manifest differs from the first exported one
+        (another rig) or that lack those steps are skipped with the reason. ``trial_ids``
+        restricts the export to those trials (a collector exporting as it goes). Raises
+        :class:`InputError` for a bad status, when nothing can be exported, or when ``out_dir``
+        holds a data set of another manifest (nothing is then written).
+        """
+        if isinstance(statuses, str) or not statuses or \
+                any(st not in FINAL_STATUSES for st in statuses):
+            raise InputError(f"statuses must be a non-empty subset of {FINAL_STATUSES}",
+                             field="status")
+        records: list[TrialRecord] = []
+        skipped: list[tuple[int, str]] = []
+        manifest: dict[str, Any] | None = None
+        wanted = None if trial_ids is None else {int(i) for i in trial_ids}
+        trials = self.trials() if wanted is None else [self.trial(i) for i in sorted(wanted)]
+        for trial in trials:
+            if trial.status not in statuses:
+                continue
+            candidate = trial.config.get("dataset")
+            if not isinstance(candidate, dict):
+                skipped.append((trial.id, "its config holds no data-set manifest"))
+                continue
+            if manifest is None:
+                manifest = candidate
+            elif candidate != manifest:
+                skipped.append((trial.id, "recorded on another rig (its manifest differs)"))
+                continue
+            try:
+                records.append(self._record(trial))
+            except InputError as err:
+                skipped.append((trial.id, err.message))
+        if manifest is None or not records:
+            why = "; ".join(f"trial {i}: {r}" for i, r in skipped[:3])
+            raise InputError(f"no exportable trial with status in {list(statuses)} in "
+                             f"{self.path}" + (f" ({why})" if why else ""), field="log")
+        writer = TrialWriter(out_dir, manifest)
+        done = writer.completed_ids()
+        written = 0
+        for rec in records:
+            if rec.trial_id in done:
+                continue
+            writer.append(rec)
+            written += 1
+        return ExportResult(path=Path(out_dir), written=written,
+                            present=len(records) - written, skipped=skipped)
+
+    def _record(self, trial: TrialRow) -> TrialRecord:
+        """The data-set record of a finished trial; InputError naming what is missing."""
+        maps: list[np.ndarray] = []
+        drags: list[float] = []
+        depth: float | None = None
+        u: list[float] | None = None
+        fill: float | None = None
+        for st in self.iter_steps(trial.id):
+            if st.kind == "penetrate" and st.action:
+                depth = float(st.action[0])
+            elif st.kind == "observe" and st.depth_map is not None:
+                maps.append(st.depth_map.astype(np.float64))
+            elif st.kind == "drag" and st.action:
+                drags.append(float(st.action[0]))
+            elif st.kind == "scoop" and st.action:
+                if u is not None:
+                    raise InputError("more than one scoop", field="steps")
+                u = [float(v) for v in st.action]
+            elif st.kind == "weigh" and (st.data or {}).get("phase") == "final":
+                fill = float(st.data["fill_factor"]) if st.data else None
+        if depth is None or u is None or fill is None:
+            missing = [n for n, v in (("penetration", depth), ("scoop", u),
+                                      ("final weighing", fill)) if v is None]
+            raise InputError(f"no {', no '.join(missing)} step", field="steps")
+        if len(maps) != len(drags) + 1:
+            raise InputError(f"{len(maps)} depth maps for {len(drags)} drag steps (need one "
+                             "after penetrating and one after each drag)", field="steps")
+        plan = trial.config.get("plan") if isinstance(trial.config.get("plan"), dict) else {}
+        seed = plan.get("seed", 0) if isinstance(plan, dict) else 0
+        return TrialRecord(
+            trial_id=trial.id, seed=int(seed) if isinstance(seed, int) and seed >= 0 else 0,
+            drag_depth=depth, drag_lengths=np.asarray(drags, dtype=float),
+            maps=np.stack(maps), u=np.asarray(u, dtype=float), fill_factor=fill,
+            meta={"source": "edge-log", "log": str(self.path), "status": trial.status,
+                  "target": trial.target, "model_name": trial.model_name,
+                  "model_version": trial.model_version, "faults": trial.faults,
+                  "controller": trial.config.get("controller")})
 
     def integrity_ok(self) -> bool:
         """Whether SQLite's ``PRAGMA integrity_check`` passes."""

@@ -1,0 +1,397 @@
+"""``bucketfill-edge``: the edge client's command line (run, collect, export).
+
+- ``run``: closed-loop trials against the model service (``--service URL``), logged to
+  ``--log``; a summary table at the end (fill achieved against target, decisions, faults).
+- ``collect``: random trials for training (no service), logged and/or written as a trial data
+  set (``--out``, the format ``bucketfill train`` reads).
+- ``export``: the finished trials of a log as a trial data set.
+
+Everything is validated before anything moves: backend names, the service URL, the target, the
+log path, then the service is probed (``GET /readyz``) and only then are the devices connected.
+A bad configuration prints ONE line on stderr (``error: ...``) and exits with status 2; a run
+cut short by an aborted trial exits with status 1.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import click
+
+from bucketfill.core.errors import BucketfillError, InputError
+
+ROBOTS = ("sim", "ur10e")
+CAMERAS = ("sim", "realsense", "replay")
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation helpers (all raise InputError with one clear message)
+
+
+def _backend(kind: str, name: str, known: Sequence[str]) -> str:
+    if name not in known:
+        raise InputError(f"unknown {kind} backend {name!r} (known: {', '.join(known)})",
+                         field=kind)
+    return name
+
+
+def _target(value: float) -> float:
+    if not (math.isfinite(value) and 0.0 < value <= 1.5):
+        raise InputError(f"target fill factor must be a fraction in (0, 1.5], got {value:g} "
+                         "(0.65 = 65 %)", field="target")
+    return float(value)
+
+
+def _log_path(path: str, *, must_exist: bool = False) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"trial log {p} is a directory", field="log")
+    if not p.parent.exists():
+        raise InputError(f"directory of trial log {p} does not exist", field="log")
+    if must_exist and not p.is_file():
+        raise InputError(f"trial log {p} does not exist", field="log")
+    return p
+
+
+def _pose(text: str | None) -> Any:
+    if text is None:
+        return None
+    from bucketfill.core.geometry import BucketPose
+
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (2, 3) or not all(math.isfinite(v) for v in parts):
+        raise InputError(f"start pose must be 'x,z' or 'x,z,theta' (m, rad), got {text!r}",
+                         field="start_pose")
+    return BucketPose(parts[0], parts[1], parts[2] if len(parts) == 3 else 0.0)
+
+
+class _Devices:
+    """The robot, the camera and (for the simulator) the rig, built but not connected."""
+
+    def __init__(self, robot_name: str, camera_name: str, seed: int, robot_host: str | None,
+                 replay: str | None) -> None:
+        from bucketfill.client.devices import make_camera, make_robot
+
+        _backend("robot", robot_name, ROBOTS)
+        _backend("camera", camera_name, CAMERAS)
+        if (robot_name == "sim") != (camera_name == "sim"):
+            raise InputError("the sim robot and the sim camera go together (one simulated "
+                             "world): use --robot sim --camera sim", field="camera")
+        self.rig: Any = None
+        if robot_name == "sim":
+            from bucketfill.client.backends.sim import SimRig
+            from bucketfill.client.loop import RigSpec
+
+            self.rig = SimRig(seed=seed)
+            self.spec = RigSpec.from_world_params(self.rig.params)
+            self.robot = make_robot("sim", rig=self.rig)
+            self.camera = make_camera("sim", rig=self.rig)
+        else:
+            from bucketfill.client.loop import RigSpec
+            from bucketfill.sim.params import WorldParams
+
+            if not robot_host:
+                raise InputError("--robot ur10e needs --robot-host (the controller's address)",
+                                 field="robot_host")
+            lab = RigSpec.from_world_params(WorldParams())
+            # the simulator is modelled on the lab rig: its bucket, box and stroke
+            self.spec = RigSpec(bucket=lab.bucket, density=lab.density, stroke=lab.stroke,
+                                drag_step=lab.drag_step, scoop_box=lab.scoop_box,
+                                theta_end=lab.theta_end, spec=lab.spec,
+                                depth_range=lab.depth_range,
+                                world={"rig": "ur10e", "host": robot_host,
+                                       "camera": camera_name})
+            self.robot = make_robot("ur10e", host=robot_host)
+            if camera_name == "replay":
+                if not replay:
+                    raise InputError("--camera replay needs --replay FILE", field="replay")
+                self.camera = make_camera("replay", path=replay, loop=True)
+            else:
+                self.camera = make_camera(camera_name)
+
+    def prepare(self) -> Callable[[Any], None] | None:
+        if self.rig is None:
+            return None
+        rig = self.rig
+
+        def reset(plan: Any) -> None:
+            rig.reset(plan.seed)
+
+        return reset
+
+    def connect(self) -> None:
+        self.camera.connect()
+        self.robot.connect()
+
+    def close(self) -> None:
+        try:
+            self.robot.disconnect()
+        finally:
+            self.camera.disconnect()
+
+
+def _tracer(enabled: bool) -> Callable[[int, int, str], None] | None:
+    if not enabled:
+        return None
+
+    def trace(trial: int, index: int, kind: str) -> None:
+        sys.stderr.write(json.dumps({"trial": trial, "step": index, "kind": kind}) + "\n")
+        sys.stderr.flush()
+
+    return trace
+
+
+# ---------------------------------------------------------------------------------------------
+# Commands
+
+
+@click.group()
+@click.version_option(package_name="bucketfill")
+def edge() -> None:
+    """bucketfill-edge: the excavator's client (camera, arm, service, trial log)."""
+
+
+_common = [
+    click.option("--robot", "robot_name", default="sim", show_default=True,
+                 help=f"Robot backend: {' | '.join(ROBOTS)}."),
+    click.option("--camera", "camera_name", default="sim", show_default=True,
+                 help=f"Camera backend: {' | '.join(CAMERAS)}."),
+    click.option("--robot-host", default=None, help="UR controller address (--robot ur10e)."),
+    click.option("--replay", default=None, help="Recording for --camera replay."),
+    click.option("--start-pose", default=None,
+                 help="x,z[,theta] of the bucket at the start of each trial, its cutting edge "
+                      "on the soil (real arm; the simulator resets itself)."),
+    click.option("--trials", type=int, default=1, show_default=True, help="Number of trials."),
+    click.option("--seed", type=int, default=0, show_default=True,
+                 help="Seed of the trial plans (and the simulated worlds)."),
+    click.option("--progress/--no-progress", default=True, show_default=True,
+                 help="Progress bar on stderr."),
+    click.option("--trace", is_flag=True, help="One JSON line on stderr per committed step."),
+]
+
+
+def _with_common(f: Callable[..., Any]) -> Callable[..., Any]:
+    for opt in reversed(_common):
+        f = opt(f)
+    return f
+
+
+def _count(trials: int, seed: int) -> None:
+    if trials < 0:
+        raise InputError(f"--trials must be >= 0, got {trials}", field="trials")
+    if seed < 0:
+        raise InputError(f"--seed must be >= 0, got {seed}", field="seed")
+
+
+@edge.command("run")
+@click.option("--service", "service_url", required=True, help="Model service base URL.")
+@click.option("--target", type=float, required=True, help="Target fill factor (fraction).")
+@click.option("--log", "log", required=True, help="Trial log (SQLite; created if missing).")
+@click.option("--fallback", default="stop", show_default=True,
+              help="When the service fails: stop (abort safely) | heuristic (finish locally).")
+@click.option("--token", default=None, envvar="BUCKETFILL_TOKEN",
+              help="Bearer token of the service (env BUCKETFILL_TOKEN).")
+@click.option("--model", "model_name", default=None, help="Bundle-set name on the service.")
+@click.option("--depth", type=float, default=0.03, show_default=True,
+              help="Penetration depth (m) of every trial.")
+@click.option("--random-depth", is_flag=True, help="Draw each trial's depth in --depth-range.")
+@click.option("--depth-range", type=(float, float), default=(0.005, 0.05), show_default=True,
+              help="Range (m) of --random-depth.")
+@click.option("--samples", type=int, default=None, help="Importance samples per drag option.")
+@click.option("--deadline", type=float, default=30.0, show_default=True,
+              help="Deadline of each service call (s), retries included.")
+@_with_common
+def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str | None,
+            model_name: str | None, depth: float, random_depth: bool,
+            depth_range: tuple[float, float], samples: int | None, deadline: float,
+            robot_name: str, camera_name: str, robot_host: str | None, replay: str | None,
+            start_pose: str | None, trials: int, seed: int, progress: bool,
+            trace: bool) -> None:
+    """Closed-loop trials: observe, ask the service, drag or scoop, weigh, log."""
+    from bucketfill.client.loop import (
+        FALLBACKS,
+        DigLoop,
+        LoopSettings,
+        ServiceController,
+        make_plans,
+        summary_table,
+    )
+    from bucketfill.client.service_client import ServiceClient, ServiceClientSettings
+    from bucketfill.client.store import TrialStore
+
+    # 1. validate everything that needs no I/O
+    _target(target)
+    _count(trials, seed)
+    if fallback not in FALLBACKS:
+        raise InputError(f"--fallback must be one of {', '.join(FALLBACKS)}, got {fallback!r}",
+                         field="fallback")
+    if not (math.isfinite(deadline) and deadline > 0):
+        raise InputError(f"--deadline must be > 0 s, got {deadline:g}", field="deadline")
+    client_settings = ServiceClientSettings(deadline_s=deadline,
+                                            read_timeout_s=min(15.0, deadline))
+    client = ServiceClient(service_url, token=token, model=model_name, settings=client_settings)
+    log_path = _log_path(log)
+    devices = _Devices(robot_name, camera_name, seed, robot_host, replay)
+    pose = _pose(start_pose)
+    if robot_name == "ur10e" and pose is None:
+        raise InputError("--robot ur10e needs --start-pose x,z[,theta]", field="start_pose")
+    plans = make_plans(devices.spec, target, trials, depth=None if random_depth else depth,
+                       depth_range=depth_range if random_depth else None, seed=seed)
+    # 2. the service must answer before anything moves
+    client.probe()
+    # 3. devices, log, run
+    with TrialStore(log_path) as store:
+        store.close_interrupted()
+        devices.connect()
+        try:
+            loop = DigLoop(devices.robot, devices.camera, store,
+                           ServiceController(client, samples=samples), devices.spec,
+                           fallback=fallback, settings=LoopSettings(service_deadline_s=deadline),
+                           prepare_trial=devices.prepare(), on_step=_tracer(trace),
+                           run_config={"command": "run", "service": client.base_url,
+                                       "seed": seed},
+                           run_seed=seed, start_pose=pose)
+            outcomes = loop.run(plans, progress=progress, desc=f"target {target:g}")
+        finally:
+            devices.close()
+            client.close()
+    click.echo(summary_table(outcomes))
+    if len(outcomes) < len(plans) or any(o.status == "aborted" for o in outcomes):
+        click.echo(f"run cut short: {sum(o.status != 'aborted' for o in outcomes)} of "
+                   f"{len(plans)} trials finished", err=True)
+        raise SystemExit(1)
+
+
+@edge.command("collect")
+@click.option("--log", "log", default=None, help="Trial log (SQLite) to write.")
+@click.option("--out", "out", default=None, help="Trial data set folder to write.")
+@click.option("--depth-range", type=(float, float), default=(0.005, 0.05), show_default=True,
+              help="Uniform penetration depth range (m).")
+@click.option("--min-steps", type=int, default=0, show_default=True)
+@click.option("--max-steps", type=int, default=None, help="Default: as the stroke allows.")
+@_with_common
+def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, float],
+                min_steps: int, max_steps: int | None, robot_name: str, camera_name: str,
+                robot_host: str | None, replay: str | None, start_pose: str | None,
+                trials: int, seed: int, progress: bool, trace: bool) -> None:
+    """Random trials for training (random depth, drag steps and scoop), no service."""
+    from bucketfill.client.loop import DigLoop, RandomController, make_plans, summary_table
+    from bucketfill.client.store import TrialStore
+
+    if log is None and out is None:
+        raise InputError("give --log PATH and/or --out DIR", field="out")
+    _count(trials, seed)
+    devices = _Devices(robot_name, camera_name, seed, robot_host, replay)
+    pose = _pose(start_pose)
+    if robot_name == "ur10e" and pose is None:
+        raise InputError("--robot ur10e needs --start-pose x,z[,theta]", field="start_pose")
+    controller = RandomController(devices.spec, min_steps=min_steps, max_steps=max_steps)
+    plans = make_plans(devices.spec, 0.5, trials, depth_range=depth_range, seed=seed)
+    if out is not None:
+        from bucketfill.core.trials import TrialWriter
+
+        TrialWriter(out, devices.spec.manifest(seed))  # refuses another data set up front
+    tmp = None
+    if log is None:
+        tmp = tempfile.TemporaryDirectory(prefix="bucketfill-collect-")
+        log_path = Path(tmp.name) / "trials.sqlite"
+    else:
+        log_path = _log_path(log)
+    written = 0
+    try:
+        with TrialStore(log_path) as store:
+            store.close_interrupted()
+
+            def exported(outcome_tid: int) -> None:
+                nonlocal written
+                if out is not None:
+                    written += store.export(out, trial_ids=[outcome_tid]).written
+
+            devices.connect()
+            try:
+                loop = DigLoop(devices.robot, devices.camera, store, controller, devices.spec,
+                               prepare_trial=devices.prepare(), on_step=_tracer(trace),
+                               run_config={"command": "collect", "seed": seed}, run_seed=seed,
+                               start_pose=pose)
+                outcomes = []
+                for plan in plans:
+                    outcome = loop.run([plan], progress=False)[0]
+                    outcomes.append(outcome)
+                    if outcome.status != "aborted":
+                        exported(outcome.trial_id)
+                    if progress:
+                        click.echo(f"collect: {len(outcomes)}/{len(plans)} trials, last fill "
+                                   f"{outcome.fill_factor}", err=True)
+                    if outcome.status == "aborted":
+                        break
+            finally:
+                devices.close()
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    fills = [o.fill_factor for o in outcomes if o.fill_factor is not None]
+    click.echo(f"{len(fills)} trials collected" + (f", {written} written to {out}" if out
+                                                    else "") + (f", log {log}" if log else ""))
+    if fills:
+        click.echo(f"fill factor: mean {sum(fills) / len(fills):.3f}, range "
+                   f"[{min(fills):.3f}, {max(fills):.3f}]")
+    if any(o.status == "aborted" for o in outcomes):
+        click.echo(summary_table(outcomes), err=True)
+        raise SystemExit(1)
+
+
+@edge.command("export")
+@click.option("--log", "log", required=True, help="Trial log (SQLite).")
+@click.option("--out", "out", required=True, help="Trial data set folder (created/appended).")
+@click.option("--status", "statuses", default="ok,degraded", show_default=True,
+              help="Comma-separated trial statuses to export.")
+def export_cmd(log: str, out: str, statuses: str) -> None:
+    """Write the finished trials of a log as a training data set (bucketfill train --data)."""
+    from bucketfill.client.store import TrialStore
+
+    path = _log_path(log, must_exist=True)
+    wanted = tuple(s.strip() for s in statuses.split(",") if s.strip())
+    with TrialStore(path) as store:
+        res = store.export(out, statuses=wanted)
+    click.echo(f"{res.written} trials written to {res.path}, {res.present} already there, "
+               f"{len(res.skipped)} skipped")
+    for tid, why in res.skipped:
+        click.echo(f"  skipped trial {tid}: {why}", err=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: bucketfill errors and usage errors become one line on stderr, exit 2."""
+    try:
+        edge.main(args=argv, prog_name="bucketfill-edge", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        return int(exc.exit_code)
+    except click.Abort:
+        click.echo("aborted", err=True)
+        return 130
+    except click.UsageError as exc:
+        click.echo(f"error: {exc.format_message()}", err=True)
+        return 2
+    except click.ClickException as exc:
+        click.echo(f"error: {exc.format_message()}", err=True)
+        return exc.exit_code
+    except BucketfillError as exc:
+        where = f" ({exc.field})" if exc.field else ""
+        text = " ".join(str(exc.message).split())
+        click.echo(f"error{where}: {text}", err=True)
+        return 2
+    except SystemExit as exc:
+        return int(exc.code) if isinstance(exc.code, int) else 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

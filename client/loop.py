@@ -1,0 +1,734 @@
+"""The dig loop of the edge client: one excavation trial after another, logged step by step.
+
+One trial (METHOD.md §1, §3)::
+
+    tare (empty bucket in the air) → penetrate to the trial's depth →
+    repeat { observe (camera.capture → perception.depth_map at the bucket pose)
+             → decide (scoop now, or drag one step) → drag one step }
+    → scoop (the decision's action, or an optimal scoop when the stroke is spent)
+    → weigh → end the trial with the measured fill factor.
+
+Every step is committed to the :class:`~bucketfill.client.store.TrialStore` as it completes
+(kinds ``weigh`` (tare), ``penetrate``, ``observe``, ``decide``, ``drag``, ``scoop``, ``weigh``),
+so a crash loses at most the step in flight.
+
+Who decides is a :class:`Controller`: :class:`ServiceController` asks the model service
+(``decide-transition`` with the depth map, which the service encodes; ``optimise-scoop`` when no
+drag is left), :class:`HeuristicController` runs the volume-swept heuristic of Singh & Simmons
+locally (:class:`bucketfill.models.heuristic.SweptVolumeHeuristic`), :class:`RandomController`
+draws random trials for training data.
+
+Safety and faults:
+
+- The HTTP calls happen while the arm is at rest between motions (never inside the scoop's
+  real-time stream), each with a deadline (:attr:`LoopSettings.service_deadline_s`).
+- When the service fails (unreachable, slow, refusing, off-contract) the configured fallback takes
+  over: ``"stop"`` stops the arm and aborts the trial (status ``aborted``) and the run;
+  ``"heuristic"`` stops the arm, then finishes the trial with the local heuristic (status
+  ``degraded``). Either way the fault is logged on the trial. Later trials of the run probe the
+  service first and use it again once it is back (else, with ``"heuristic"``, they run degraded).
+- Any other error (a robot fault, a perception failure) stops the arm, logs the fault, aborts the
+  trial and ends the run. The arm is never left moving: every error path calls ``robot.stop()``.
+
+Units: metres, radians, kilograms; fill factor as a fraction.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from bucketfill.client.devices import Camera, Robot, check_pose
+from bucketfill.client.perception import depth_map
+from bucketfill.client.service_client import ServiceClient, ServiceUnavailable
+from bucketfill.client.store import TrialStore
+from bucketfill.core.errors import BucketfillError, InputError, ServiceError
+from bucketfill.core.geometry import BucketGeometry, BucketPose, DepthMapSpec, scoop_trajectory
+from bucketfill.core.trials import make_manifest
+
+Fallback = Literal["stop", "heuristic"]
+FALLBACKS: tuple[str, ...] = ("stop", "heuristic")
+
+
+# ---------------------------------------------------------------------------------------------
+# What the loop knows about the rig
+
+
+@dataclass(frozen=True)
+class RigSpec:
+    """The rig as the loop (and the trial data set) needs it.
+
+    - ``bucket``: the bucket geometry (struck capacity for the fill factor, the heuristic's
+      sweep); ``density``: bulk density of the soil (kg/m^3).
+    - ``stroke``: how far the bucket may drag after penetrating (m), L of METHOD [2.1];
+      ``drag_step``: the drag step d (m).
+    - ``scoop_box``: (3, 2) min/max of the scoop action u (m).
+    - ``theta_start``, ``theta_end``: bucket rotation at the start and end of a scoop (rad).
+    - ``spec``: the depth-map grid (must be the one the served models were trained on).
+    - ``depth_range``: allowed penetration depths (m).
+    - ``world``: a JSON description of the rig for the data-set manifest (world parameters of
+      the simulator, or notes on the lab rig).
+    """
+
+    bucket: BucketGeometry
+    density: float
+    stroke: float
+    drag_step: float
+    scoop_box: tuple[tuple[float, float], ...]
+    theta_end: float
+    spec: DepthMapSpec = field(default_factory=DepthMapSpec)
+    theta_start: float = 0.0
+    depth_range: tuple[float, float] = (0.005, 0.06)
+    world: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.bucket, BucketGeometry):
+            raise InputError("bucket must be a BucketGeometry", field="bucket")
+        if not isinstance(self.spec, DepthMapSpec):
+            raise InputError("spec must be a DepthMapSpec", field="spec")
+        for name in ("density", "stroke", "drag_step"):
+            v = getattr(self, name)
+            if not _is_number(v) or v <= 0:
+                raise InputError(f"{name} must be a finite number > 0, got {v!r}", field=name)
+        if self.drag_step > self.stroke:
+            raise InputError("drag_step must not exceed the stroke", field="drag_step")
+        box = np.asarray(self.scoop_box, dtype=float)
+        if box.shape != (3, 2) or not np.all(np.isfinite(box)) or np.any(box[:, 0] > box[:, 1]):
+            raise InputError("scoop_box must be (3, 2) finite [min, max] rows", field="scoop_box")
+        object.__setattr__(self, "scoop_box", tuple(tuple(float(v) for v in r) for r in box))
+        for name in ("theta_start", "theta_end"):
+            if not _is_number(getattr(self, name)):
+                raise InputError(f"{name} must be a finite number (rad)", field=name)
+        lo, hi = (float(v) for v in self.depth_range)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+            raise InputError("depth_range must be [min, max] with 0 <= min < max (m)",
+                             field="depth_range")
+        object.__setattr__(self, "depth_range", (lo, hi))
+
+    @property
+    def scoop_box_array(self) -> np.ndarray:
+        """The scoop-action box (3, 2) (m)."""
+        return np.asarray(self.scoop_box, dtype=float)
+
+    @property
+    def mass_per_fill(self) -> float:
+        """Soil mass (kg) of a fill factor of 1 (struck capacity times density)."""
+        return self.bucket.struck_capacity * self.density
+
+    @property
+    def max_drag_steps(self) -> int:
+        """How many drag steps of ``drag_step`` fit the stroke."""
+        return math.floor(self.stroke / self.drag_step + 1e-9)
+
+    @classmethod
+    def from_world_params(cls, params: Any, spec: DepthMapSpec | None = None) -> RigSpec:
+        """The rig of a simulated world (:class:`bucketfill.sim.WorldParams`)."""
+        return cls(bucket=params.bucket, density=float(params.density),
+                   stroke=float(params.stroke), drag_step=float(params.drag_step),
+                   scoop_box=tuple(tuple(r) for r in params.scoop_box_array.tolist()),
+                   theta_end=float(params.theta_end), spec=spec or DepthMapSpec(),
+                   depth_range=(float(params.depth_min), float(params.depth_max)),
+                   world=params.to_dict())
+
+    def manifest(self, seed: int | None) -> dict[str, Any]:
+        """The trial data-set manifest (:func:`bucketfill.core.trials.make_manifest`)."""
+        return make_manifest(world=self.world, scoop_box=self.scoop_box_array,
+                             drag_step=self.drag_step, depth_map=self.spec.to_dict(),
+                             bucket=self.bucket.to_dict(), seed=seed)
+
+
+def _is_number(v: Any) -> bool:
+    return (not isinstance(v, bool) and isinstance(v, int | float | np.floating | np.integer)
+            and math.isfinite(float(v)))
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """Numerical settings of the loop.
+
+    - ``scoop_samples``: samples of the scoop parabola handed to the robot.
+    - ``scoop_duration_s``: duration of the scoop (s).
+    - ``service_deadline_s``: deadline of each service call (s), retries included.
+    - ``reprobe_s``: how long a later trial waits for a service that failed earlier (s).
+    - ``stroke_tolerance``: drag left below ``drag_step - stroke_tolerance`` (m) counts as spent.
+    - ``box_tolerance``: an action this far (m) outside the scoop box is clipped onto it (round-off
+      of the optimiser); farther outside it is refused.
+    """
+
+    scoop_samples: int = 50
+    scoop_duration_s: float = 3.0
+    service_deadline_s: float = 30.0
+    reprobe_s: float = 2.0
+    stroke_tolerance: float = 1e-6
+    box_tolerance: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if isinstance(self.scoop_samples, bool) or not isinstance(self.scoop_samples, int) \
+                or self.scoop_samples < 2:
+            raise InputError("scoop_samples must be an integer >= 2", field="scoop_samples")
+        for name in ("scoop_duration_s", "service_deadline_s", "reprobe_s"):
+            v = getattr(self, name)
+            if not _is_number(v) or v <= 0:
+                raise InputError(f"{name} must be a finite number > 0 (s)", field=name)
+        for name in ("stroke_tolerance", "box_tolerance"):
+            v = getattr(self, name)
+            if not _is_number(v) or v < 0:
+                raise InputError(f"{name} must be a finite number >= 0 (m)", field=name)
+
+
+@dataclass(frozen=True)
+class TrialPlan:
+    """One trial to run: the target fill factor (fraction), penetration depth (m), and the
+    trial's seed (used by the simulator's reset and the random controller)."""
+
+    target: float
+    depth: float
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not _is_number(self.target) or not 0.0 < float(self.target) <= 1.5:
+            raise InputError(f"target fill factor must be in (0, 1.5], got {self.target!r}",
+                             field="target")
+        if not _is_number(self.depth) or self.depth < 0:
+            raise InputError(f"penetration depth must be a number >= 0 (m), got {self.depth!r}",
+                             field="depth")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) \
+                or self.seed < 0:
+            raise InputError(f"seed must be a non-negative integer, got {self.seed!r}",
+                             field="seed")
+
+
+def make_plans(rig: RigSpec, target: float, trials: int, *, depth: float | None = None,
+               depth_range: tuple[float, float] | None = None,
+               seed: int = 0) -> list[TrialPlan]:
+    """``trials`` plans at ``target``: depth ``depth`` (m) for all, or (``None``) drawn uniformly
+    in ``depth_range`` (default the rig's whole depth range); seeds drawn from ``seed``. Raises
+    :class:`InputError`."""
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 0:
+        raise InputError(f"trials must be a non-negative integer, got {trials!r}",
+                         field="trials")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f"seed must be a non-negative integer, got {seed!r}", field="seed")
+    if depth is not None:
+        lo, hi = rig.depth_range
+        if not _is_number(depth) or not lo <= depth <= hi:
+            raise InputError(f"penetration depth must be in [{lo}, {hi}] m, got {depth!r}",
+                             field="depth")
+    rlo, rhi = rig.depth_range if depth_range is None else depth_range
+    if not (_is_number(rlo) and _is_number(rhi) and rig.depth_range[0] <= rlo < rhi
+            <= rig.depth_range[1]):
+        raise InputError(f"depth range must lie in [{rig.depth_range[0]}, {rig.depth_range[1]}]"
+                         f" m with min < max, got {depth_range!r}", field="depth_range")
+    if not _is_number(target) or not 0.0 < float(target) <= 1.5:
+        raise InputError(f"target fill factor must be in (0, 1.5], got {target!r}",
+                         field="target")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED]))
+    plans = []
+    for _ in range(trials):
+        d = float(rng.uniform(rlo, rhi)) if depth is None else float(depth)
+        plans.append(TrialPlan(target=float(target), depth=d,
+                               seed=int(rng.integers(0, 2**62))))
+    return plans
+
+
+# ---------------------------------------------------------------------------------------------
+# Controllers
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What a controller decided: ``"scoop"`` with ``action`` (3,) (m), or ``"drag"`` by
+    ``drag_step`` (m) (``action`` is then the best scoop now); ``log`` is its JSON record
+    (costs, model version, the controller's name)."""
+
+    decision: str
+    action: np.ndarray
+    drag_step: float
+    log: dict[str, Any]
+
+
+class Controller(Protocol):
+    """Decides scoop-or-drag from a depth map, and the scoop."""
+
+    name: str
+    model_name: str | None
+    model_version: str | None
+
+    def begin_trial(self, plan: TrialPlan) -> None:
+        """Called before each trial."""
+
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+        """Scoop now or drag one step, from the depth map (H, W) (m)."""
+
+    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+        """The scoop to run now (no drag left)."""
+
+
+class ServiceController:
+    """Asks the model service: ``decide-transition`` (sending the depth map) and
+    ``optimise-scoop``. Raises :class:`~bucketfill.core.errors.ServiceError` on failure."""
+
+    name = "vhgpr"
+
+    def __init__(self, client: ServiceClient, *, samples: int | None = None,
+                 deadline_s: float | None = None) -> None:
+        self.client = client
+        self.samples = samples
+        self.deadline_s = deadline_s
+        self.model_name: str | None = client.model
+        self.model_version: str | None = None
+
+    def begin_trial(self, plan: TrialPlan) -> None:
+        return None
+
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+        ans = self.client.decide_transition(depth_map=depth_map, target_fill=target,
+                                            remaining_stroke=remaining_stroke,
+                                            samples=self.samples, deadline_s=self.deadline_s)
+        self.model_version = ans.model_version
+        log = {"controller": self.name, "endpoint": "decide-transition", **ans.to_log(),
+               "latency_s": self.client.last_latency_s}
+        return Decision(ans.decision, ans.action, ans.drag_step, log)
+
+    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+        ans = self.client.optimise_scoop(depth_map=depth_map, target_fill=target,
+                                         deadline_s=self.deadline_s)
+        self.model_version = ans.model_version
+        log = {"controller": self.name, "endpoint": "optimise-scoop", "decision": "scoop",
+               **ans.to_log(), "latency_s": self.client.last_latency_s}
+        return Decision("scoop", ans.action, 0.0, log)
+
+
+class HeuristicController:
+    """The volume-swept heuristic (Singh & Simmons), run locally: scoop once some scoop is
+    predicted within its tolerance of the target, else drag one step
+    (:meth:`SweptVolumeHeuristic.decide`)."""
+
+    name = "heuristic"
+    model_name: str | None = None
+    model_version: str | None = None
+
+    def __init__(self, rig: RigSpec, settings: Any = None) -> None:
+        from bucketfill.models.heuristic import SweptVolumeHeuristic
+
+        self.rig = rig
+        self.heuristic = SweptVolumeHeuristic(rig.bucket, rig.spec, rig.theta_end,
+                                              theta_start=rig.theta_start, settings=settings)
+
+    def begin_trial(self, plan: TrialPlan) -> None:
+        return None
+
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+        t0 = time.monotonic()
+        decision, best = self.heuristic.decide(depth_map, target, remaining_stroke,
+                                               self.rig.drag_step, self.rig.scoop_box_array)
+        log = {"controller": self.name, "decision": decision,
+               "action": np.asarray(best.action).tolist(), "predicted_fill": best.mean,
+               "scoop_cost": best.cost, "status": best.status, "drag_step": self.rig.drag_step,
+               "latency_s": time.monotonic() - t0}
+        return Decision(decision, np.asarray(best.action, dtype=float), self.rig.drag_step, log)
+
+    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+        t0 = time.monotonic()
+        best = self.heuristic.optimise_scoop(depth_map, target, self.rig.scoop_box_array)[0]
+        log = {"controller": self.name, "decision": "scoop",
+               "action": np.asarray(best.action).tolist(), "predicted_fill": best.mean,
+               "scoop_cost": best.cost, "status": best.status,
+               "latency_s": time.monotonic() - t0}
+        return Decision("scoop", np.asarray(best.action, dtype=float), 0.0, log)
+
+
+class RandomController:
+    """Random trials for training data (as the seed collected them): per trial, a number of drag
+    steps uniform in ``[min_steps, max_steps]`` (default: as many as the stroke allows) and a
+    scoop action uniform in the box, drawn from the trial's seed."""
+
+    name = "random"
+    model_name: str | None = None
+    model_version: str | None = None
+
+    def __init__(self, rig: RigSpec, *, min_steps: int = 0, max_steps: int | None = None) -> None:
+        hi = rig.max_drag_steps if max_steps is None else max_steps
+        if isinstance(min_steps, bool) or not isinstance(min_steps, int) or not \
+                0 <= min_steps <= hi <= rig.max_drag_steps:
+            raise InputError(f"need 0 <= min_steps <= max_steps <= {rig.max_drag_steps}",
+                             field="max_steps")
+        self.rig = rig
+        self.min_steps = min_steps
+        self.max_steps = hi
+        self._steps = 0
+        self._done = 0
+        self._u = np.zeros(3)
+
+    def begin_trial(self, plan: TrialPlan) -> None:
+        rng = np.random.default_rng(np.random.SeedSequence([plan.seed, 0xC011EC7]))
+        self._steps = int(rng.integers(self.min_steps, self.max_steps + 1))
+        box = self.rig.scoop_box_array
+        self._u = rng.uniform(box[:, 0], box[:, 1])
+        self._done = 0
+
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+        if self._done < self._steps:
+            self._done += 1
+            return Decision("drag", self._u, self.rig.drag_step,
+                            {"controller": self.name, "decision": "drag",
+                             "planned_steps": self._steps})
+        return self.scoop(depth_map, target)
+
+    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+        return Decision("scoop", self._u.copy(), 0.0,
+                        {"controller": self.name, "decision": "scoop",
+                         "action": self._u.tolist(), "planned_steps": self._steps})
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    """What one trial did: its log id, target and measured fill (fractions; ``None`` when
+    aborted), status (``ok | degraded | aborted``), drag steps, decisions asked, the controller
+    that chose the scoop, the faults, and the wall time (s)."""
+
+    trial_id: int
+    target: float
+    status: str
+    fill_factor: float | None
+    drags: int
+    decisions: int
+    controller: str
+    faults: list[str]
+    elapsed_s: float
+    depth: float
+
+
+class _Abort(Exception):
+    """Internal: the trial is aborted (the fault is already logged)."""
+
+
+StepHook = Callable[[int, int, str], None]
+
+
+class DigLoop:
+    """Runs trials on ``robot`` and ``camera`` (connected), deciding with ``controller`` and
+    logging to ``store``.
+
+    ``fallback``: ``"stop"`` or ``"heuristic"`` (see the module docstring). ``prepare_trial``:
+    called with each plan before its trial (the simulator resets its world there; on the rig it
+    may wait for the operator). ``on_step(trial_id, index, kind)``: called after each step is
+    committed. ``run_config``: extra JSON stored in every trial's config (the command line);
+    ``run_seed``: the seed recorded in the data-set manifest. ``start_pose``: where the bucket
+    goes (``robot.move_to``) at the start of every trial, its cutting edge on the soil surface
+    (the real rig; the simulator's reset puts the bucket at its start pose itself).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        camera: Camera,
+        store: TrialStore,
+        controller: Controller,
+        rig: RigSpec,
+        *,
+        fallback: str = "stop",
+        settings: LoopSettings | None = None,
+        prepare_trial: Callable[[TrialPlan], None] | None = None,
+        on_step: StepHook | None = None,
+        run_config: dict[str, Any] | None = None,
+        run_seed: int | None = None,
+        start_pose: BucketPose | None = None,
+    ) -> None:
+        if fallback not in FALLBACKS:
+            raise InputError(f"fallback must be one of {FALLBACKS}, got {fallback!r}",
+                             field="fallback")
+        if not isinstance(rig, RigSpec):
+            raise InputError("rig must be a RigSpec", field="rig")
+        self.robot = robot
+        self.camera = camera
+        self.store = store
+        self.primary = controller
+        self.rig = rig
+        self.fallback = fallback
+        self.settings = settings or LoopSettings()
+        self.prepare_trial = prepare_trial
+        self.on_step = on_step
+        self.run_config = dict(run_config or {})
+        self.run_seed = run_seed
+        self.start_pose = None if start_pose is None else check_pose(start_pose, "start_pose")
+        self._heuristic: HeuristicController | None = None
+        self._service_failed = False
+
+    # -- helpers ----------------------------------------------------------------------------
+
+    def _fallback_controller(self) -> HeuristicController:
+        if self._heuristic is None:
+            self._heuristic = HeuristicController(self.rig)
+        return self._heuristic
+
+    def _step(self, tid: int, kind: str, t0: float, **kw: Any) -> None:
+        idx = self.store.add_step(tid, kind, started_at=t0,
+                                  duration_s=max(0.0, time.time() - t0), **kw)
+        if self.on_step is not None:
+            self.on_step(tid, idx, kind)
+
+    def _service_back(self) -> bool:
+        """After an earlier service failure: is the service ready again?"""
+        client = getattr(self.primary, "client", None)
+        if not isinstance(client, ServiceClient):
+            return True
+        try:
+            client.probe(timeout_s=self.settings.reprobe_s)
+        except ServiceError:
+            return False
+        return True
+
+    def _config(self, plan: TrialPlan) -> dict[str, Any]:
+        return {
+            **self.run_config,
+            "plan": {"target": plan.target, "depth": plan.depth, "seed": plan.seed},
+            "controller": self.primary.name,
+            "fallback": self.fallback,
+            "robot": self.robot.name,
+            "camera": self.camera.name,
+            "settings": {k: getattr(self.settings, k) for k in
+                         self.settings.__dataclass_fields__},
+            "dataset": self.rig.manifest(self.run_seed),
+        }
+
+    # -- one trial --------------------------------------------------------------------------
+
+    def run_trial(self, plan: TrialPlan) -> TrialOutcome:
+        """Run one trial (see the module docstring) and return its outcome.
+
+        Faults of bucketfill's own kinds end the trial (logged, arm stopped) and come back in
+        the outcome. Raises :class:`ServiceUnavailable` before starting when the service failed
+        earlier, is still down and the fallback is ``"stop"``; anything else (a bug, Ctrl-C) is
+        re-raised after the arm is stopped and the trial is logged as aborted."""
+        if not isinstance(plan, TrialPlan):
+            raise InputError("plan must be a TrialPlan", field="plan")
+        lo, hi = self.rig.depth_range
+        if not lo <= plan.depth <= hi:
+            raise InputError(f"penetration depth {plan.depth} m outside [{lo}, {hi}] m",
+                             field="depth")
+        if self.prepare_trial is not None:
+            self.prepare_trial(plan)
+        controller: Controller = self.primary
+        faults: list[str] = []
+        degraded = False
+        if self._service_failed and isinstance(self.primary, ServiceController):
+            if self._service_back():
+                self._service_failed = False
+            elif self.fallback == "heuristic":
+                controller = self._fallback_controller()
+                degraded = True
+                faults.append("service still unavailable at the start of the trial: "
+                              "heuristic fallback from the start")
+            else:
+                raise ServiceUnavailable("the service is still unavailable; fallback 'stop' "
+                                         "ends the run")
+        controller.begin_trial(plan)
+        t_start = time.monotonic()
+        tid = self.store.begin_trial(config=self._config(plan), target=plan.target,
+                                     model_name=self.primary.model_name,
+                                     model_version=self.primary.model_version)
+        for f in faults:
+            self.store.add_fault(tid, f)
+        drags = 0
+        decisions = 0
+        dragged = 0.0
+        fill: float | None = None
+        finished = False
+        chosen_by = controller.name
+        try:
+            t0 = time.time()
+            if self.start_pose is not None:
+                self.robot.move_to(self.start_pose)
+            self.robot.tare()
+            self._step(tid, "weigh", t0, data={"phase": "tare",
+                                               "pose": self.robot.bucket_pose().as_array()})
+            t0 = time.time()
+            self.robot.penetrate(plan.depth)
+            self._step(tid, "penetrate", t0, action=[plan.depth],
+                       data={"pose": self.robot.bucket_pose().as_array()})
+            while True:
+                t0 = time.time()
+                capture = self.camera.capture()
+                pose = self.robot.bucket_pose()
+                dm = depth_map(capture.points, pose, self.rig.spec)
+                self._step(tid, "observe", t0, depth_map=dm,
+                           data={"pose": pose.as_array(), "points": len(capture.points)})
+                remaining = max(0.0, self.rig.stroke - dragged)
+                spent = remaining < self.rig.drag_step - self.settings.stroke_tolerance
+                t0 = time.time()
+                while True:
+                    try:
+                        dec = (controller.scoop(dm, plan.target) if spent else
+                               controller.decide(dm, plan.target, remaining))
+                        break
+                    except ServiceError as err:
+                        self.robot.stop()
+                        self._service_failed = True
+                        msg = f"service failed ({type(err).__name__}): {err.message}"
+                        if self.fallback == "stop":
+                            self.store.add_fault(tid, f"{msg}; fallback stop: arm stopped, "
+                                                 "trial aborted")
+                            faults.append(msg)
+                            raise _Abort(msg) from None
+                        self.store.add_fault(tid, f"{msg}; fallback heuristic: arm stopped, "
+                                             "trial finished by the heuristic")
+                        faults.append(msg)
+                        controller = self._fallback_controller()
+                        degraded = True
+                decisions += 1
+                self._step(tid, "decide", t0, decision={**dec.log, "remaining_stroke": remaining,
+                                                        "spent": spent})
+                if dec.decision == "scoop" or spent:
+                    chosen_by = controller.name
+                    break
+                step = min(float(dec.drag_step), remaining)
+                if not step > 0:
+                    raise InputError(f"controller asked for a drag of {dec.drag_step!r} m",
+                                     field="drag_step")
+                t0 = time.time()
+                self.robot.drag(step)
+                dragged += step
+                drags += 1
+                self._step(tid, "drag", t0, action=[step])
+            u = self._in_box(dec.action)
+            t0 = time.time()
+            pose = self.robot.bucket_pose()
+            traj = scoop_trajectory(u, (pose.x, pose.z), pose.theta, self.rig.theta_end,
+                                    n=self.settings.scoop_samples)
+            report = self.robot.scoop(traj, self.settings.scoop_duration_s)
+            self._step(tid, "scoop", t0, action=u,
+                       data={"samples": report.samples, "clamped": report.clamped,
+                             "duration_s": report.duration_s, "elapsed_s": report.elapsed_s,
+                             "controller": chosen_by})
+            t0 = time.time()
+            mass = float(self.robot.weigh())
+            raw_fill = mass / self.rig.mass_per_fill
+            fill = max(0.0, raw_fill)
+            self._step(tid, "weigh", t0, data={"phase": "final", "mass_kg": mass,
+                                               "fill_factor": raw_fill})
+            status = "degraded" if degraded else "ok"
+            self.store.end_trial(tid, status, fill_factor=fill)
+            finished = True
+        except _Abort:
+            status = "aborted"
+        except BucketfillError as err:
+            status = "aborted"
+            msg = f"{type(err).__name__}: {err.message}"
+            faults.append(msg)
+            self._safe_stop()
+            self.store.add_fault(tid, f"{msg}; arm stopped, trial aborted")
+        except BaseException as err:
+            self._safe_stop()
+            try:
+                self.store.end_trial(tid, "aborted",
+                                     faults=[f"interrupted: {type(err).__name__}: {err}"[:500]])
+            finally:
+                finished = True
+            raise
+        finally:
+            if not finished:
+                self._safe_stop()
+                self.store.end_trial(tid, "aborted")
+        return TrialOutcome(trial_id=tid, target=plan.target, status=status,
+                            fill_factor=fill if status != "aborted" else None, drags=drags,
+                            decisions=decisions, controller=chosen_by, faults=faults,
+                            elapsed_s=time.monotonic() - t_start, depth=plan.depth)
+
+    def _safe_stop(self) -> None:
+        try:
+            self.robot.stop()
+        except Exception:  # stop is best effort on a failed arm; the fault is logged already
+            pass
+
+    def _in_box(self, action: Any) -> np.ndarray:
+        u = np.asarray(action, dtype=float).reshape(-1)
+        box = self.rig.scoop_box_array
+        tol = self.settings.box_tolerance
+        if u.shape != (3,) or not np.all(np.isfinite(u)) or np.any(u < box[:, 0] - tol) \
+                or np.any(u > box[:, 1] + tol):
+            raise InputError(f"scoop action {u.tolist()} is outside the rig's box "
+                             f"{box.tolist()}", field="action")
+        return np.clip(u, box[:, 0], box[:, 1])
+
+    # -- a run ------------------------------------------------------------------------------
+
+    def run(self, plans: Sequence[TrialPlan], *, progress: bool = False,
+            desc: str = "trials") -> list[TrialOutcome]:
+        """Run ``plans`` in order; stop after an aborted trial (the arm or the service needs
+        attention). ``progress`` shows a tqdm bar on stderr."""
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(plans), unit="trial", desc=desc)
+        out: list[TrialOutcome] = []
+        try:
+            for plan in plans:
+                try:
+                    outcome = self.run_trial(plan)
+                except ServiceUnavailable:
+                    break
+                out.append(outcome)
+                if bar is not None:
+                    bar.update(1)
+                    if outcome.fill_factor is not None:
+                        bar.set_postfix(fill=f"{outcome.fill_factor:.3f}", status=outcome.status)
+                if outcome.status == "aborted":
+                    break
+        finally:
+            if bar is not None:
+                bar.close()
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Summary
+
+
+def summary_rows(outcomes: Sequence[TrialOutcome]) -> list[dict[str, Any]]:
+    """One row per target: trials, ok/degraded/aborted counts, mean / std / RMSE of the fill
+    factor against the target (fractions), mean drag steps and decisions, faults."""
+    rows = []
+    for target in sorted({o.target for o in outcomes}):
+        group = [o for o in outcomes if o.target == target]
+        fills = np.array([o.fill_factor for o in group if o.fill_factor is not None], dtype=float)
+        rows.append({
+            "target": target,
+            "trials": len(group),
+            "ok": sum(o.status == "ok" for o in group),
+            "degraded": sum(o.status == "degraded" for o in group),
+            "aborted": sum(o.status == "aborted" for o in group),
+            "mean": float(fills.mean()) if fills.size else math.nan,
+            "std": float(fills.std(ddof=1)) if fills.size > 1 else math.nan,
+            "rmse": float(np.sqrt(np.mean((fills - target) ** 2))) if fills.size else math.nan,
+            "drags": float(np.mean([o.drags for o in group])) if group else math.nan,
+            "decisions": float(np.mean([o.decisions for o in group])) if group else math.nan,
+            "faults": sum(len(o.faults) for o in group),
+        })
+    return rows
+
+
+def summary_table(outcomes: Sequence[TrialOutcome]) -> str:
+    """The end-of-run table (text): fill achieved against target, decisions, faults."""
+    head = (f"{'target':>6} {'trials':>6} {'ok':>4} {'degr':>4} {'abort':>5} {'mean fill':>9} "
+            f"{'std':>7} {'RMSE':>7} {'drags':>6} {'decis.':>6} {'faults':>6}")
+    lines = [head, "-" * len(head)]
+    for r in summary_rows(outcomes):
+        lines.append(
+            f"{r['target']:6.3f} {r['trials']:6d} {r['ok']:4d} {r['degraded']:4d} "
+            f"{r['aborted']:5d} {r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} "
+            f"{r['drags']:6.1f} {r['decisions']:6.1f} {r['faults']:6d}")
+    faults = [f"  trial {o.trial_id}: {f}" for o in outcomes for f in o.faults]
+    if faults:
+        lines += ["faults:", *faults]
+    return "\n".join(lines)

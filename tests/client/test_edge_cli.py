@@ -1,0 +1,136 @@
+"""``bucketfill-edge``: bad configuration is one line and a non-zero exit with nothing moved;
+collect and export write the trial data set."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bucketfill.client.backends import sim as sim_backend
+from bucketfill.client.cli import main
+from bucketfill.client.store import TrialStore
+from bucketfill.core.trials import TrialDataset
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture()
+def connects(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """Records every connect of a sim robot (the arm can only move once connected)."""
+    calls: list[str] = []
+    original = sim_backend.SimRobot.connect
+
+    def connect(self: sim_backend.SimRobot) -> None:
+        calls.append("connect")
+        original(self)
+
+    monkeypatch.setattr(sim_backend.SimRobot, "connect", connect)
+    return calls
+
+
+def _run(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, list[str]]:
+    rc = main(args)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    return rc, err
+
+
+BAD = {
+    "unknown robot": (["--robot", "ur5"], "unknown robot backend 'ur5'"),
+    "unknown camera": (["--camera", "kinect"], "unknown camera backend 'kinect'"),
+    "malformed url": (["--service", "htp:/localhost"], "malformed service URL"),
+    "url without host": (["--service", "http://:8000"], "no host"),
+    "unreachable host": (["--service", "CLOSED"], "unreachable"),
+    "target above range": (["--target", "1.7"], "target fill factor"),
+    "target zero": (["--target", "0"], "target fill factor"),
+    "percent target": (["--target", "65"], "target fill factor"),
+    "mixed sim and real": (["--camera", "realsense"], "go together"),
+    "bad fallback": (["--fallback", "pray"], "--fallback"),
+    "ur10e without host": (["--robot", "ur10e", "--camera", "realsense"], "--robot-host"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_configuration_is_one_line_non_zero_exit_nothing_moved(
+        case: str, tmp_path: Path, connects: list[str],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    extra, expected = BAD[case]
+    args = {"--service": f"http://127.0.0.1:{_closed_port()}", "--target": "0.65",
+            "--log": str(tmp_path / "log.sqlite"), "--trials": "2"}
+    flags: list[str] = []
+    for k, v in zip(extra[::2], extra[1::2], strict=True):
+        if k in args:
+            args[k] = v if v != "CLOSED" else args[k]
+        else:
+            flags += [k, v]
+    argv = ["run", *[x for kv in args.items() for x in kv], *flags, "--no-progress"]
+    rc, err = _run(argv, capsys)
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("error") and expected in err[0]
+    assert connects == []
+    assert not (tmp_path / "log.sqlite").exists()
+
+
+def test_a_missing_option_is_one_usage_line(tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    rc, err = _run(["run", "--service", "http://127.0.0.1:1", "--log",
+                    str(tmp_path / "l.sqlite")], capsys)
+    assert rc == 2 and len(err) == 1 and "--target" in err[0]
+
+
+def test_the_installed_entry_point_reports_an_unreachable_service_in_one_line(
+        tmp_path: Path) -> None:
+    log = tmp_path / "log.sqlite"
+    proc = subprocess.run(
+        [sys.executable, "-m", "bucketfill.client.cli", "run", "--service",
+         f"http://127.0.0.1:{_closed_port()}", "--target", "0.65", "--log", str(log)],
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = [x for x in proc.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and "unreachable" in lines[0]
+    assert not log.exists() and proc.stdout == ""
+
+
+def test_collect_writes_the_log_and_the_data_set(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    log, out = tmp_path / "log.sqlite", tmp_path / "data"
+    rc = main(["collect", "--trials", "3", "--seed", "4", "--log", str(log), "--out", str(out),
+               "--max-steps", "3", "--no-progress"])
+    assert rc == 0
+    assert "3 trials collected, 3 written" in capsys.readouterr().out
+    ds = TrialDataset(out)
+    assert len(ds) == 3 and all(r.n_steps <= 3 for r in ds)
+    with TrialStore(log) as store:
+        assert [t.status for t in store.trials()] == ["ok"] * 3
+        assert [t.id for t in store.trials()] == [r.trial_id for r in ds]
+
+
+def test_export_command_writes_a_data_set_from_a_log(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "log.sqlite"
+    assert main(["collect", "--trials", "2", "--log", str(log), "--max-steps", "2",
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["export", "--log", str(log), "--out", str(tmp_path / "ds")]) == 0
+    assert "2 trials written" in capsys.readouterr().out
+    assert len(TrialDataset(tmp_path / "ds")) == 2
+
+
+def test_export_of_a_missing_log_is_one_line_and_creates_nothing(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc, err = _run(["export", "--log", str(tmp_path / "none.sqlite"), "--out",
+                    str(tmp_path / "ds")], capsys)
+    assert rc == 2 and len(err) == 1 and "does not exist" in err[0]
+    assert not (tmp_path / "none.sqlite").exists() and not (tmp_path / "ds").exists()
+
+
+def test_collect_needs_a_log_or_an_output(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, err = _run(["collect", "--trials", "1"], capsys)
+    assert rc == 2 and len(err) == 1 and "--out" in err[0]

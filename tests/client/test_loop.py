@@ -1,0 +1,295 @@
+"""The dig loop on the simulated rig: steps logged, fallbacks, faults, the arm always stopped.
+
+The controllers here are the real local ones (the volume-swept heuristic, the random collector)
+and the service controller pointed at a port nobody listens on (the service is down). The loop
+against the real service under uvicorn is in tests/e2e/.
+"""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bucketfill.client.backends.sim import SimDepthCamera, SimRig, SimRobot
+from bucketfill.client.loop import (
+    Decision,
+    DigLoop,
+    HeuristicController,
+    LoopSettings,
+    RandomController,
+    RigSpec,
+    ServiceController,
+    TrialOutcome,
+    TrialPlan,
+    make_plans,
+    summary_rows,
+    summary_table,
+)
+from bucketfill.client.service_client import ServiceClient, ServiceClientSettings
+from bucketfill.client.store import TrialStore
+from bucketfill.core.errors import DeviceError, InputError
+from bucketfill.core.trials import TrialDataset
+
+
+class Rig:
+    """A connected sim robot and camera on one rig, a log and the rig spec."""
+
+    def __init__(self, tmp: Path, robot_cls: type[SimRobot] = SimRobot) -> None:
+        self.sim = SimRig(seed=0)
+        self.robot = robot_cls(rig=self.sim)
+        self.camera = SimDepthCamera(rig=self.sim)
+        self.robot.connect()
+        self.camera.connect()
+        self.spec = RigSpec.from_world_params(self.sim.params)
+        self.store = TrialStore(tmp / "log.sqlite")
+
+    def loop(self, controller: Any, **kw: Any) -> DigLoop:
+        return DigLoop(self.robot, self.camera, self.store, controller, self.spec,
+                       prepare_trial=lambda plan: self.sim.reset(plan.seed) and None, **kw)
+
+
+@pytest.fixture()
+def rig(tmp_path: Path) -> Rig:
+    return Rig(tmp_path)
+
+
+def _dead_service() -> ServiceClient:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    settings = ServiceClientSettings(connect_timeout_s=0.5, deadline_s=1.0, retries=1,
+                                     backoff_s=0.01, probe_timeout_s=0.5)
+    return ServiceClient(f"http://127.0.0.1:{port}", settings=settings)
+
+
+class AlwaysDrag:
+    """A controller that always asks to drag one step (the loop must cap it at the stroke)."""
+
+    name = "always-drag"
+    model_name = None
+    model_version = None
+
+    def __init__(self, action: np.ndarray, step: float = 0.03) -> None:
+        self.action = action
+        self.step = step
+        self.scoops = 0
+
+    def begin_trial(self, plan: TrialPlan) -> None:
+        return None
+
+    def decide(self, depth_map: np.ndarray, target: float, remaining: float) -> Decision:
+        return Decision("drag", self.action, self.step, {"controller": self.name})
+
+    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+        self.scoops += 1
+        return Decision("scoop", self.action, 0.0, {"controller": self.name})
+
+
+def test_heuristic_trial_logs_every_step_in_order_and_the_measured_fill(rig: Rig) -> None:
+    out = rig.loop(HeuristicController(rig.spec)).run_trial(TrialPlan(0.65, 0.03, seed=5))
+    assert out.status == "ok" and out.faults == []
+    kinds = [s.kind for s in rig.store.steps(out.trial_id)]
+    assert kinds[:2] == ["weigh", "penetrate"]
+    assert kinds[-2:] == ["scoop", "weigh"]
+    middle = kinds[2:-2]
+    assert middle == ["observe", "decide", "drag"] * out.drags + ["observe", "decide"]
+    row = rig.store.trial(out.trial_id)
+    assert row.status == "ok" and row.fill_factor == pytest.approx(out.fill_factor)
+    # the weighing through the force sensor matches the world's fill within sensor noise
+    assert out.fill_factor == pytest.approx(rig.sim.world.fill_factor(), abs=0.01)
+
+
+def test_the_observe_step_holds_the_depth_map_of_the_spec_grid(rig: Rig) -> None:
+    out = rig.loop(HeuristicController(rig.spec)).run_trial(TrialPlan(0.65, 0.03, seed=5))
+    observed = [s for s in rig.store.steps(out.trial_id) if s.kind == "observe"]
+    assert observed and all(s.depth_map is not None and s.depth_map.shape == (24, 32)
+                            for s in observed)
+    decide = [s for s in rig.store.steps(out.trial_id) if s.kind == "decide"][-1]
+    assert decide.decision is not None and decide.decision["controller"] == "heuristic"
+
+
+def test_random_controller_drags_its_planned_steps_and_scoops_its_action(rig: Rig) -> None:
+    ctrl = RandomController(rig.spec)
+    plan = TrialPlan(0.5, 0.02, seed=11)
+    out = rig.loop(ctrl).run_trial(plan)
+    steps = rig.store.steps(out.trial_id)
+    assert out.drags == ctrl._steps
+    scoop = next(s for s in steps if s.kind == "scoop")
+    np.testing.assert_allclose(scoop.action, ctrl._u)
+    assert next(m for m in rig.sim.motions if m[0] == "scoop")[1] == pytest.approx(ctrl._u)
+
+
+def test_a_controller_that_never_scoops_is_capped_at_the_stroke(rig: Rig) -> None:
+    ctrl = AlwaysDrag(np.array([0.01, 0.02, 0.02]))
+    out = rig.loop(ctrl).run_trial(TrialPlan(0.65, 0.02, seed=3))
+    assert out.status == "ok"
+    assert out.drags == rig.spec.max_drag_steps
+    assert ctrl.scoops == 1
+    assert rig.sim.world.remaining_stroke() < rig.spec.drag_step
+
+
+def test_service_down_with_heuristic_fallback_finishes_degraded_and_stops_the_arm(
+        rig: Rig) -> None:
+    client = _dead_service()
+    loop = rig.loop(ServiceController(client), fallback="heuristic",
+                    settings=LoopSettings(reprobe_s=0.3))
+    out = loop.run_trial(TrialPlan(0.65, 0.03, seed=2))
+    assert out.status == "degraded" and out.controller == "heuristic"
+    assert out.fill_factor is not None and out.fill_factor > 0.1
+    assert rig.robot.stop_calls >= 1
+    row = rig.store.trial(out.trial_id)
+    assert row.status == "degraded"
+    assert any("service failed" in f and "heuristic" in f for f in row.faults)
+    # the next trial starts degraded at once (the service is still down)
+    second = loop.run_trial(TrialPlan(0.65, 0.03, seed=3))
+    assert second.status == "degraded"
+    assert any("still unavailable" in f for f in rig.store.trial(second.trial_id).faults)
+    client.close()
+
+
+def test_service_down_with_stop_fallback_aborts_before_the_scoop_and_ends_the_run(
+        rig: Rig) -> None:
+    client = _dead_service()
+    loop = rig.loop(ServiceController(client), fallback="stop")
+    outcomes = loop.run([TrialPlan(0.65, 0.03, seed=2), TrialPlan(0.65, 0.03, seed=3)])
+    assert [o.status for o in outcomes] == ["aborted"]
+    assert rig.robot.stop_calls >= 1
+    kinds = [s.kind for s in rig.store.steps(outcomes[0].trial_id)]
+    assert "scoop" not in kinds and "decide" not in kinds
+    assert [m[0] for m in rig.sim.motions] == ["penetrate"]
+    row = rig.store.trial(outcomes[0].trial_id)
+    assert row.status == "aborted" and any("fallback stop" in f for f in row.faults)
+    assert len(rig.store.trials()) == 1
+    client.close()
+
+
+class FailingDrag(SimRobot):
+    """A sim arm whose second drag faults (as a protective stop would)."""
+
+    def __init__(self, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.drags = 0
+
+    def drag(self, length: float) -> None:
+        self.drags += 1
+        if self.drags == 2:
+            raise DeviceError("sim: protective stop during drag")
+        super().drag(length)
+
+
+def test_a_robot_fault_stops_the_arm_aborts_the_trial_and_ends_the_run(tmp_path: Path) -> None:
+    r = Rig(tmp_path, robot_cls=FailingDrag)
+    ctrl = AlwaysDrag(np.array([0.01, 0.02, 0.02]))
+    outcomes = r.loop(ctrl).run([TrialPlan(0.65, 0.03, seed=1), TrialPlan(0.65, 0.03, seed=2)])
+    assert [o.status for o in outcomes] == ["aborted"]
+    assert r.robot.stop_calls >= 1
+    row = r.store.trial(outcomes[0].trial_id)
+    assert row.status == "aborted" and any("protective stop" in f for f in row.faults)
+    assert [s.kind for s in r.store.steps(row.id)].count("drag") == 1
+
+
+class InterruptedCamera(SimDepthCamera):
+    def __init__(self, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.frames = 0
+
+    def capture(self):  # type: ignore[no-untyped-def]
+        self.frames += 1
+        if self.frames == 3:
+            raise KeyboardInterrupt
+        return super().capture()
+
+
+def test_an_interrupt_stops_the_arm_logs_the_trial_aborted_and_propagates(rig: Rig) -> None:
+    rig.camera = InterruptedCamera(rig=rig.sim)
+    rig.camera.connect()
+    loop = rig.loop(AlwaysDrag(np.zeros(3)))
+    with pytest.raises(KeyboardInterrupt):
+        loop.run_trial(TrialPlan(0.65, 0.03, seed=1))
+    (row,) = rig.store.trials()
+    assert row.status == "aborted" and any("interrupted" in f for f in row.faults)
+    assert rig.robot.stop_calls >= 1
+    assert [s.kind for s in rig.store.steps(row.id)].count("drag") == 2
+
+
+def test_an_action_outside_the_box_is_refused_without_scooping(rig: Rig) -> None:
+    out = rig.loop(AlwaysDrag(np.array([0.5, 0.0, 0.0]))).run_trial(TrialPlan(0.65, 0.03))
+    assert out.status == "aborted"
+    assert any("outside the rig's box" in f for f in out.faults)
+    assert "scoop" not in [m[0] for m in rig.sim.motions]
+    assert rig.robot.stop_calls >= 1
+
+
+def test_a_depth_outside_the_rig_range_is_refused_before_moving(rig: Rig) -> None:
+    with pytest.raises(InputError, match="depth"):
+        rig.loop(HeuristicController(rig.spec)).run_trial(TrialPlan(0.65, 0.5))
+    assert rig.sim.motions == [] and rig.store.trials() == []
+
+
+def test_export_writes_the_trials_as_a_data_set_that_training_reads(rig: Rig,
+                                                                    tmp_path: Path) -> None:
+    loop = rig.loop(RandomController(rig.spec, max_steps=4))
+    outcomes = loop.run(make_plans(rig.spec, 0.5, 3, depth_range=(0.01, 0.04), seed=7))
+    res = rig.store.export(tmp_path / "data")
+    assert (res.written, res.present, res.skipped) == (3, 0, [])
+    ds = TrialDataset(tmp_path / "data")
+    assert [r.trial_id for r in ds] == [o.trial_id for o in outcomes]
+    for rec, o in zip(ds, outcomes, strict=True):
+        steps = rig.store.steps(o.trial_id)
+        assert rec.n_steps == o.drags
+        maps = [s.depth_map for s in steps if s.kind == "observe"]
+        np.testing.assert_allclose(rec.maps, np.stack(maps))
+        assert rec.fill_factor == pytest.approx(o.fill_factor)
+        assert rec.drag_depth == pytest.approx(o.depth)
+    maps, U, y = ds.to_scoop_data()
+    assert maps.shape == (3, 24, 32) and U.shape == (3, 3) and y.shape == (3,)
+    assert ds.drag_step == rig.spec.drag_step
+    again = rig.store.export(tmp_path / "data")
+    assert (again.written, again.present) == (0, 3)
+
+
+def test_export_skips_aborted_trials(rig: Rig, tmp_path: Path) -> None:
+    rig.loop(RandomController(rig.spec, max_steps=2)).run_trial(TrialPlan(0.5, 0.02, seed=1))
+    rig.loop(AlwaysDrag(np.array([0.5, 0.0, 0.0]))).run_trial(TrialPlan(0.5, 0.02, seed=2))
+    res = rig.store.export(tmp_path / "data")
+    assert res.written == 1 and len(TrialDataset(tmp_path / "data")) == 1
+
+
+def test_export_of_a_log_without_finished_trials_raises_input_error(rig: Rig,
+                                                                   tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="no exportable trial"):
+        rig.store.export(tmp_path / "data")
+    assert not (tmp_path / "data").exists()
+
+
+def test_make_plans_fixed_and_random_depths(rig: Rig) -> None:
+    fixed = make_plans(rig.spec, 0.4, 3, depth=0.02, seed=1)
+    assert [p.depth for p in fixed] == [0.02] * 3 and len({p.seed for p in fixed}) == 3
+    rand = make_plans(rig.spec, 0.4, 50, depth_range=(0.01, 0.03), seed=1)
+    depths = np.array([p.depth for p in rand])
+    assert depths.min() >= 0.01 and depths.max() <= 0.03 and depths.std() > 0.003
+    assert make_plans(rig.spec, 0.4, 50, depth_range=(0.01, 0.03), seed=1) == rand
+
+
+@pytest.mark.parametrize("target", [0.0, -0.2, 1.6, float("nan")])
+def test_make_plans_refuses_targets_out_of_range(rig: Rig, target: float) -> None:
+    with pytest.raises(InputError, match="target"):
+        make_plans(rig.spec, target, 1)
+
+
+def test_summary_rows_compute_mean_std_and_rmse_to_target() -> None:
+    def o(tid: int, target: float, fill: float | None, status: str = "ok") -> TrialOutcome:
+        return TrialOutcome(tid, target, status, fill, 2, 3, "vhgpr", [], 1.0, 0.03)
+
+    rows = summary_rows([o(1, 0.4, 0.3), o(2, 0.4, 0.5), o(3, 0.65, 0.65),
+                         o(4, 0.65, None, "aborted")])
+    r40, r65 = rows
+    assert (r40["trials"], r40["ok"], r40["mean"]) == (2, 2, pytest.approx(0.4))
+    assert r40["std"] == pytest.approx(np.std([0.3, 0.5], ddof=1))
+    assert r40["rmse"] == pytest.approx(0.1)
+    assert (r65["trials"], r65["aborted"], r65["rmse"]) == (2, 1, pytest.approx(0.0))
+    assert "0.400" in summary_table([o(1, 0.4, 0.3)])
