@@ -281,7 +281,13 @@ class _GPModel:
         started = time.perf_counter()
         xn, yn = self._normalised_train()
         self._build_modules(d, n)
-        info = self._fit_normalised(xn, yn)
+        threads = torch.get_num_threads()
+        if n < self.settings.single_thread_below:
+            torch.set_num_threads(1)
+        try:
+            info = self._fit_normalised(xn, yn)
+        finally:
+            torch.set_num_threads(threads)
         info["seconds"] = time.perf_counter() - started
         self._freeze()
         self._build_cache()

@@ -49,6 +49,9 @@ class NumericalSettings:
             is clipped to ±log_noise_clip (normalised units, i.e. relative to var(y)) so that a
             wild line-search trial gives a finite, very poor bound instead of an overflow; the
             clip is far from any fitted value (e^{±30}).
+        single_thread_below: fits with fewer training points than this run with one torch
+            thread (restored afterwards): small factorisations gain nothing from threads and lose
+            badly to thread oversubscription on a shared machine.
         min_variance: floor applied to predictive variances before a square root or a log.
         mc_samples: Monte Carlo sample count for checks of the quadrature (tests, diagnostics).
     """
@@ -70,6 +73,7 @@ class NumericalSettings:
     mu0_bounds: tuple[float, float] = (-20.0, 5.0)
     restart_log_spread: float = 0.7
     log_noise_clip: float = 30.0
+    single_thread_below: int = 600
     min_variance: float = 1e-300
     mc_samples: int = 200_000
 
@@ -84,7 +88,7 @@ class NumericalSettings:
         if self.max_jitter < self.jitter:
             raise InputError("max_jitter must be >= jitter", field="max_jitter")
         counts = ("quadrature_nodes", "homoscedastic_maxiter", "lambda_maxiter",
-                  "joint_maxiter", "restart_maxiter", "mc_samples")
+                  "joint_maxiter", "restart_maxiter", "mc_samples", "single_thread_below")
         for name in counts:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
