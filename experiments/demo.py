@@ -1,0 +1,314 @@
+"""``bucketfill demo``: the whole system on the simulator, end to end, in a few minutes.
+
+1. **Collect** random training trials in the simulated world (:func:`bucketfill.sim.collector.
+   collect`: random depth, drag steps and scoop, weighed by the simulated force sensor).
+2. **Train** the controller's models (:func:`bucketfill.models.training.train_bundle_set`: PCA
+   encoder, VHGPR fill model, VHGPR soil models) into a bundle set.
+3. **Serve** them: ``bucketfill serve`` as a subprocess on a free loopback port, waited on until
+   ``/readyz`` answers 200.
+4. **Run the edge client** (:class:`bucketfill.client.loop.DigLoop` on the simulated rig, over
+   HTTP) for each target fill factor with the VHGPR controller (the service), and the same
+   trials (same worlds, same penetration depths) with the volume-swept heuristic deciding
+   locally (Singh & Simmons' baseline, METHOD.md §4).
+5. **Report** the achieved fill factors per target and controller: mean, standard deviation and
+   RMSE to the target, and the time each phase took.
+
+Everything is written under ``--workdir`` (a temporary folder by default): the training data
+set, the bundle set, the trial log (``demo-log.sqlite``) and the results (``demo-results.json``).
+Fill factors are fractions of the struck capacity (the table prints them so).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from bucketfill.core.errors import InputError, ServiceError
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """The demo's sizes (chosen so that the demo runs in well under 10 minutes on 2 cores).
+
+    - ``train_trials``: simulated training trials; ``fill_points`` / ``soil_points``: training
+      points of the fill model and of each soil model (subsampled from the trials).
+    - ``episodes``: closed-loop trials per target and controller.
+    - ``targets``: target fill factors (fractions).
+    - ``depth``: penetration depth of every closed-loop trial (m).
+    - ``samples``: importance samples per drag option of a transition decision (None: the
+      service's default).
+    - ``seed``: seeds the training collection, the training and the closed-loop worlds.
+    - ``serve_timeout_s``: how long to wait for the service to become ready.
+    """
+
+    train_trials: int = 250
+    fill_points: int = 200
+    soil_points: int = 500
+    episodes: int = 10
+    targets: tuple[float, ...] = (0.40, 0.65, 0.95)
+    depth: float = 0.03
+    samples: int | None = None
+    seed: int = 0
+    serve_timeout_s: float = 180.0
+
+    def __post_init__(self) -> None:
+        for name in ("train_trials", "fill_points", "soil_points", "episodes"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InputError(f"{name} must be a positive integer, got {v!r}", field=name)
+        if self.train_trials < 4:
+            raise InputError("train_trials must be >= 4 (training needs 4 trials)",
+                             field="train_trials")
+        if not self.targets or not all(math.isfinite(t) and 0 < t <= 1.5 for t in self.targets):
+            raise InputError(f"targets must be fill fractions in (0, 1.5], got {self.targets}",
+                             field="targets")
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@contextlib.contextmanager
+def serve(model_dir: Path, *, port: int | None = None, timeout_s: float = 180.0,
+          log_path: Path | None = None, env: dict[str, str] | None = None,
+          ) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """Run ``bucketfill serve --model-dir MODEL_DIR`` on 127.0.0.1 until it is ready; yield
+    ``(base URL, process)``; stop it (SIGTERM, then SIGKILL) on exit.
+
+    Raises :class:`~bucketfill.core.errors.ServiceError` when it exits or is not ready in
+    ``timeout_s`` (with the tail of its output).
+    """
+    from bucketfill.client.service_client import ServiceClient, ServiceClientSettings
+
+    port = free_port() if port is None else port
+    cmd = [sys.executable, "-m", "bucketfill.cli", "serve", "--model-dir", str(model_dir),
+           "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"]
+    out = open(log_path, "w+b") if log_path is not None else tempfile.TemporaryFile()
+    proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
+                            env={**os.environ, "BUCKETFILL_TORCH_THREADS": "1", **(env or {})})
+    url = f"http://127.0.0.1:{port}"
+    try:
+        probe = ServiceClient(url, settings=ServiceClientSettings(probe_timeout_s=1.0,
+                                                                  connect_timeout_s=1.0))
+        deadline = time.monotonic() + timeout_s
+        with probe:
+            while True:
+                if proc.poll() is not None:
+                    out.seek(0)
+                    tail = out.read().decode(errors="replace").strip().splitlines()[-3:]
+                    raise ServiceError(f"bucketfill serve exited with {proc.returncode}: "
+                                       + " | ".join(tail))
+                try:
+                    if probe.is_ready(deadline_s=1.0):
+                        break
+                except ServiceError:
+                    pass
+                if time.monotonic() > deadline:
+                    raise ServiceError(f"bucketfill serve not ready within {timeout_s:g} s")
+                time.sleep(0.2)
+        yield url, proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        out.close()
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """Per (controller, target): the achieved fill factors; the phase timings (s)."""
+
+    fills: dict[tuple[str, float], list[float]]
+    statuses: dict[tuple[str, float], list[str]]
+    timings: dict[str, float]
+    model_version: str | None
+
+    def rows(self) -> list[dict[str, Any]]:
+        """Table rows: target, controller, n, mean, std, RMSE (fractions), trials not ok."""
+        out = []
+        for (ctrl, target), ys in sorted(self.fills.items(), key=lambda kv: (kv[0][1], kv[0][0]
+                                                                             != "vhgpr")):
+            y = np.asarray(ys, dtype=float)
+            st = self.statuses[(ctrl, target)]
+            out.append({
+                "target": target, "controller": ctrl, "n": int(y.size),
+                "mean": float(y.mean()) if y.size else math.nan,
+                "std": float(y.std(ddof=1)) if y.size > 1 else math.nan,
+                "rmse": float(np.sqrt(np.mean((y - target) ** 2))) if y.size else math.nan,
+                "not_ok": sum(s != "ok" for s in st),
+            })
+        return out
+
+    def table(self) -> str:
+        """The achieved fill factors (fractions of struck capacity) as a text table."""
+        head = (f"{'target':>6}  {'controller':<10} {'n':>3} {'mean fill':>9} {'std':>7} "
+                f"{'RMSE':>7} {'not ok':>6}")
+        lines = [head, "-" * len(head)]
+        for r in self.rows():
+            lines.append(f"{r['target']:6.2f}  {r['controller']:<10} {r['n']:3d} "
+                         f"{r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} {r['not_ok']:6d}")
+        return "\n".join(lines)
+
+
+def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
+             echo: Any = print) -> DemoResult:
+    """Collect, train, serve, run both controllers, and return the results (see the module
+    docstring). ``echo`` receives the progress lines."""
+    from bucketfill.client.backends.sim import SimDepthCamera, SimRig, SimRobot
+    from bucketfill.client.loop import (
+        DigLoop,
+        HeuristicController,
+        LoopSettings,
+        RigSpec,
+        ServiceController,
+        TrialPlan,
+        make_plans,
+    )
+    from bucketfill.client.service_client import ServiceClient, ServiceClientSettings
+    from bucketfill.client.store import TrialStore
+    from bucketfill.models.training import TrainConfig, train_bundle_set
+    from bucketfill.sim.collector import collect
+
+    s = settings
+    workdir.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+
+    t = time.perf_counter()
+    data = workdir / "trials"
+    res = collect(data, s.train_trials, seed=s.seed, progress=progress)
+    timings["collect"] = time.perf_counter() - t
+    echo(f"[demo] collected {s.train_trials} training trials ({res.written} new) in "
+         f"{timings['collect']:.1f} s -> {data}")
+
+    t = time.perf_counter()
+    models = workdir / "models"
+    bundle = train_bundle_set(data, models, name="bucketfill-demo",
+                              config=TrainConfig(fill_points=s.fill_points,
+                                                 soil_points=s.soil_points, seed=s.seed),
+                              log=lambda m: echo(f"[train] {m}"))
+    timings["train"] = time.perf_counter() - t
+    echo(f"[demo] trained the models in {timings['train']:.1f} s -> {bundle}")
+
+    t = time.perf_counter()
+    sim = SimRig(seed=s.seed)
+    robot, camera = SimRobot(rig=sim), SimDepthCamera(rig=sim)
+    rig = RigSpec.from_world_params(sim.params)
+    def reset(plan: TrialPlan) -> None:
+        sim.reset(plan.seed)
+
+    fills: dict[tuple[str, float], list[float]] = {}
+    statuses: dict[tuple[str, float], list[str]] = {}
+    version = None
+    with serve(models, timeout_s=s.serve_timeout_s, log_path=workdir / "serve.log") as (url, _p):
+        timings["serve_start"] = time.perf_counter() - t
+        echo(f"[demo] service ready at {url} in {timings['serve_start']:.1f} s")
+        client = ServiceClient(url, settings=ServiceClientSettings(deadline_s=120.0,
+                                                                   read_timeout_s=60.0))
+        controllers = {"vhgpr": ServiceController(client, samples=s.samples),
+                       "heuristic": HeuristicController(rig)}
+        with TrialStore(workdir / "demo-log.sqlite") as store, robot, camera:
+            for name, ctrl in controllers.items():
+                t = time.perf_counter()
+                loop = DigLoop(robot, camera, store, ctrl, rig, fallback="heuristic",
+                               settings=LoopSettings(service_deadline_s=120.0),
+                               prepare_trial=reset,
+                               run_config={"command": "demo", "controller": name},
+                               run_seed=s.seed)
+                for target in s.targets:
+                    # the same worlds and depths for both controllers: a paired comparison
+                    plans = [TrialPlan(target, p.depth, p.seed) for p in
+                             make_plans(rig, target, s.episodes, depth=s.depth,
+                                        seed=s.seed + 1000)]
+                    outs = loop.run(plans, progress=progress, desc=f"{name} {target:.2f}")
+                    fills[(name, target)] = [o.fill_factor for o in outs
+                                             if o.fill_factor is not None]
+                    statuses[(name, target)] = [o.status for o in outs]
+                timings[f"run_{name}"] = time.perf_counter() - t
+                n = len(s.targets) * s.episodes
+                echo(f"[demo] {name}: {n} trials in {timings[f'run_{name}']:.1f} s "
+                     f"({timings[f'run_{name}'] / n:.2f} s per trial)")
+            version = controllers["vhgpr"].model_version
+        client.close()
+    timings["total"] = time.perf_counter() - t_all
+    result = DemoResult(fills=fills, statuses=statuses, timings=timings, model_version=version)
+    (workdir / "demo-results.json").write_text(json.dumps({
+        "settings": {k: getattr(s, k) for k in s.__dataclass_fields__},
+        "rows": result.rows(), "timings_s": timings, "model_version": version,
+        "fills": {f"{c}@{tg}": ys for (c, tg), ys in fills.items()}}, indent=1))
+    return result
+
+
+def _targets(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise InputError(f"--targets must be comma-separated fill fractions, got {text!r}",
+                         field="targets") from None
+    return values
+
+
+@click.command("demo")
+@click.option("--train-trials", type=int, default=DemoSettings.train_trials, show_default=True,
+              help="Simulated training trials.")
+@click.option("--fill-points", type=int, default=DemoSettings.fill_points, show_default=True)
+@click.option("--soil-points", type=int, default=DemoSettings.soil_points, show_default=True)
+@click.option("--episodes", type=int, default=DemoSettings.episodes, show_default=True,
+              help="Closed-loop trials per target and controller.")
+@click.option("--targets", default="0.40,0.65,0.95", show_default=True,
+              help="Target fill factors (fractions), comma-separated.")
+@click.option("--depth", type=float, default=DemoSettings.depth, show_default=True,
+              help="Penetration depth of the closed-loop trials (m).")
+@click.option("--samples", type=int, default=None,
+              help="Importance samples per drag option (default: the service's).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--workdir", type=click.Path(file_okay=False), default=None,
+              help="Keep everything here (default: a temporary folder, removed at the end).")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def demo(train_trials: int, fill_points: int, soil_points: int, episodes: int, targets: str,
+         depth: float, samples: int | None, seed: int, workdir: str | None,
+         progress: bool) -> None:
+    """Collect, train, serve and run: achieved fill factors of VHGPR and the heuristic."""
+    settings = DemoSettings(train_trials=train_trials, fill_points=fill_points,
+                            soil_points=soil_points, episodes=episodes,
+                            targets=_targets(targets), depth=depth, samples=samples, seed=seed)
+    if seed < 0:
+        raise InputError("--seed must be >= 0", field="seed")
+
+    def say(msg: str) -> None:
+        click.echo(msg, err=True)
+
+    if workdir is None:
+        with tempfile.TemporaryDirectory(prefix="bucketfill-demo-") as tmp:
+            result = run_demo(Path(tmp), settings, progress=progress, echo=say)
+    else:
+        result = run_demo(Path(workdir), settings, progress=progress, echo=say)
+    click.echo("")
+    click.echo(f"Achieved fill factor (fraction of struck capacity), {settings.episodes} trials "
+               f"per target and controller, model {result.model_version}:")
+    click.echo(result.table())
+    tm = result.timings
+    click.echo("")
+    click.echo("time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in tm.items()))
