@@ -58,6 +58,16 @@ def _install_sighup(registry: ModelRegistry) -> Any:
     return signal.signal(signal.SIGHUP, on_hup)
 
 
+def _drop_security(schema: dict[str, Any]) -> None:
+    for item in schema.get("paths", {}).values():
+        for operation in item.values():
+            if isinstance(operation, dict):
+                operation.pop("security", None)
+                for code in ("401", "403"):
+                    operation.get("responses", {}).pop(code, None)
+    schema.get("components", {}).pop("securitySchemes", None)
+
+
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the service app; ``settings`` default to the ``BUCKETFILL_*`` environment."""
     settings = settings if settings is not None else load_settings()
@@ -137,6 +147,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
             routes=app.routes,
         )
         add_examples(schema, default)
+        if not settings.auth_enabled:  # document the service as it runs: no auth asked
+            _drop_security(schema)
         with lock:
             cache.clear()
             cache[key] = schema

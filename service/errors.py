@@ -150,6 +150,10 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400:  # an unparseable body (not UTF-8, not JSON) is invalid input
+            return _respond(
+                request, 422, "invalid_input", "request body is not valid UTF-8 JSON", None
+            )
         code = _CODE_BY_STATUS.get(exc.status_code, "http_error")
         detail = exc.detail if isinstance(exc.detail, str) else "request refused"
         return _respond(request, exc.status_code, code, detail, None, dict(exc.headers or {}))

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from bucketfill.service.registry import LoadedModel
+from bucketfill.service.routes import world_angle
 
 
 def training_point(model: LoadedModel) -> tuple[list[float], list[float]]:
@@ -34,6 +35,9 @@ def request_examples(model: LoadedModel) -> dict[tuple[str, str], dict[str, Any]
     """(method, path) -> example request body for each endpoint that takes one."""
     soil, action = training_point(model)
     step = float(model.bundle.drag_step)
+    trajectory: dict[str, Any] = {"n_points": 5, "start": [0.0, 0.0]}
+    if world_angle(model, "theta_end") is None:
+        trajectory["theta_end"] = 0.75
     return {
         ("post", "/v1/predict"): {
             "fill": [{"soil_state": soil, "action": action}],
@@ -43,12 +47,7 @@ def request_examples(model: LoadedModel) -> dict[tuple[str, str], dict[str, Any]
         ("post", "/v1/optimise-scoop"): {
             "soil_state": soil,
             "target_fill": 0.65,
-            "trajectory": {
-                "n_points": 5,
-                "start": [0.0, 0.0],
-                "theta_start": 0.0,
-                "theta_end": 1.2,
-            },
+            "trajectory": trajectory,
         },
         ("post", "/v1/decide-transition"): {
             "soil_state": soil,

@@ -180,11 +180,14 @@ def _count_optimiser(request: Request, model: LoadedModel, endpoint: str, status
     _metrics(request).record_optimiser(model.name, endpoint, status)
 
 
-def _world_angle(model: LoadedModel, key: str) -> float | None:
+def world_angle(model: LoadedModel, key: str) -> float | None:
+    """A scoop angle (rad) the bundle's world description records (``theta_end``), or None."""
     world = model.bundle.manifest.get("world") or {}
-    for source in (world, world.get("scoop") or {}, world.get("params") or {}):
-        if isinstance(source, dict) and isinstance(source.get(key), int | float):
-            return float(source[key])
+    for source in (world, world.get("world")):
+        if isinstance(source, dict):
+            value = source.get(key)
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                return float(value)
     return None
 
 
@@ -416,16 +419,15 @@ def optimise_scoop(
     trajectory = None
     if traj_req is not None:
         theta_start = traj_req.theta_start
-        theta_end = traj_req.theta_end
         if theta_start is None:
-            theta_start = _world_angle(model, "theta_start")
+            theta_start = world_angle(model, "theta_start") or 0.0
+        theta_end = traj_req.theta_end
         if theta_end is None:
-            theta_end = _world_angle(model, "theta_end")
-        if theta_start is None or theta_end is None:
+            theta_end = world_angle(model, "theta_end")
+        if theta_end is None:
             raise InputError(
-                f"model {model.name} records no scoop angles: give trajectory.theta_start and "
-                "trajectory.theta_end",
-                field="trajectory.theta_start" if theta_start is None else "trajectory.theta_end",
+                f"model {model.name} records no scoop end angle: give trajectory.theta_end",
+                field="trajectory.theta_end",
             )
         tr = scoop_trajectory(
             np.asarray(scoop.action),
@@ -462,9 +464,19 @@ def decide_transition(
 ) -> DecideTransitionResponse:
     """Compare the cost of scooping now with the expected cost after each allowed drag."""
     model = _use(request, response, body.model)
-    limit = _settings(request).max_samples
-    if body.samples is not None and body.samples > limit:
-        raise InputError(f"samples is {body.samples}; at most {limit}", field="samples")
+    settings = _settings(request)
+    if body.samples is not None and body.samples > settings.max_samples:
+        raise InputError(
+            f"samples is {body.samples}; at most {settings.max_samples}", field="samples"
+        )
+    step = float(model.bundle.drag_step)
+    ratio = body.remaining_stroke / step
+    if not math.isfinite(ratio) or ratio >= settings.max_drag_options + 1:
+        raise InputError(
+            f"remaining_stroke {body.remaining_stroke:g} m allows more than "
+            f"{settings.max_drag_options} drag steps of {step:g} m",
+            field="remaining_stroke",
+        )
     S = _soil_rows(model, [body], "")
     d = model.bundle.decide_transition(
         S[0], body.target_fill, body.remaining_stroke, k=body.samples, bounds=body.bounds

@@ -154,10 +154,12 @@ class TrajectoryRequest(_Strict):
         description="Bucket centre (x, z) at the start of the scoop (m).",
     )
     theta_start: Finite | None = Field(
-        None, description="Bucket angle at the start (rad); default the model's world value."
+        None, description="Bucket rotation at the start (rad); default 0 (the world's origin)."
     )
     theta_end: Finite | None = Field(
-        None, description="Bucket angle at the end (rad); default the model's world value."
+        None,
+        description="Bucket rotation at the end (rad); default the theta_end the model's world "
+        "description records.",
     )
 
 

@@ -49,6 +49,11 @@ class ServiceSettings(BaseSettings):
     max_samples: int = Field(
         256, ge=1, description="Most importance samples a /v1/decide-transition may ask for."
     )
+    max_drag_options: int = Field(
+        64,
+        ge=1,
+        description="Most drag options (remaining_stroke / drag_step) a decision may weigh.",
+    )
     max_trajectory_points: int = Field(
         1000, ge=2, description="Most points of a scoop trajectory /v1/optimise-scoop samples."
     )

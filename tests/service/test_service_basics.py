@@ -122,6 +122,14 @@ def test_malformed_json_gets_422_in_error_shape(empty_client: TestClient):
     assert response.json()["error"]["message"] == "request body is not valid JSON"
 
 
+def test_body_that_is_not_utf8_gets_422(empty_client: TestClient):
+    response = empty_client.post(
+        "/v1/predict", content=b"\xff\xfe{", headers={"content-type": "application/json"}
+    )
+    assert response.status_code == 422
+    assert response.json()["error"]["code"] == "invalid_input"
+
+
 def test_nan_literal_is_refused_before_any_model(empty_client: TestClient):
     body = b'{"soil_state": [NaN, 0.0], "target_fill": 0.5}'
     response = empty_client.post(

@@ -1,0 +1,43 @@
+"""Fixtures of the service tests: a real bundle set trained on simulator data, and clients."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from service_fixtures import NAME, VERSION, build_bundle_root
+
+from bucketfill.models.bundleset import ControllerBundle
+from bucketfill.service.app import create_app
+from bucketfill.service.settings import ServiceSettings
+
+
+@pytest.fixture(scope="session")
+def bundle_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The session's bundle root, NAME/VERSION trained once (do not modify it)."""
+    return build_bundle_root(tmp_path_factory.getbasetemp() / "service-bundle")
+
+
+@pytest.fixture(scope="session")
+def bundle(bundle_root: Path) -> ControllerBundle:
+    """The trained bundle set, loaded directly (the reference the service is compared with)."""
+    return ControllerBundle.load(bundle_root / NAME / VERSION)
+
+
+@pytest.fixture()
+def model_dir(tmp_path: Path, bundle_root: Path) -> Path:
+    """A private copy of the bundle root that a test may change."""
+    target = tmp_path / "models"
+    shutil.copytree(bundle_root, target)
+    return target
+
+
+@pytest.fixture(scope="module")
+def client(bundle_root: Path) -> Iterator[TestClient]:
+    """A client of an app serving the session's bundle root (auth off)."""
+    settings = ServiceSettings(model_dir=bundle_root, load_in_background=False)
+    with TestClient(create_app(settings)) as test_client:
+        yield test_client
