@@ -27,6 +27,9 @@ Safety and faults:
   ``"heuristic"`` stops the arm, then finishes the trial with the local heuristic (status
   ``degraded``). Either way the fault is logged on the trial. Later trials of the run probe the
   service first and use it again once it is back (else, with ``"heuristic"``, they run degraded).
+- The trial row's ``model_version`` is the version known when the trial starts (that of the
+  previous decision; ``None`` before the first); every ``decide`` step records the version that
+  answered it.
 - Any other error (a robot fault, a perception failure) stops the arm, logs the fault, aborts the
   trial and ends the run. The arm is never left moving: every error path calls ``robot.stop()``.
 
