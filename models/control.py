@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -72,9 +72,11 @@ class ControlSettings:
     """... or when no step size decreases the cost by more than this."""
     max_step: float = 0.5
     """Longest Newton step in normalised action coordinates (the box is [0, 1]³)."""
-    line_search: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03)
+    line_search: tuple[float, ...] = (1.0, 0.35, 0.1)
     samples: int = 64
     """k, importance samples per drag option."""
+    sample_max_iter: int = 8
+    """Newton iterations for the samples, warm-started from their option's optimum."""
     max_samples: int = 2048
     proposal_widening: float = 1.5
     """Standard-deviation factor of the moment-matched Gaussian proposal q."""
@@ -398,8 +400,10 @@ def decide_transition(
     For every allowed drag length v, ``k`` soil states are drawn from a proposal ``q`` (a
     Gaussian moment-matched to the soil models' predictive distribution, its standard deviation
     widened by ``settings.proposal_widening``), weighted by ``P(s*|ξ)/q(s*)`` with ``P`` from the
-    soil models' Gauss–Hermite densities, and scored by their optimal scoop cost; all samples of
-    all v are optimised in one batched call. The draws are common across v.
+    soil models' Gauss–Hermite densities, and scored by their optimal scoop cost. The current
+    state and each option's predicted mean state are optimised multi-started; then all samples
+    of all v are optimised in one batched call, each warm-started from its option's optimum.
+    The draws are common across v.
     """
     settings = settings or ControlSettings()
     y_d = check_target(y_d)
@@ -419,6 +423,7 @@ def decide_transition(
     n_v = lengths.size
     samples = np.empty((0, n_s))
     log_w = torch.empty(0, dtype=torch.float64)
+    mean = torch.empty((0, n_s), dtype=torch.float64)
     if n_v:
         Xi = torch.as_tensor(np.column_stack([np.repeat(s_now, n_v, axis=0), lengths]))
         with torch.no_grad():
@@ -437,13 +442,20 @@ def decide_transition(
             ).sum(0).reshape(n_v, k)
             log_w = log_p - log_q
         samples = flat.numpy()
-    results = optimise_scoop(
-        fill_model, np.vstack([s_now, samples]), y_d, bounds, settings=settings
-    )
-    now = results[0]
+    # u_opt of the current state and of each option's predicted mean state, multi-started;
+    # then every sample warm-started from its option's optimum (one start each)
+    heads = optimise_scoop(fill_model, np.vstack([s_now, mean.numpy()]) if n_v else s_now,
+                           y_d, bounds, settings=settings)
+    now = heads[0]
+    costs = torch.empty((n_v, k), dtype=torch.float64)
+    if n_v:
+        warm = np.repeat(np.stack([h.action for h in heads[1:]]), k, axis=0)[:, None, :]
+        sample_settings = replace(settings, max_iter=settings.sample_max_iter)
+        results = optimise_scoop(fill_model, samples, y_d, bounds, settings=sample_settings,
+                                 starts=warm)
+        costs = torch.tensor([r.cost for r in results], dtype=torch.float64).reshape(n_v, k)
     options: list[DragOption] = []
     if n_v:
-        costs = torch.tensor([r.cost for r in results[1:]], dtype=torch.float64).reshape(n_v, k)
         for i in range(n_v):
             lw = log_w[i]
             finite = torch.isfinite(lw) & torch.isfinite(costs[i])

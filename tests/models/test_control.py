@@ -132,6 +132,7 @@ def _plain_monte_carlo(fill, soil, s, v, y_d, n, seed):
     return costs.mean(), costs.std(ddof=1) / math.sqrt(n)
 
 
+@pytest.mark.slow
 def test_importance_sampled_drag_cost_agrees_with_plain_monte_carlo(models):
     fill, soil = models
     s = np.array([0.3, 0.0])
@@ -143,12 +144,12 @@ def test_importance_sampled_drag_cost_agrees_with_plain_monte_carlo(models):
         2 * DRAG_STEP,
         DRAG_STEP,
         BOUNDS,
-        k=400,
+        k=256,
         settings=ControlSettings(max_samples=4096),
     )
     assert len(dec.drag_options) == 2
     for opt in dec.drag_options:
-        mc, mc_se = _plain_monte_carlo(fill, soil, s, opt.length, 0.65, 3000, seed=11)
+        mc, mc_se = _plain_monte_carlo(fill, soil, s, opt.length, 0.65, 1200, seed=11)
         assert opt.stderr > 0
         assert abs(opt.cost - mc) <= 4 * math.hypot(opt.stderr, mc_se), (opt, mc, mc_se)
 

@@ -1,0 +1,387 @@
+"""The controller bundle set: everything the service needs to answer for one trained system.
+
+On disk, ``ROOT/<name>/<version>/`` (``version`` a sortable string; the newest valid one is
+active) holds:
+
+- ``manifest.json``: schema version, kind ``"controller-bundle"``, name, version, created-at,
+  ``soil_names``, ``action_names``, ``action_bounds`` ((3, 2): min, max, metres), ``drag_step``
+  (m), ``depth_map_shape`` ((rows, cols)), the world description the heuristic needs (depth-map
+  grid, bucket geometry, scoop angles) under ``"world"``, the model kind of the GPs, training
+  metrics, the training-data hash, and the list of sub-bundles;
+- ``encoder/``: the PCA soil-state encoder (a model bundle of kind ``"pca-encoder"``);
+- ``fill/``: the fill-factor model over ``x = [s, u]``;
+- ``soil_0/`` … ``soil_{n_s-1}/``: one soil-state model per encoder component over
+  ``ξ = [s′, v]``.
+
+Loading validates every part (each sub-bundle checks its own arrays) and the consistency between
+them (input dimensions, component count, bounds), and raises :class:`BundleError` naming the
+problem. No code is ever run from a bundle.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bucketfill.core.errors import BundleError, InputError
+from bucketfill.models import control
+from bucketfill.models.bundle import read_bundle, write_bundle
+from bucketfill.models.control import ControlSettings, ScoopResult, TransitionDecision
+from bucketfill.models.encoder import PCAEncoder
+from bucketfill.models.gp import VHGPR, HomoscedasticGP
+
+SCHEMA_VERSION = 1
+KIND = "controller-bundle"
+ACTION_NAMES = ["u1", "u2", "u3"]
+_MODEL_CLASSES: dict[str, type[VHGPR] | type[HomoscedasticGP]] = {
+    "vhgpr": VHGPR,
+    "homoscedastic": HomoscedasticGP,
+}
+
+
+@dataclass(frozen=True)
+class FillPrediction:
+    """Predictive moments of the fill factor (each (b,)): E[y], V[y] and the latent parts."""
+
+    mean: np.ndarray
+    var: np.ndarray
+    a: np.ndarray
+    c2: np.ndarray
+    mu: np.ndarray
+    s2: np.ndarray
+
+
+def _finite_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name} must be numeric: {exc}", field=name) from exc
+    if arr.ndim == len(shape_tail):
+        arr = arr[None]
+    if arr.ndim != len(shape_tail) + 1 or arr.shape[1:] != shape_tail:
+        raise InputError(
+            f"{name} must have shape (batch, {', '.join(map(str, shape_tail))}), got {arr.shape}",
+            field=name,
+        )
+    if arr.shape[0] == 0:
+        raise InputError(f"{name} is empty", field=name)
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} contains NaN or infinite values", field=name)
+    return arr
+
+
+class ControllerBundle:
+    """A loaded bundle set: the encoder, the fill model, the soil models and their limits."""
+
+    def __init__(
+        self,
+        *,
+        name: str,
+        version: str,
+        manifest: dict[str, Any],
+        encoder: PCAEncoder,
+        fill_model: VHGPR | HomoscedasticGP,
+        soil_models: list[VHGPR | HomoscedasticGP],
+        settings: ControlSettings | None = None,
+    ) -> None:
+        self.name = name
+        self.version = version
+        self.manifest = manifest
+        self.encoder = encoder
+        self.fill_model = fill_model
+        self.soil_models = soil_models
+        self.settings = settings or ControlSettings()
+        self.action_bounds = np.asarray(manifest["action_bounds"], dtype=np.float64)
+        self.drag_step = float(manifest["drag_step"])
+        self.depth_map_shape = (
+            int(manifest["depth_map_shape"][0]),
+            int(manifest["depth_map_shape"][1]),
+        )
+        self.soil_names = list(manifest["soil_names"])
+        self.action_names = list(ACTION_NAMES)
+        self.metrics: dict[str, Any] = dict(manifest.get("metrics", {}))
+        self.model_kind = str(manifest.get("model_kind", "vhgpr"))
+
+    @property
+    def n_soil(self) -> int:
+        return len(self.soil_names)
+
+    # -- inputs --------------------------------------------------------------------------------
+
+    def check_soil(self, S: Any, name: str = "soil_state") -> np.ndarray:
+        return _finite_array(name, S, (self.n_soil,))
+
+    def check_actions(self, U: Any, bounds: np.ndarray | None = None) -> np.ndarray:
+        U = _finite_array("action", U, (3,))
+        b = self.action_bounds if bounds is None else bounds
+        tol = 1e-9
+        bad = (U < b[:, 0] - tol) | (U > b[:, 1] + tol)
+        if np.any(bad):
+            i, j = np.argwhere(bad)[0]
+            raise InputError(
+                f"action {ACTION_NAMES[j]}={U[i, j]:.6g} of item {i} is outside the model's "
+                f"bounds [{b[j, 0]:.6g}, {b[j, 1]:.6g}]",
+                field="action",
+            )
+        return U
+
+    def check_bounds(self, bounds: Any | None) -> np.ndarray:
+        """Tighter action bounds (3, 2) than the model's, or the model's own when ``None``."""
+        if bounds is None:
+            return self.action_bounds.copy()
+        b = control.check_bounds(bounds)
+        tol = 1e-9
+        if np.any(b[:, 0] < self.action_bounds[:, 0] - tol) or np.any(
+            b[:, 1] > self.action_bounds[:, 1] + tol
+        ):
+            raise InputError(
+                f"bounds must lie within the model's action bounds {self.action_bounds.tolist()}",
+                field="bounds",
+            )
+        return b
+
+    # -- answers -------------------------------------------------------------------------------
+
+    def encode(self, maps: Any) -> np.ndarray:
+        """Soil states (b, n_s) of depth maps (b, rows, cols) (metres relative to bucket centre)."""
+        maps = _finite_array("depth_map", maps, self.depth_map_shape)
+        return np.asarray(self.encoder.transform(maps), dtype=np.float64)
+
+    def predict_fill(self, S: Any, U: Any) -> FillPrediction:
+        S = self.check_soil(S)
+        U = self.check_actions(U)
+        if S.shape[0] != U.shape[0]:
+            raise InputError(
+                f"soil_state and action batches differ: {S.shape[0]} and {U.shape[0]}",
+                field="action",
+            )
+        with torch.no_grad():
+            lat = self.fill_model.latent(torch.as_tensor(np.hstack([S, U])))
+            var = lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2)
+        return FillPrediction(
+            mean=lat.a.numpy().copy(),
+            var=var.numpy().copy(),
+            a=lat.a.numpy().copy(),
+            c2=lat.c2.numpy().copy(),
+            mu=lat.mu.numpy().copy(),
+            s2=lat.s2.numpy().copy(),
+        )
+
+    def predict_soil(self, S: Any, V: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Predictive mean and variance (b, n_s) of the soil state after dragging ``V`` (b,) m."""
+        S = self.check_soil(S)
+        V = np.asarray(V, dtype=np.float64).reshape(-1)
+        if V.shape[0] != S.shape[0]:
+            raise InputError(
+                f"soil_state and drag_length batches differ: {S.shape[0]} and {V.shape[0]}",
+                field="drag_length",
+            )
+        if not np.all(np.isfinite(V)) or np.any(V < 0):
+            raise InputError("drag_length must be finite and >= 0", field="drag_length")
+        with torch.no_grad():
+            mean, var = control.soil_predictive(
+                self.soil_models, torch.as_tensor(np.column_stack([S, V]))
+            )
+        return mean.numpy().copy(), var.numpy().copy()
+
+    def optimise_scoop(self, S: Any, y_d: float, bounds: Any | None = None) -> list[ScoopResult]:
+        S = self.check_soil(S)
+        return control.optimise_scoop(
+            self.fill_model, S, y_d, self.check_bounds(bounds), settings=self.settings
+        )
+
+    def decide_transition(
+        self,
+        s: Any,
+        y_d: float,
+        remaining_stroke: float,
+        k: int | None = None,
+        bounds: Any | None = None,
+    ) -> TransitionDecision:
+        s = self.check_soil(s)
+        if s.shape[0] != 1:
+            raise InputError("decide_transition takes one soil state", field="soil_state")
+        return control.decide_transition(
+            self.fill_model,
+            self.soil_models,
+            s,
+            y_d,
+            remaining_stroke,
+            self.drag_step,
+            self.check_bounds(bounds),
+            k=k,
+            settings=self.settings,
+        )
+
+    # -- disk ----------------------------------------------------------------------------------
+
+    @classmethod
+    def load(
+        cls, path: str | os.PathLike[str], settings: ControlSettings | None = None
+    ) -> ControllerBundle:
+        root = Path(path)
+        mpath = root / "manifest.json"
+        if not mpath.is_file():
+            raise BundleError(f"{root}: no manifest.json (not a controller bundle)")
+        try:
+            manifest = json.loads(mpath.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise BundleError(f"{mpath}: unreadable manifest: {exc}") from exc
+        if not isinstance(manifest, dict):
+            raise BundleError(f"{mpath}: manifest is not a JSON object")
+        if manifest.get("kind") != KIND:
+            raise BundleError(f"{mpath}: kind is {manifest.get('kind')!r}, expected {KIND!r}")
+        if manifest.get("schema_version") != SCHEMA_VERSION:
+            raise BundleError(
+                f"{mpath}: schema version {manifest.get('schema_version')!r} is not "
+                f"{SCHEMA_VERSION}"
+            )
+        try:
+            return cls._from_manifest(root, manifest, settings)
+        except BundleError:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BundleError(f"{root}: malformed controller manifest: {exc!r}") from exc
+
+    @classmethod
+    def _from_manifest(
+        cls, root: Path, manifest: dict[str, Any], settings: ControlSettings | None
+    ) -> ControllerBundle:
+        model_kind = manifest["model_kind"]
+        model_cls = _MODEL_CLASSES.get(model_kind)
+        if model_cls is None:
+            raise BundleError(f"{root}: unknown model kind {model_kind!r}")
+        soil_names = list(manifest["soil_names"])
+        n_s = len(soil_names)
+        bounds = np.asarray(manifest["action_bounds"], dtype=np.float64)
+        if (
+            bounds.shape != (3, 2)
+            or not np.all(np.isfinite(bounds))
+            or np.any(bounds[:, 0] > bounds[:, 1])
+        ):
+            raise BundleError(f"{root}: action_bounds must be a finite (3, 2) box")
+        drag_step = float(manifest["drag_step"])
+        if not math.isfinite(drag_step) or drag_step <= 0:
+            raise BundleError(f"{root}: drag_step must be > 0")
+        encoder = load_encoder(root / "encoder")
+        if encoder.k != n_s:
+            raise BundleError(f"{root}: encoder has {encoder.k} components, manifest names {n_s}")
+        shape = tuple(int(v) for v in manifest["depth_map_shape"])
+        if encoder.map_shape is None or tuple(encoder.map_shape) != shape:
+            raise BundleError(f"{root}: encoder map shape {encoder.map_shape} != manifest {shape}")
+        fill = model_cls.load(root / "fill")
+        if fill.n_inputs != n_s + 3:
+            raise BundleError(f"{root}: fill model has {fill.n_inputs} inputs, expected {n_s + 3}")
+        soil: list[VHGPR | HomoscedasticGP] = []
+        for j in range(n_s):
+            mdl = model_cls.load(root / f"soil_{j}")
+            if mdl.n_inputs != n_s + 1:
+                raise BundleError(
+                    f"{root}: soil model {j} has {mdl.n_inputs} inputs, expected {n_s + 1}"
+                )
+            soil.append(mdl)
+        return cls(
+            name=str(manifest["name"]),
+            version=str(manifest["version"]),
+            manifest=manifest,
+            encoder=encoder,
+            fill_model=fill,
+            soil_models=soil,
+            settings=settings,
+        )
+
+    def save(self, root: str | os.PathLike[str]) -> Path:
+        """Write this bundle set to ``root/<name>/<version>/`` atomically; return that path."""
+        return write_bundle_set(
+            root,
+            name=self.name,
+            version=self.version,
+            manifest=self.manifest,
+            encoder=self.encoder,
+            fill_model=self.fill_model,
+            soil_models=self.soil_models,
+        )
+
+
+ENCODER_KIND = "pca_encoder"
+
+
+def save_encoder(encoder: PCAEncoder, path: str | os.PathLike[str]) -> Path:
+    """Store a fitted PCA encoder as a model bundle of kind ``pca_encoder``."""
+    return write_bundle(path, ENCODER_KIND, encoder.to_arrays(), {"encoder": encoder.meta()})
+
+
+def load_encoder(path: str | os.PathLike[str]) -> PCAEncoder:
+    arrays, manifest = read_bundle(path, ENCODER_KIND)
+    meta = manifest.get("encoder")
+    if not isinstance(meta, dict):
+        raise BundleError(f"{path}: encoder bundle has no 'encoder' description")
+    return PCAEncoder.from_arrays(arrays, meta)
+
+
+def write_bundle_set(
+    root: str | os.PathLike[str],
+    *,
+    name: str,
+    version: str,
+    manifest: dict[str, Any],
+    encoder: PCAEncoder,
+    fill_model: VHGPR | HomoscedasticGP,
+    soil_models: list[VHGPR | HomoscedasticGP],
+) -> Path:
+    """Write a bundle set into a temporary folder beside its target, then rename it in place."""
+    if not name or "/" in name or name.startswith("."):
+        raise InputError(f"invalid bundle name {name!r}", field="name")
+    parent = Path(root) / name
+    parent.mkdir(parents=True, exist_ok=True)
+    final = parent / version
+    if final.exists():
+        raise BundleError(f"{final} exists already: bundle versions are immutable")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{version}.", dir=parent))
+    try:
+        save_encoder(encoder, tmp / "encoder")
+        fill_model.save(tmp / "fill")
+        for j, mdl in enumerate(soil_models):
+            mdl.save(tmp / f"soil_{j}")
+        full = dict(manifest)
+        full.update(
+            schema_version=SCHEMA_VERSION,
+            kind=KIND,
+            name=name,
+            version=version,
+            parts=["encoder", "fill"] + [f"soil_{j}" for j in range(len(soil_models))],
+        )
+        with open(tmp / "manifest.json", "w") as fh:
+            json.dump(full, fh, indent=2, sort_keys=True)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def find_bundle_sets(root: str | os.PathLike[str]) -> dict[str, list[Path]]:
+    """Candidate bundle-set folders under ``root``: name -> version folders, oldest first."""
+    out: dict[str, list[Path]] = {}
+    base = Path(root)
+    if not base.is_dir():
+        return out
+    for name_dir in sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        versions = sorted(
+            (p for p in name_dir.iterdir() if p.is_dir() and not p.name.startswith(".")),
+            key=lambda p: p.name,
+        )
+        if versions:
+            out[name_dir.name] = versions
+    return out

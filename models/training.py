@@ -1,0 +1,297 @@
+"""Training the controller's models from collected trials: ``bucketfill train``.
+
+From a trial data set (:mod:`bucketfill.core.trials`, written by ``bucketfill sim collect`` or by
+``bucketfill-edge export``):
+
+1. fit the PCA soil-state encoder on every depth map of the data set;
+2. the fill model (VHGPR on ``x = [s, u]`` → ``y``) on ``fill_points`` trials;
+3. one soil model per encoder component (VHGPR on ``ξ = [s′, v]`` → ``s_j``) on ``soil_points``
+   drag pairs;
+4. evaluate each on a held-out share (NMSE, NLPD) and write one bundle set.
+
+Train and held-out sets are split by *trial*, so drag pairs of one trial never straddle them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from bucketfill.core.errors import InputError
+from bucketfill.core.trials import TrialDataset
+from bucketfill.models.bundleset import ACTION_NAMES, write_bundle_set
+from bucketfill.models.encoder import PCAEncoder
+from bucketfill.models.gp import VHGPR, HomoscedasticGP
+from bucketfill.models.metrics import nlpd, nmse
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    fill_points: int = 250
+    soil_points: int = 1000
+    holdout: float = 0.2
+    """Share of the trials held out for evaluation."""
+    n_components: int = 2
+    model_kind: str = "vhgpr"
+    seed: int = 0
+    restarts: int = 0
+    max_eval_points: int = 500
+
+
+def _hash_arrays(*arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+def _metrics(
+    model: VHGPR | HomoscedasticGP, X: np.ndarray, y: np.ndarray, y_train: np.ndarray
+) -> dict[str, float]:
+    if X.shape[0] == 0:
+        return {"nmse": math.nan, "nlpd": math.nan, "n_test": 0}
+    mean, _ = model.predict(X)
+    lpd = model.log_predictive_density(X, y)
+    return {
+        "nmse": float(nmse(y, mean, float(np.mean(y_train)))),
+        "nlpd": float(nlpd(lpd)),
+        "n_test": int(X.shape[0]),
+    }
+
+
+def new_version() -> str:
+    """A sortable version string: UTC time to the microsecond."""
+    return datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
+
+
+def train_bundle_set(
+    data_dir: str | Path,
+    out_root: str | Path,
+    *,
+    name: str = "bucketfill",
+    version: str | None = None,
+    config: TrainConfig | None = None,
+    log: Callable[[str], None] | None = None,
+) -> Path:
+    """Train encoder, fill and soil models from ``data_dir``; write ``out_root/name/version``."""
+    cfg = config or TrainConfig()
+    say = log or (lambda _msg: None)
+    if cfg.model_kind not in ("vhgpr", "homoscedastic"):
+        raise InputError(
+            f"model kind must be vhgpr or homoscedastic, got {cfg.model_kind!r}", field="model"
+        )
+    if not 0.0 <= cfg.holdout < 1.0:
+        raise InputError(f"holdout must be in [0, 1), got {cfg.holdout}", field="holdout")
+    if cfg.fill_points < 2 or cfg.soil_points < 2:
+        raise InputError("fill_points and soil_points must be >= 2", field="fill_points")
+    ds = TrialDataset(data_dir)
+    records = list(ds)
+    if len(records) < 4:
+        raise InputError(
+            f"{data_dir}: {len(records)} trials; training needs at least 4", field="data"
+        )
+    manifest_in = ds.manifest
+    rng = np.random.default_rng(cfg.seed)
+    ids = np.array([r.trial_id for r in records])
+    perm = rng.permutation(len(records))
+    n_hold = round(cfg.holdout * len(records))
+    hold_ids = set(ids[perm[:n_hold]].tolist())
+    train_recs = [r for r in records if r.trial_id not in hold_ids]
+    hold_recs = [r for r in records if r.trial_id in hold_ids]
+    t0 = time.perf_counter()
+
+    # 1. encoder on every depth map of the training trials
+    all_maps = np.concatenate([r.maps for r in train_recs], axis=0)
+    encoder = PCAEncoder(n_components=cfg.n_components).fit(all_maps)
+    evr = [float(v) for v in encoder.explained_variance_ratio_]
+    say(
+        f"encoder: {cfg.n_components} components explain {100 * sum(evr):.1f} % of depth-map "
+        f"variance ({len(all_maps)} maps)"
+    )
+
+    def scoop_xy(recs: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+        if not recs:
+            return np.empty((0, cfg.n_components + 3)), np.empty(0)
+        S = encoder.transform(np.stack([r.maps[-1] for r in recs]))
+        U = np.stack([np.asarray(r.u, dtype=np.float64) for r in recs])
+        y = np.array([r.fill_factor for r in recs], dtype=np.float64)
+        return np.hstack([S, U]), y
+
+    def drag_xy(recs: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+        rows_x, rows_y = [], []
+        for r in recs:
+            S = encoder.transform(r.maps)
+            cum = np.concatenate([[0.0], np.cumsum(np.asarray(r.drag_lengths, dtype=np.float64))])
+            for i in range(len(S)):
+                for j in range(i + 1, len(S)):
+                    rows_x.append(np.concatenate([S[i], [cum[j] - cum[i]]]))
+                    rows_y.append(S[j])
+        if not rows_x:
+            return np.empty((0, cfg.n_components + 1)), np.empty((0, cfg.n_components))
+        return np.asarray(rows_x), np.asarray(rows_y)
+
+    Xf, yf = scoop_xy(train_recs)
+    Xf_h, yf_h = scoop_xy(hold_recs)
+    Xd, Yd = drag_xy(train_recs)
+    Xd_h, Yd_h = drag_xy(hold_recs)
+
+    def subsample(X: np.ndarray, Y: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        if X.shape[0] <= n:
+            return X, Y
+        idx = np.sort(rng.choice(X.shape[0], size=n, replace=False))
+        return X[idx], Y[idx]
+
+    Xf_t, yf_t = subsample(Xf, yf, cfg.fill_points)
+    Xd_t, Yd_t = subsample(Xd, Yd, cfg.soil_points)
+    Xf_e, yf_e = subsample(Xf_h, yf_h, cfg.max_eval_points)
+    Xd_e, Yd_e = subsample(Xd_h, Yd_h, cfg.max_eval_points)
+    model_cls = VHGPR if cfg.model_kind == "vhgpr" else HomoscedasticGP
+    soil_names = [f"pc{j + 1}" for j in range(cfg.n_components)]
+
+    t = time.perf_counter()
+    fill = model_cls(seed=cfg.seed, restarts=cfg.restarts, input_names=soil_names + ACTION_NAMES)
+    fill.fit(Xf_t, yf_t)
+    m_fill = _metrics(fill, Xf_e, yf_e, yf_t)
+    m_fill.update(n_train=int(Xf_t.shape[0]), fit_seconds=time.perf_counter() - t)
+    say(
+        f"fill model: n={Xf_t.shape[0]} NMSE={m_fill['nmse']:.3f} NLPD={m_fill['nlpd']:.3f} "
+        f"({m_fill['fit_seconds']:.1f} s)"
+    )
+    soil_models: list[VHGPR | HomoscedasticGP] = []
+    m_soil: list[dict[str, float]] = []
+    for j in range(cfg.n_components):
+        t = time.perf_counter()
+        mdl = model_cls(
+            seed=cfg.seed + 1 + j, restarts=cfg.restarts, input_names=[*soil_names, "v"]
+        )
+        mdl.fit(Xd_t, Yd_t[:, j])
+        mj = _metrics(mdl, Xd_e, Yd_e[:, j] if Yd_e.size else np.empty(0), Yd_t[:, j])
+        mj.update(n_train=int(Xd_t.shape[0]), fit_seconds=time.perf_counter() - t)
+        say(
+            f"soil model {soil_names[j]}: n={Xd_t.shape[0]} NMSE={mj['nmse']:.3f} "
+            f"NLPD={mj['nlpd']:.3f} ({mj['fit_seconds']:.1f} s)"
+        )
+        soil_models.append(mdl)
+        m_soil.append(mj)
+
+    bounds = ds.scoop_box
+    maps_shape = list(all_maps.shape[1:])
+    metrics = {
+        "encoder": {"explained_variance_ratio": evr, "n_maps": len(all_maps)},
+        "fill": m_fill,
+        "soil": dict(zip(soil_names, m_soil, strict=True)),
+        "train_seconds": time.perf_counter() - t0,
+    }
+    manifest = {
+        "created_at": datetime.now(UTC).isoformat(),
+        "model_kind": cfg.model_kind,
+        "soil_names": soil_names,
+        "action_names": ACTION_NAMES,
+        "action_bounds": bounds.tolist(),
+        "drag_step": ds.drag_step,
+        "depth_map_shape": maps_shape,
+        "world": {k: manifest_in[k] for k in manifest_in if k not in ("trials",)},
+        "metrics": metrics,
+        "training": {
+            "data_dir": str(Path(data_dir).resolve()),
+            "n_trials": len(records),
+            "n_train_trials": len(train_recs),
+            "n_holdout_trials": len(hold_recs),
+            "data_hash": _hash_arrays(Xf, yf, Xd, Yd),
+            "config": cfg.__dict__,
+        },
+    }
+    path = write_bundle_set(
+        out_root,
+        name=name,
+        version=version or new_version(),
+        manifest=manifest,
+        encoder=encoder,
+        fill_model=fill,
+        soil_models=soil_models,
+    )
+    say(f"wrote {path} in {metrics['train_seconds']:.1f} s")
+    return path
+
+
+def metrics_table(metrics: dict[str, Any]) -> str:
+    rows = [("fill", metrics["fill"]), *metrics["soil"].items()]
+    lines = [f"{'model':<8} {'n_train':>8} {'n_test':>7} {'NMSE':>8} {'NLPD':>8}"]
+    for name, m in rows:
+        lines.append(
+            f"{name:<8} {m['n_train']:>8d} {m['n_test']:>7d} {m['nmse']:>8.3f} {m['nlpd']:>8.3f}"
+        )
+    return "\n".join(lines)
+
+
+@click.command("train")
+@click.option(
+    "--data",
+    "data_dir",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Trial data set folder (bucketfill sim collect / bucketfill-edge export).",
+)
+@click.option(
+    "--out",
+    "out_root",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Bundle root: the set is written to OUT/NAME/VERSION/.",
+)
+@click.option("--name", default="bucketfill", show_default=True)
+@click.option("--fill-points", default=250, show_default=True, type=click.IntRange(min=2))
+@click.option("--soil-points", default=1000, show_default=True, type=click.IntRange(min=2))
+@click.option(
+    "--holdout", default=0.2, show_default=True, type=click.FloatRange(0, 1, max_open=True)
+)
+@click.option("--components", default=2, show_default=True, type=click.IntRange(min=1))
+@click.option(
+    "--model",
+    "model_kind",
+    default="vhgpr",
+    show_default=True,
+    type=click.Choice(["vhgpr", "homoscedastic"]),
+)
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--restarts", default=0, show_default=True, type=click.IntRange(min=0))
+def train(
+    data_dir: str,
+    out_root: str,
+    name: str,
+    fill_points: int,
+    soil_points: int,
+    holdout: float,
+    components: int,
+    model_kind: str,
+    seed: int,
+    restarts: int,
+) -> None:
+    """Fit the encoder, fill model and soil models from collected trials; write a bundle set."""
+    cfg = TrainConfig(
+        fill_points=fill_points,
+        soil_points=soil_points,
+        holdout=holdout,
+        n_components=components,
+        model_kind=model_kind,
+        seed=seed,
+        restarts=restarts,
+    )
+    path = train_bundle_set(
+        data_dir, out_root, name=name, config=cfg, log=lambda m: click.echo(m, err=True)
+    )
+    manifest = json.loads((path / "manifest.json").read_text())
+    click.echo(metrics_table(manifest["metrics"]))
+    click.echo(json.dumps({"bundle": str(path), "metrics": manifest["metrics"]}))
+    sys.stdout.flush()
