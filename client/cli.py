@@ -27,6 +27,9 @@ import click
 from bucketfill.core.errors import BucketfillError, InputError
 
 ROBOTS = ("sim", "ur10e")
+#: Random collection trials have no target; the log records this nominal one (their config's
+#: ``controller`` is ``"random"``).
+COLLECT_NOMINAL_TARGET = 0.5
 CAMERAS = ("sim", "realsense", "replay")
 
 
@@ -295,7 +298,8 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
     if robot_name == "ur10e" and pose is None:
         raise InputError("--robot ur10e needs --start-pose x,z[,theta]", field="start_pose")
     controller = RandomController(devices.spec, min_steps=min_steps, max_steps=max_steps)
-    plans = make_plans(devices.spec, 0.5, trials, depth_range=depth_range, seed=seed)
+    plans = make_plans(devices.spec, COLLECT_NOMINAL_TARGET, trials, depth_range=depth_range,
+                       seed=seed)
     if out is not None:
         from bucketfill.core.trials import TrialWriter
 
@@ -316,24 +320,30 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
                 if out is not None:
                     written += store.export(out, trial_ids=[outcome_tid]).written
 
+            bar: Any = None
+            outcomes = []
             devices.connect()
             try:
                 loop = DigLoop(devices.robot, devices.camera, store, controller, devices.spec,
                                prepare_trial=devices.prepare(), on_step=_tracer(trace),
                                run_config={"command": "collect", "seed": seed}, run_seed=seed,
                                start_pose=pose)
-                outcomes = []
+                if progress:
+                    from tqdm import tqdm
+
+                    bar = tqdm(total=len(plans), unit="trial", desc="collect")
                 for plan in plans:
                     outcome = loop.run([plan], progress=False)[0]
                     outcomes.append(outcome)
                     if outcome.status != "aborted":
                         exported(outcome.trial_id)
-                    if progress:
-                        click.echo(f"collect: {len(outcomes)}/{len(plans)} trials, last fill "
-                                   f"{outcome.fill_factor}", err=True)
+                    if bar is not None:
+                        bar.update(1)
                     if outcome.status == "aborted":
                         break
             finally:
+                if bar is not None:
+                    bar.close()
                 devices.close()
     finally:
         if tmp is not None:

@@ -465,6 +465,8 @@ class DigLoop:
         self.run_seed = run_seed
         self.start_pose = None if start_pose is None else check_pose(start_pose, "start_pose")
         self._heuristic: HeuristicController | None = None
+        if fallback == "heuristic":  # built now: a problem with it shows before the arm moves
+            self._heuristic = HeuristicController(rig)
         self._service_failed = False
 
     # -- helpers ----------------------------------------------------------------------------

@@ -222,3 +222,21 @@ def test_demo_runs_end_to_end_at_a_small_size(tmp_path: Path) -> None:
     assert all(r["n"] == 2 for r in rows.values())
     assert {"collect", "train", "serve_start", "run_vhgpr", "run_heuristic"} <= set(
         results["timings_s"])
+
+
+def test_an_unreachable_ur10e_is_one_line_after_the_service_probe(
+        service_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from bucketfill.client.backends.replay import save_recording
+    from bucketfill.client.devices import CameraIntrinsics
+
+    rec = save_recording(tmp_path / "frames.npz", np.full((4, 6), 0.8, dtype=np.float32),
+                         CameraIntrinsics(6, 4, 5.0, 5.0, 2.5, 1.5), np.eye(4))
+    rc = edge_main(["run", "--service", service_url, "--target", "0.65", "--log",
+                    str(tmp_path / "log.sqlite"), "--robot", "ur10e", "--robot-host",
+                    "127.0.0.2", "--camera", "replay", "--replay", str(rec), "--start-pose",
+                    "0.1,0.2", "--no-progress"])
+    err = [x for x in capsys.readouterr().err.splitlines() if x.strip()]
+    assert rc == 2
+    assert len(err) == 1 and "ur10e controller 127.0.0.2 not reachable" in err[0]
+    with TrialStore(tmp_path / "log.sqlite") as store:
+        assert store.trials() == []
