@@ -15,7 +15,10 @@ import json
 import os
 import shlex
 import shutil
+import socket
 import subprocess
+import threading
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -155,3 +158,106 @@ def image_env(path: Path) -> dict[str, str]:
 def replace_args(args: list[str], mapping: dict[str, str]) -> list[str]:
     """Each argument equal to a key of ``mapping`` replaced by its value (whole arguments only)."""
     return [mapping.get(a, a) for a in args]
+
+
+# --------------------------------------------------------------------------- fake dashboard
+@dataclass
+class FakeDashboard:
+    """A dashboard server on ``host``:``port`` (default 127.0.0.1, any free port), in a thread."""
+
+    host: str = "127.0.0.1"
+    port: int = 0
+
+    mode: str = "POWER_OFF"
+    safety: str = "NORMAL"
+    polls_per_step: int = 3
+    """robotmode polls after a command before the mode changes."""
+    refuse: set[str] = field(default_factory=set)
+    stuck: bool = False
+    """True: power on is accepted but the arm never leaves POWER_ON."""
+    boot_modes: list[str] = field(default_factory=list)
+    """Modes reported (one per poll) before ``mode``, as while the controller boots."""
+    commands: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._srv = socket.socket()
+        self._srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._srv.bind((self.host, self.port))
+        self.port = self._srv.getsockname()[1]
+        self._pending: list[str] = []
+        self._countdown = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+
+    def start(self) -> FakeDashboard:
+        self._srv.listen(4)
+        self._srv.settimeout(0.1)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self._srv.close()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._srv.accept()
+            except TimeoutError:
+                continue
+            with conn:
+                self._session(conn)
+
+    def _session(self, conn: socket.socket) -> None:
+        conn.settimeout(0.1)
+        conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
+        buf = b""
+        while not self._stop.is_set():
+            try:
+                chunk = conn.recv(1024)
+            except TimeoutError:
+                continue
+            if not chunk:
+                return
+            buf += chunk
+            while b"\n" in buf:
+                line, _, buf = buf.partition(b"\n")
+                cmd = line.decode().strip()
+                self.commands.append(cmd)
+                conn.sendall(self._reply(cmd).encode() + b"\n")
+
+    def _advance(self) -> None:
+        if self.boot_modes:
+            return
+        if self._pending:
+            self._countdown -= 1
+            if self._countdown <= 0:
+                self.mode = self._pending.pop(0)
+                self._countdown = self.polls_per_step
+
+    def _reply(self, cmd: str) -> str:
+        if cmd in self.refuse:
+            return ("Command is not allowed due to safety reasons, please switch robot to "
+                    "Remote Control mode and reconnect to port 29999")
+        if cmd == "robotmode":
+            if self.boot_modes:
+                return f"Robotmode: {self.boot_modes.pop(0)}"
+            self._advance()
+            return f"Robotmode: {self.mode}"
+        if cmd == "safetystatus":
+            return f"Safetystatus: {self.safety}"
+        if cmd == "power on":
+            self._pending = ["POWER_ON"] if self.stuck else ["POWER_ON", "IDLE"]
+            self._countdown = self.polls_per_step
+            return "Powering on"
+        if cmd == "brake release":
+            if self.mode != "IDLE":
+                return "Brake release failed"
+            self._pending = ["RUNNING"]
+            self._countdown = self.polls_per_step
+            return "Brake releasing"
+        if cmd == "unlock protective stop":
+            self.safety = "NORMAL"
+            return "Protective stop releasing"
+        return f"could not understand: '{cmd}'"
