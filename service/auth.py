@@ -26,7 +26,7 @@ def token_accepted(token: str, tokens: list[str]) -> bool:
     return ok
 
 
-def require_token(
+async def require_token(
     request: Request,
     credentials: HTTPAuthorizationCredentials | None = Depends(bearer),  # noqa: B008
 ) -> None:

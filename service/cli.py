@@ -55,6 +55,9 @@ def serve(
     settings = load_settings(**given)
     if not settings.model_dir.is_dir():
         raise InputError(f"model directory {settings.model_dir} does not exist", field="model_dir")
+    # OpenMP reads these when torch loads, in every worker process and thread
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, str(settings.torch_threads))
     for key, value in given.items():
         text = str(settings.model_dir.resolve()) if key == "model_dir" else str(value)
         os.environ[f"BUCKETFILL_{key.upper()}"] = text

@@ -9,11 +9,13 @@ batch and sample limits) raise :class:`InputError` naming the field; the handler
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from statistics import NormalDist
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
 from fastapi import APIRouter, Depends, Request, Response
 
 from bucketfill.core.errors import InputError, ModelFitError
@@ -89,8 +91,24 @@ def _metrics(request: Request) -> ServiceMetrics:
     return metrics
 
 
+_thread_state = threading.local()
+
+
+def _limit_torch_threads(n: int) -> None:
+    """Apply the torch thread limit in this worker thread (OpenMP's limit is per thread: a
+    limit set in the main thread does not reach the pool's threads, which then oversubscribe
+    the cores and run small GP predictions tens of times slower)."""
+    if getattr(_thread_state, "torch_threads", None) != n:
+        torch.set_num_threads(n)
+        _thread_state.torch_threads = n
+
+
 def _use(request: Request, response: Response, name: str | None) -> LoadedModel:
-    """Resolve the model a request names and mark the response with its name and version."""
+    """Resolve the model a request names and mark the response with its name and version.
+
+    Called first in every model endpoint, in the worker thread that runs it.
+    """
+    _limit_torch_threads(_settings(request).torch_threads)
     model = _registry(request).get(name)
     request.state.model_ref = (model.name, model.version)
     response.headers["X-Model-Name"] = model.name

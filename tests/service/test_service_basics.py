@@ -285,3 +285,22 @@ def test_openapi_documents_error_shape_for_validation(empty_client: TestClient):
     doc = empty_client.get("/openapi.json").json()
     ref = doc["paths"]["/v1/predict"]["post"]["responses"]["422"]["content"]["application/json"]
     assert ref["schema"]["$ref"].endswith("/ErrorResponse")
+
+
+def test_torch_thread_limit_applies_in_worker_threads():
+    import threading
+
+    import torch
+
+    from bucketfill.service.routes import _limit_torch_threads
+
+    seen: list[int] = []
+
+    def worker() -> None:
+        _limit_torch_threads(1)
+        seen.append(torch.get_num_threads())
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    thread.join()
+    assert seen == [1]
