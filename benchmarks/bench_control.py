@@ -3,8 +3,12 @@
 Fill model n = 250 (d = 5), two soil models n = 1000 (d = 3), decide-transition with k = 64
 samples and 8 drag options (512 sampled soil states + the current one). The reference solves the
 same problems with scipy's L-BFGS-B one start at a time in a Python loop (the obvious
-implementation), from the same starts. Goals on 2 cores: optimise-scoop median <= 10 ms,
-decide-transition median <= 50 ms, >= 50x faster than the reference.
+implementation), from the training-sample starts; for decide-transition it is timed on a random
+subset of the 513 states and scaled to all of them. Torch runs on one thread (set ``--threads``)
+so that numbers from a shared machine are not dominated by thread contention.
+
+Goals on 2 cores: optimise-scoop median <= 10 ms, decide-transition median <= 50 ms, >= 50x
+faster than the reference.
 """
 
 from __future__ import annotations
@@ -25,9 +29,11 @@ from bucketfill.models.control import (
     scoop_cost,
     soil_predictive,
 )
+from bucketfill.sim import WorldParams
 
-BOUNDS = np.array([[0.0, 0.04], [0.0, 0.12], [0.0, 0.08]])
-DRAG_STEP = 0.025
+BOUNDS = WorldParams().scoop_box_array
+DRAG_STEP = WorldParams().drag_step
+REFERENCE_SUBSET = 48  # reference decide-transition: timed on this many states, scaled up
 
 
 def _models(seed: int = 0) -> tuple[VHGPR, list[VHGPR]]:
@@ -62,7 +68,7 @@ def _reference_optimise(
             ut = torch.as_tensor(u[None]).requires_grad_(True)
             c = scoop_cost(fill, s_t, ut, y_d)[0].sum()
             (g,) = torch.autograd.grad(c, ut)
-            return float(c), g[0].numpy().astype(np.float64)
+            return float(c.detach()), g[0].numpy().astype(np.float64)
 
         costs = [
             scipy.optimize.minimize(fun, u0, jac=True, method="L-BFGS-B", bounds=BOUNDS).fun
@@ -84,9 +90,11 @@ def _reference_decide(
         mean.numpy()[:, None, :]
         + 1.5 * np.sqrt(var.numpy())[:, None, :] * rng.normal(size=(1, k, 2))
     ).reshape(-1, 2)
+    states = np.vstack([s[None], draws])
+    subset = states[np.random.default_rng(1).choice(len(states), REFERENCE_SUBSET, replace=False)]
     t = time.perf_counter()
-    _reference_optimise(fill, np.vstack([s[None], draws]), y_d, settings)
-    return time.perf_counter() - t
+    _reference_optimise(fill, subset, y_d, settings)
+    return (time.perf_counter() - t) * len(states) / REFERENCE_SUBSET
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -98,8 +106,8 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def main() -> None:
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+def main(threads: int = 1) -> None:
+    torch.set_num_threads(threads)
     print("bench_control: fitting fill (n=250, d=5) and 2 soil models (n=1000, d=3) ...")
     fill, soil = _models()
     settings = ControlSettings()
@@ -129,4 +137,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=1)
+    main(ap.parse_args().threads)

@@ -1,0 +1,191 @@
+"""bucketfill train and the controller bundle set it writes."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bucketfill.cli import main as cli_main
+from bucketfill.core.errors import BundleError, InputError
+from bucketfill.core.trials import TrialDataset
+from bucketfill.models.bundleset import ControllerBundle, find_bundle_sets
+from bucketfill.models.training import TrainConfig, train, train_bundle_set
+from bucketfill.sim.collector import collect
+
+CONFIG = TrainConfig(fill_points=40, soil_points=80, holdout=0.25, seed=0)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("trials")
+    collect(out, 24, seed=5, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def bundle_path(data_dir, tmp_path_factory):
+    root = tmp_path_factory.mktemp("bundles")
+    return train_bundle_set(data_dir, root, name="soilbin", version="v1", config=CONFIG)
+
+
+@pytest.fixture(scope="module")
+def bundle(bundle_path):
+    return ControllerBundle.load(bundle_path)
+
+
+def test_bundle_set_is_written_under_name_and_version(bundle_path):
+    assert bundle_path.name == "v1" and bundle_path.parent.name == "soilbin"
+    found = find_bundle_sets(bundle_path.parent.parent)
+    assert list(found) == ["soilbin"] and found["soilbin"] == [bundle_path]
+
+
+def test_bundle_carries_the_data_sets_action_box_drag_step_and_map_shape(bundle, data_dir):
+    ds = TrialDataset(data_dir)
+    np.testing.assert_array_equal(bundle.action_bounds, ds.scoop_box)
+    assert bundle.drag_step == ds.drag_step
+    assert bundle.depth_map_shape == ds.map_shape
+    assert bundle.soil_names == ["pc1", "pc2"]
+    assert bundle.fill_model.n_inputs == 5
+    assert all(m.n_inputs == 3 for m in bundle.soil_models)
+
+
+def test_training_splits_by_trial_and_reports_held_out_metrics(bundle):
+    t = bundle.manifest["training"]
+    assert t["n_train_trials"] + t["n_holdout_trials"] == t["n_trials"] == 24
+    assert t["n_holdout_trials"] == 6
+    fill = bundle.metrics["fill"]
+    assert fill["n_train"] <= CONFIG.fill_points and fill["n_test"] == 6
+    assert np.isfinite(fill["nmse"]) and np.isfinite(fill["nlpd"])
+    assert fill["nmse"] < 1.0  # better than predicting the training mean
+    assert set(bundle.metrics["soil"]) == {"pc1", "pc2"}
+
+
+def test_encoder_of_the_bundle_explains_the_variance_it_reports(bundle, data_dir):
+    maps = TrialDataset(data_dir).all_maps()
+    S = bundle.encode(maps)
+    assert S.shape == (len(maps), 2) and np.all(np.isfinite(S))
+    back = bundle.encoder.inverse_transform(S)
+    centred = maps - maps.mean(axis=0)
+    explained = 1 - ((back - maps) ** 2).sum() / (centred**2).sum()
+    reported = sum(bundle.metrics["encoder"]["explained_variance_ratio"])
+    assert explained > 0.8
+    assert explained == pytest.approx(reported, abs=0.05)  # fitted on the training trials only
+
+
+def test_loaded_bundle_predicts_like_the_models_it_holds(bundle, bundle_path):
+    again = ControllerBundle.load(bundle_path)
+    S = np.array([[0.0, 0.0], [0.05, -0.02]])
+    U = bundle.action_bounds.mean(axis=1)[None].repeat(2, 0)
+    a = bundle.predict_fill(S, U)
+    b = again.predict_fill(S, U)
+    np.testing.assert_array_equal(a.mean, b.mean)
+    mean, var = bundle.fill_model.predict(np.hstack([S, U]))
+    np.testing.assert_allclose(a.mean, mean)
+    np.testing.assert_allclose(a.var, var)
+    m, v = bundle.predict_soil(S, [0.03, 0.06])
+    assert m.shape == v.shape == (2, 2) and np.all(v > 0)
+
+
+def test_decisions_from_the_bundle_respect_its_bounds(bundle):
+    d = bundle.decide_transition(np.zeros(2), 0.65, 2 * bundle.drag_step, k=16)
+    assert d.decision in ("scoop", "drag")
+    assert len(d.drag_options) == 2
+    lo, hi = bundle.action_bounds[:, 0], bundle.action_bounds[:, 1]
+    assert np.all(d.scoop.action >= lo - 1e-12) and np.all(d.scoop.action <= hi + 1e-12)
+
+
+@pytest.mark.parametrize(
+    ("call", "field"),
+    [
+        (lambda b: b.predict_fill([[0.0, 0.0]], [[10.0, 0.0, 0.0]]), "action"),
+        (lambda b: b.predict_fill([[0.0, np.nan]], [[0.0, 0.0, 0.0]]), "soil_state"),
+        (lambda b: b.predict_fill([[0.0, 0.0, 0.0]], [[0.0, 0.0, 0.0]]), "soil_state"),
+        (lambda b: b.encode(np.zeros((3, 3))), "depth_map"),
+        (lambda b: b.predict_soil([[0.0, 0.0]], [-0.1]), "drag_length"),
+        (lambda b: b.optimise_scoop([[0.0, 0.0]], 0.65, bounds=[[0, 1], [0, 1], [0, 1]]),
+         "bounds"),
+        (lambda b: b.decide_transition([0.0, 0.0], 2.0, 0.1), "target_fill"),
+    ],
+)
+def test_bad_inputs_are_refused_with_the_field_named(bundle, call, field):
+    with pytest.raises(InputError) as err:
+        call(bundle)
+    assert err.value.field == field
+
+
+def _copy(bundle_path, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(bundle_path, dst)
+    return dst
+
+
+def test_a_bundle_with_an_edited_fill_model_is_refused(bundle_path, tmp_path):
+    dst = _copy(bundle_path, tmp_path)
+    weights = next((dst / "fill").glob("*.safetensors"))
+    data = bytearray(weights.read_bytes())
+    data[-3] ^= 0xFF
+    weights.write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="sha256"):
+        ControllerBundle.load(dst)
+
+
+def test_a_bundle_of_another_schema_version_is_refused(bundle_path, tmp_path):
+    dst = _copy(bundle_path, tmp_path)
+    m = json.loads((dst / "manifest.json").read_text())
+    m["schema_version"] = 99
+    (dst / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="schema version"):
+        ControllerBundle.load(dst)
+
+
+def test_a_bundle_whose_manifest_disagrees_with_its_encoder_is_refused(bundle_path, tmp_path):
+    dst = _copy(bundle_path, tmp_path)
+    m = json.loads((dst / "manifest.json").read_text())
+    m["soil_names"] = ["pc1", "pc2", "pc3"]
+    (dst / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="components"):
+        ControllerBundle.load(dst)
+
+
+def test_a_truncated_manifest_is_refused(bundle_path, tmp_path):
+    dst = _copy(bundle_path, tmp_path)
+    text = (dst / "manifest.json").read_text()
+    (dst / "manifest.json").write_text(text[: len(text) // 2])
+    with pytest.raises(BundleError, match="unreadable manifest"):
+        ControllerBundle.load(dst)
+
+
+def test_an_existing_version_is_never_overwritten(data_dir, bundle_path):
+    before = (bundle_path / "manifest.json").read_bytes()
+    with pytest.raises(BundleError, match="immutable"):
+        train_bundle_set(data_dir, bundle_path.parent.parent, name="soilbin", version="v1",
+                         config=CONFIG)
+    assert (bundle_path / "manifest.json").read_bytes() == before
+
+
+def test_train_command_prints_a_metrics_table_and_json(data_dir, tmp_path):
+    res = CliRunner().invoke(train, ["--data", str(data_dir), "--out", str(tmp_path),
+                                     "--fill-points", "30", "--soil-points", "40",
+                                     "--model", "homoscedastic"])
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.strip().splitlines()
+    assert lines[0].split() == ["model", "n_train", "n_test", "NMSE", "NLPD"]
+    assert [ln.split()[0] for ln in lines[1:4]] == ["fill", "pc1", "pc2"]
+    payload = json.loads(lines[-1])
+    loaded = ControllerBundle.load(payload["bundle"])
+    assert loaded.model_kind == "homoscedastic"
+
+
+def test_train_on_a_folder_without_trials_fails_with_one_clear_line(tmp_path, capsys):
+    rc = cli_main(["train", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0
+    assert len(err) == 1 and "nothing" in err[0]
+    assert not (tmp_path / "b").exists()
+
+
+def test_training_refuses_a_bad_configuration(data_dir, tmp_path):
+    with pytest.raises(InputError):
+        train_bundle_set(data_dir, tmp_path, config=TrainConfig(model_kind="forest"))
