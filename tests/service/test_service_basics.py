@@ -296,11 +296,13 @@ def test_torch_thread_limit_applies_in_worker_threads():
 
     seen: list[int] = []
 
+    wanted = torch.get_num_threads() + 1  # differs from what a new thread starts with
+
     def worker() -> None:
-        _limit_torch_threads(1)
+        _limit_torch_threads(wanted)
         seen.append(torch.get_num_threads())
 
     thread = threading.Thread(target=worker)
     thread.start()
     thread.join()
-    assert seen == [1]
+    assert seen == [wanted]
