@@ -249,8 +249,9 @@ def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str
         raise InputError("--robot ur10e needs --start-pose x,z[,theta]", field="start_pose")
     plans = make_plans(devices.spec, target, trials, depth=None if random_depth else depth,
                        depth_range=depth_range if random_depth else None, seed=seed)
-    # 2. the service must answer before anything moves
+    # 2. the service must answer, accept the token and know the model before anything moves
     client.probe()
+    client.check_access()
     # 3. devices, log, run
     with TrialStore(log_path) as store:
         store.close_interrupted()

@@ -5,6 +5,8 @@ client's consumer contract (the pact of ``tests/contract/test_contract_edge_pact
 list is in ``docs/http-api.md`` under "What the edge client relies on"):
 
 - ``GET /readyz``: the status code only (200 = ready).
+- ``GET /v1/models[/{name}]`` (the start-up check of the token and the model name): the status
+  code only.
 - ``POST /v1/decide-transition``: ``decision``, ``scoop.action``, ``scoop_cost``, ``drag_step``,
   ``drag_options[].length``, ``drag_options[].cost``, ``model.version``.
 - ``POST /v1/optimise-scoop``: ``action``, ``mean``, ``variance``, ``status``, ``model.version``.
@@ -410,6 +412,16 @@ class ServiceClient:
                 raise ServiceUnavailable(f"service {self.base_url} is unreachable: "
                                          f"{detail}") from None
             time.sleep(min(0.2, max(0.0, end - time.monotonic())))
+
+    def check_access(self, deadline_s: float | None = None) -> None:
+        """Check, before anything moves, that the ``/v1`` API accepts this client's token and
+        knows its model: ``GET /v1/models/{model}`` (or ``GET /v1/models`` when no model is
+        named), reading only the status code. Raises :class:`ServiceRejected` (401/403: the
+        token; 404: no such model) or :class:`ServiceUnavailable`."""
+        path = "/v1/models" if self.model is None else f"/v1/models/{self.model}"
+        budget = self.settings.probe_timeout_s if deadline_s is None else deadline_s
+        self._call("GET", path, None, idempotent=True, deadline_s=budget,
+                   parse=lambda _data: None)
 
     def _with_model(self, body: dict[str, Any]) -> dict[str, Any]:
         if self.model is not None:

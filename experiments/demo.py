@@ -222,7 +222,9 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
     fills: dict[tuple[str, float], list[float]] = {}
     statuses: dict[tuple[str, float], list[str]] = {}
     version = None
-    with serve(models, timeout_s=s.serve_timeout_s, log_path=workdir / "serve.log") as (url, _p):
+    # authentication off for this private loopback service, whatever the environment says
+    with serve(models, timeout_s=s.serve_timeout_s, log_path=workdir / "serve.log",
+               env={"BUCKETFILL_AUTH_TOKENS": ""}) as (url, _p):
         timings["serve_start"] = time.perf_counter() - t
         echo(f"[demo] service ready at {url} in {timings['serve_start']:.1f} s")
         client = ServiceClient(url, settings=ServiceClientSettings(deadline_s=120.0,

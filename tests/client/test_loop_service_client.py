@@ -300,3 +300,19 @@ def test_bad_settings_raise_input_error() -> None:
         ServiceClientSettings(deadline_s=0)
     with pytest.raises(InputError, match="retries"):
         ServiceClientSettings(retries=-1)
+
+
+def test_check_access_asks_for_the_named_model_and_maps_a_bad_token() -> None:
+    paths: list[str] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        paths.append(request.url.path)
+        if request.headers.get("Authorization") != "Bearer good-token":
+            return _error(403, "forbidden", "the bearer token is not accepted", "Authorization")
+        return httpx.Response(200, json={"name": "excavator"})
+
+    _client(handler, token="good-token", model="excavator").check_access()
+    with pytest.raises(ServiceRejected, match="not accepted") as err:
+        _client(handler, token="bad-token-x").check_access()
+    assert err.value.status == 403
+    assert paths == ["/v1/models/excavator", "/v1/models"]

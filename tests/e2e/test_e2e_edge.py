@@ -240,3 +240,13 @@ def test_an_unreachable_ur10e_is_one_line_after_the_service_probe(
     assert len(err) == 1 and "ur10e controller 127.0.0.2 not reachable" in err[0]
     with TrialStore(tmp_path / "log.sqlite") as store:
         assert store.trials() == []
+
+
+def test_an_unknown_model_name_is_one_line_before_anything_moves(
+        service_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = edge_main(["run", "--service", service_url, "--target", "0.65", "--log",
+                    str(tmp_path / "log.sqlite"), "--model", "no-such-model", "--no-progress"])
+    err = [x for x in capsys.readouterr().err.splitlines() if x.strip()]
+    assert rc == 2
+    assert len(err) == 1 and "404" in err[0] and "no-such-model" in err[0]
+    assert not (tmp_path / "log.sqlite").exists()
