@@ -73,6 +73,11 @@ class ControlSettings:
     max_step: float = 0.5
     """Longest Newton step in normalised action coordinates (the box is [0, 1]³)."""
     line_search: tuple[float, ...] = (1.0, 0.35, 0.1)
+    hessian: Literal["fd", "autograd"] = "fd"
+    """Hessian of the Newton step: forward differences of autograd gradients (one batched
+    evaluation of p + 1 gradients, the cheaper) or exact second-order autograd."""
+    fd_step: float = 1e-5
+    """Forward-difference step in normalised action coordinates."""
     samples: int = 64
     """k, importance samples per drag option."""
     sample_max_iter: int = 8
@@ -200,7 +205,8 @@ def minimise_on_unit_box(
 
     ``fn(z, idx)`` evaluates the functions of the problems ``idx`` (long (r,)) at ``z`` (r, p)
     and returns (r,). Each iteration takes, for every problem still running, a saddle-free
-    Newton step (Hessian eigenvalues replaced by their absolute values, floored) on the free
+    Newton step (Hessian eigenvalues replaced by their absolute values, floored; the Hessian by
+    forward differences of autograd gradients unless ``settings.hessian == "autograd"``) on the free
     variables (those not held at a bound by the gradient), then the best of a few step sizes
     in one batched evaluation. Problems stop independently.
     """
@@ -217,14 +223,26 @@ def minimise_on_unit_box(
         idx = all_idx[~done]
         if idx.numel() == 0:
             break
-        zi = z[idx].clone().requires_grad_(True)
-        fi = fn(zi, idx)
-        (g,) = torch.autograd.grad(fi.sum(), zi, create_graph=True)
-        rows = [torch.autograd.grad(g[:, k].sum(), zi, retain_graph=k < p - 1)[0] for k in range(p)]
-        H = torch.stack(rows, dim=1).detach()
+        r = idx.numel()
+        zd = z[idx]
+        if settings.hessian == "autograd":
+            zi = zd.clone().requires_grad_(True)
+            (g,) = torch.autograd.grad(fn(zi, idx).sum(), zi, create_graph=True)
+            rows = [torch.autograd.grad(g[:, k].sum(), zi, retain_graph=k < p - 1)[0]
+                    for k in range(p)]
+            H = torch.stack(rows, dim=1).detach()
+            g = g.detach()
+        else:
+            # gradient at z and at z + h e_k (k < p) in one batched evaluation; the Hessian's
+            # columns are the forward differences of the gradient
+            h = settings.fd_step
+            zs = torch.cat([zd[None], zd[None] + h * eye[:, None, :]], dim=0).reshape(-1, p)
+            zs.requires_grad_(True)
+            (gs,) = torch.autograd.grad(fn(zs, idx.repeat(p + 1)).sum(), zs)
+            gs = gs.reshape(p + 1, r, p)
+            g = gs[0]
+            H = ((gs[1:] - g[None]) / h).permute(1, 2, 0)
         H = 0.5 * (H + H.transpose(1, 2))
-        g = g.detach()
-        zd = zi.detach()
         held = ((zd <= 1e-12) & (g > 0)) | ((zd >= 1.0 - 1e-12) & (g < 0))
         free = (~held).to(z.dtype)
         g_free = g * free
