@@ -1,0 +1,260 @@
+"""``bucketfill experiment <name>``: the seed's Chapter 4 experiments on the simulator.
+
+Each command writes a report folder (``--out``): ``report.md``, JSON results and PNG figures.
+Torch runs single-threaded in these processes (``--threads``): on a shared two-core machine two
+torch threads thrash.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+
+from bucketfill.core.errors import InputError
+from bucketfill.experiments.settings import (
+    TARGETS,
+    ClosedLoopSettings,
+    CostTraceSettings,
+    DataSettings,
+    HeteroExperimentSettings,
+    LearningCurveSettings,
+    StatsSettings,
+)
+
+
+def _floats(text: str, name: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise InputError(f"--{name} must be comma-separated numbers, got {text!r}",
+                         field=name) from None
+    if not vals:
+        raise InputError(f"--{name} is empty", field=name)
+    return vals
+
+
+def _ints(text: str, name: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise InputError(f"--{name} must be comma-separated integers, got {text!r}",
+                         field=name) from None
+
+
+def _pair(text: str, name: str) -> tuple[float, float]:
+    vals = _floats(text, name)
+    if len(vals) != 2:
+        raise InputError(f"--{name} must be two numbers MIN,MAX, got {text!r}", field=name)
+    return vals[0], vals[1]
+
+
+def _threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)
+
+
+def _say(msg: str) -> None:
+    click.echo(msg, err=True)
+
+
+def _out(ctx_out: str) -> Path:
+    p = Path(ctx_out)
+    if p.exists() and not p.is_dir():
+        raise InputError(f"--out {p} exists and is not a folder", field="out")
+    return p
+
+
+def data_options(f: Any) -> Any:
+    """--data, --trials, --fill-points, --soil-points."""
+    f = click.option("--soil-points", type=int, default=DataSettings.soil_points,
+                     show_default=True, help="Training points of each soil model.")(f)
+    f = click.option("--fill-points", type=int, default=DataSettings.fill_points,
+                     show_default=True, help="Training points of the fill model.")(f)
+    f = click.option("--trials", type=int, default=DataSettings.trials, show_default=True,
+                     help="Simulator trials to collect when --data is not given.")(f)
+    f = click.option("--data", type=click.Path(file_okay=False), default=None,
+                     help="Train on this trial data set instead of collecting one.")(f)
+    return f
+
+
+def common_options(f: Any) -> Any:
+    """--out, --seed, --threads, --progress."""
+    f = click.option("--progress/--no-progress", default=True, show_default=True)(f)
+    f = click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+                     help="torch threads.")(f)
+    f = click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)(f)
+    f = click.option("--out", required=True, type=click.Path(), help="Report folder.")(f)
+    return f
+
+
+@click.group("experiment")
+def experiment() -> None:
+    """The seed's Chapter 4 experiments on the simulator (report folders: Markdown, JSON, PNG)."""
+
+
+def _closed_loop_settings(episodes: int, seed: int, targets: str, depth_range: str,
+                          samples: int | None, controllers: str, bootstrap: int,
+                          data: DataSettings) -> ClosedLoopSettings:
+    return ClosedLoopSettings(
+        episodes=episodes, seed=seed, targets=_floats(targets, "targets"),
+        depth_range=_pair(depth_range, "depth-range"), samples=samples,
+        controllers=tuple(c.strip() for c in controllers.split(",") if c.strip()),
+        data=data, stats=StatsSettings(resamples=bootstrap, seed=seed))
+
+
+@experiment.command("closed-loop")
+@common_options
+@data_options
+@click.option("--bundles", type=click.Path(file_okay=False), default=None,
+              help="Use the trained bundle sets ROOT/vhgpr and ROOT/homoscedastic instead of "
+                   "training.")
+@click.option("--episodes", type=int, default=ClosedLoopSettings.episodes, show_default=True,
+              help="Episodes per target and controller.")
+@click.option("--targets", default=",".join(f"{t:.2f}" for t in TARGETS), show_default=True,
+              help="Target fill factors (fractions), comma-separated.")
+@click.option("--depth-range", default="0.005,0.05", show_default=True,
+              help="Penetration depths drawn uniformly in MIN,MAX (m).")
+@click.option("--samples", type=int, default=None,
+              help="Importance samples per drag option (default: the controller's).")
+@click.option("--controllers", default="vhgpr,homoscedastic,heuristic", show_default=True)
+@click.option("--bootstrap", type=int, default=StatsSettings.resamples, show_default=True,
+              help="Bootstrap resamples.")
+def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | None,
+                trials: int, fill_points: int, soil_points: int, bundles: str | None,
+                episodes: int, targets: str, depth_range: str, samples: int | None,
+                controllers: str, bootstrap: int) -> None:
+    """Closed-loop fill control: VHGPR, homoscedastic GP and heuristic (seed Fig 4-6)."""
+    from bucketfill.experiments.closed_loop import run_closed_loop
+
+    _threads(threads)
+    t0 = time.perf_counter()
+    ds = DataSettings(trials=trials, fill_points=fill_points, soil_points=soil_points, seed=seed)
+    s = _closed_loop_settings(episodes, seed, targets, depth_range, samples, controllers,
+                              bootstrap, ds)
+    res = run_closed_loop(_out(out), s, data=data, bundles=bundles, progress=progress,
+                          echo=_say)
+    click.echo(res.table())
+    for k, v in res.goals.items():
+        click.echo(f"{k}: {v}")
+    click.echo(f"report: {res.out / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
+
+
+@experiment.command("learning-curves")
+@common_options
+@data_options
+@click.option("--fill-sizes", default=",".join(map(str, LearningCurveSettings.fill_sizes)),
+              show_default=True, help="Training sizes of the fill model.")
+@click.option("--soil-sizes", default=",".join(map(str, LearningCurveSettings.soil_sizes)),
+              show_default=True, help="Training sizes of each soil model.")
+@click.option("--repeats", type=int, default=LearningCurveSettings.repeats, show_default=True,
+              help="Random subsets per size (averaged).")
+def learning_curves(out: str, seed: int, threads: int, progress: bool, data: str | None,
+                    trials: int, fill_points: int, soil_points: int, fill_sizes: str,
+                    soil_sizes: str, repeats: int) -> None:
+    """Held-out NMSE and NLPD against training-set size, VHGPR and homoscedastic GP (seed
+    Fig 4-3, 4-4). --fill-points/--soil-points are not used here (see --*-sizes)."""
+    from bucketfill.experiments.learning_curves import curves_table, run_learning_curves
+
+    _threads(threads)
+    t0 = time.perf_counter()
+    s = LearningCurveSettings(
+        fill_sizes=_ints(fill_sizes, "fill-sizes"), soil_sizes=_ints(soil_sizes, "soil-sizes"),
+        repeats=repeats, seed=seed,
+        data=DataSettings(trials=trials, fill_points=fill_points, soil_points=soil_points,
+                          seed=seed))
+    res = run_learning_curves(_out(out), s, data=data, progress=progress, echo=_say)
+    click.echo(curves_table(res))
+    click.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
+
+
+@experiment.command("cost-trace")
+@common_options
+@data_options
+@click.option("--bundles", type=click.Path(file_okay=False), default=None,
+              help="Use the trained bundle set ROOT/vhgpr instead of training.")
+@click.option("--target", type=float, default=CostTraceSettings.target, show_default=True,
+              help="Target fill factor (fraction).")
+@click.option("--depth", type=float, default=CostTraceSettings.depth, show_default=True,
+              help="Penetration depth (m).")
+@click.option("--replays", type=int, default=CostTraceSettings.replays, show_default=True,
+              help="Replays of the optimal scoop per step.")
+@click.option("--samples", type=int, default=None,
+              help="Importance samples per drag option (default: the controller's).")
+def cost_trace(out: str, seed: int, threads: int, progress: bool, data: str | None,
+               trials: int, fill_points: int, soil_points: int, bundles: str | None,
+               target: float, depth: float, replays: int, samples: int | None) -> None:
+    """Predicted against actual cost of scooping along one drag (seed Fig 4-5)."""
+    from bucketfill.experiments.cost_trace import run_cost_trace, trace_table
+
+    _threads(threads)
+    t0 = time.perf_counter()
+    s = CostTraceSettings(
+        target=target, depth=depth, replays=replays, samples=samples, seed=seed,
+        data=DataSettings(trials=trials, fill_points=fill_points, soil_points=soil_points,
+                          seed=seed))
+    res = run_cost_trace(_out(out), s, data=data, bundles=bundles, progress=progress, echo=_say)
+    click.echo(trace_table(res))
+    click.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
+
+
+@experiment.command("heteroscedasticity")
+@common_options
+@click.option("--repeats", type=int, default=HeteroExperimentSettings.repeats,
+              show_default=True, help="Trials per group.")
+def heteroscedasticity(out: str, seed: int, threads: int, progress: bool, repeats: int) -> None:
+    """F-tests of the fill-factor variance between the seed's four groups (seed Table 4.1)."""
+    from bucketfill.experiments.heteroscedasticity import hetero_table, run_heteroscedasticity
+
+    _threads(threads)
+    t0 = time.perf_counter()
+    res = run_heteroscedasticity(_out(out), HeteroExperimentSettings(repeats=repeats, seed=seed),
+                                 progress=progress, echo=_say)
+    click.echo(hetero_table(res))
+    click.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
+
+
+@experiment.command("all")
+@common_options
+@data_options
+@click.option("--episodes", type=int, default=ClosedLoopSettings.episodes, show_default=True,
+              help="Closed-loop episodes per target and controller.")
+@click.option("--samples", type=int, default=None,
+              help="Importance samples per drag option (default: the controller's).")
+@click.option("--fill-sizes", default=",".join(map(str, LearningCurveSettings.fill_sizes)),
+              show_default=True)
+@click.option("--soil-sizes", default=",".join(map(str, LearningCurveSettings.soil_sizes)),
+              show_default=True)
+@click.option("--hetero-repeats", type=int, default=HeteroExperimentSettings.repeats,
+              show_default=True)
+@click.option("--replays", type=int, default=CostTraceSettings.replays, show_default=True)
+@click.option("--bootstrap", type=int, default=StatsSettings.resamples, show_default=True)
+def all_experiments(out: str, seed: int, threads: int, progress: bool, data: str | None,
+                    trials: int, fill_points: int, soil_points: int, episodes: int,
+                    samples: int | None, fill_sizes: str, soil_sizes: str, hetero_repeats: int,
+                    replays: int, bootstrap: int) -> None:
+    """Every experiment from one seed (report folders under --out); prints the run time."""
+    from bucketfill.experiments.suite import SuiteSettings, run_all
+
+    _threads(threads)
+    t0 = time.perf_counter()
+    d = DataSettings(trials=trials, fill_points=fill_points, soil_points=soil_points, seed=seed)
+    s = SuiteSettings(
+        data=d,
+        hetero=HeteroExperimentSettings(repeats=hetero_repeats),
+        learning=LearningCurveSettings(fill_sizes=_ints(fill_sizes, "fill-sizes"),
+                                       soil_sizes=_ints(soil_sizes, "soil-sizes")),
+        closed_loop=ClosedLoopSettings(episodes=episodes, samples=samples,
+                                       stats=StatsSettings(resamples=bootstrap)),
+        cost_trace=CostTraceSettings(replays=replays, samples=samples),
+    ).seeded(seed)
+    res = run_all(_out(out), s, data=data, progress=progress, echo=_say)
+    click.echo(res["closed_loop_table"])
+    for k, v in res["headline"]["closed_loop"]["goals"].items():
+        click.echo(f"{k}: {v}")
+    click.echo(f"report: {Path(out) / 'report.md'}")
+    click.echo(f"run time: {time.perf_counter() - t0:.0f} s "
+               + " ".join(f"{k}={v:.0f}s" for k, v in res["times_s"].items()))

@@ -1,0 +1,443 @@
+"""Closed-loop fill control (seed Fig 4-6): VHGPR, homoscedastic GP and volume-swept heuristic
+controllers on the same seeded simulated worlds, at each target fill factor.
+
+Each episode is one trial of the edge client's dig loop (:class:`bucketfill.client.loop.DigLoop`)
+on the simulated rig (:mod:`bucketfill.client.backends.sim`): a fresh world seeded by the plan,
+penetrate to the plan's depth (drawn uniformly in ``depth_range``), observe → decide → drag one
+step until the controller scoops (or the stroke is spent), scoop, weigh with the wrist sensor.
+The GP controllers decide in process (:class:`~bucketfill.experiments.controllers.
+BundleController` over a bundle set trained by :func:`bucketfill.models.training.
+train_bundle_set` on the same data, ``model_kind`` ``vhgpr`` or ``homoscedastic``); the
+heuristic is :class:`bucketfill.client.loop.HeuristicController`. Every episode is logged in
+``closed_loop_log.sqlite`` (the edge client's trial store).
+
+Outputs in the report folder: ``closed_loop.json`` ({controller: {target percent: {n, mean, std,
+rmse, within_10}}}, fill in percent of struck capacity, ``within_10`` a share in [0, 1]; see
+:mod:`bucketfill.experiments.stats` for the definitions), ``closed_loop_details.json`` (bootstrap
+intervals, paired RMSE differences, every episode, the reachability numbers, the goals),
+``closed_loop_hist.png``, ``closed_loop_rmse.png`` and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bucketfill.core.errors import InputError
+from bucketfill.core.geometry import DepthMapSpec
+from bucketfill.core.trials import TrialDataset
+from bucketfill.experiments.controllers import BundleController, RecordingController
+from bucketfill.experiments.data import ensure_data, load_controllers, train_controllers
+from bucketfill.experiments.report import Report, fmt, new_figure, text_table
+from bucketfill.experiments.settings import ClosedLoopSettings, target_key
+from bucketfill.experiments.stats import paired_difference, summarise
+from bucketfill.models.bundleset import ControllerBundle
+from bucketfill.sim.params import WorldParams
+
+Echo = Callable[[str], None]
+GOAL_MEAN_POINTS = 3.0
+GOAL_RMSE_POINTS = 8.0
+COLOURS = {"vhgpr": "tab:blue", "homoscedastic": "tab:orange", "heuristic": "tab:green"}
+
+
+@dataclass
+class ClosedLoopResult:
+    """Per controller and target key: statistics (percent, with ``ci``); every episode; the
+    summary ``closed_loop.json`` content; goals; timings (s)."""
+
+    stats: dict[str, dict[str, dict[str, Any]]]
+    episodes: list[dict[str, Any]]
+    summary: dict[str, dict[str, dict[str, Any]]]
+    goals: dict[str, Any]
+    timings: dict[str, float]
+    out: Path
+
+    def table(self) -> str:
+        return results_table(self.stats, self.episodes)
+
+
+def _print(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _episode_record(ctrl: str, ep: int, plan: Any, outcome: Any,
+                    logs: list[dict[str, Any]]) -> dict[str, Any]:
+    last = logs[-1] if logs else {}
+    lat = [float(x["latency_s"]) for x in logs if "latency_s" in x]
+    pvar = last.get("predicted_var")
+    return {
+        "controller": ctrl, "target": plan.target, "episode": ep, "depth": plan.depth,
+        "seed": plan.seed, "status": outcome.status, "fill": outcome.fill_factor,
+        "drags": outcome.drags, "decisions": outcome.decisions,
+        "predicted_fill": last.get("predicted_fill"),
+        "predicted_sd": math.sqrt(pvar) if pvar is not None and pvar >= 0 else None,
+        "action": last.get("action"), "decision_s": lat, "faults": list(outcome.faults),
+        "elapsed_s": outcome.elapsed_s,
+    }
+
+
+def _reachability(data: Path | None, params: WorldParams,
+                  targets: tuple[float, ...]) -> dict[str, Any]:
+    """What the world and the training data say about each target (percent)."""
+    out: dict[str, Any] = {"heaped_fill_max": 100.0 * float(params.heaped_fill_max)}
+    if data is None:
+        return out
+    recs = list(TrialDataset(data))
+    y = 100.0 * np.array([r.fill_factor for r in recs])
+    steps = np.array([len(r.drag_lengths) for r in recs])
+    out["training_fill"] = {
+        "n": int(y.size), "min": float(y.min()), "p05": float(np.percentile(y, 5)),
+        "median": float(np.median(y)), "p95": float(np.percentile(y, 95)),
+        "max": float(y.max()),
+    }
+    out["training_within_10"] = {target_key(t): float(np.mean(np.abs(y - 100 * t) <= 10))
+                                 for t in targets}
+    full = steps >= steps.max() - 1
+    out["training_fill_long_drags"] = {
+        "n": int(full.sum()), "median": float(np.median(y[full])),
+        "max": float(y[full].max()),
+    }
+    return out
+
+
+def _goals(stats: dict[str, dict[str, dict[str, Any]]],
+           targets: tuple[float, ...]) -> dict[str, Any]:
+    keys = [target_key(t) for t in targets]
+    g: dict[str, Any] = {}
+    v = stats.get("vhgpr")
+    if v is None:
+        return g
+    if "heuristic" in stats:
+        g["vhgpr_rmse_below_heuristic_every_target"] = all(
+            v[k]["rmse"] < stats["heuristic"][k]["rmse"] for k in keys)
+    if "homoscedastic" in stats:
+        mv = float(np.mean([v[k]["rmse"] for k in keys]))
+        mh = float(np.mean([stats["homoscedastic"][k]["rmse"] for k in keys]))
+        g["vhgpr_mean_rmse"] = mv
+        g["homoscedastic_mean_rmse"] = mh
+        g["vhgpr_rmse_below_homoscedastic_on_average"] = mv < mh
+    g["vhgpr_mean_within_3_points_every_target"] = all(
+        abs(v[k]["mean"] - 100 * t) <= GOAL_MEAN_POINTS for k, t in zip(keys, targets,
+                                                                        strict=True))
+    g["vhgpr_rmse_at_most_8_points_every_target"] = all(
+        v[k]["rmse"] <= GOAL_RMSE_POINTS for k in keys)
+    return g
+
+
+def results_table(stats: dict[str, dict[str, dict[str, Any]]],
+                  episodes: list[dict[str, Any]]) -> str:
+    """The printed table: per target and controller, n, mean, std, RMSE, share within ±10
+    (percent / share) with 95 % bootstrap intervals, mean drags and seconds per decision."""
+    header = ["target", "controller", "n", "mean [95% CI]", "std", "RMSE [95% CI]",
+              "within ±10 [95% CI]", "drags", "s/decision"]
+    rows = []
+    keys = sorted({k for c in stats.values() for k in c}, key=float)
+    for k in keys:
+        for ctrl, per in stats.items():
+            st = per[k]
+            eps = [e for e in episodes if e["controller"] == ctrl
+                   and target_key(e["target"]) == k]
+            lat = [x for e in eps for x in e["decision_s"]]
+            rows.append([
+                f"{k} %", ctrl, st["n"],
+                f"{fmt(st['mean'])} [{fmt(st['ci']['mean'][0])}, {fmt(st['ci']['mean'][1])}]",
+                fmt(st["std"]),
+                f"{fmt(st['rmse'])} [{fmt(st['ci']['rmse'][0])}, {fmt(st['ci']['rmse'][1])}]",
+                f"{fmt(st['within_10'], 2)} [{fmt(st['ci']['within_10'][0], 2)}, "
+                f"{fmt(st['ci']['within_10'][1], 2)}]",
+                fmt(np.mean([e["drags"] for e in eps]) if eps else math.nan),
+                fmt(np.mean(lat) if lat else math.nan, 2),
+            ])
+    return text_table(header, rows)
+
+
+def _histograms(report: Report, episodes: list[dict[str, Any]], controllers: tuple[str, ...],
+                targets: tuple[float, ...]) -> None:
+    fig, axes = new_figure(ncols=len(targets), nrows=len(controllers), size=(3.6, 2.4))
+    bins = np.arange(0, 141, 5)
+    for i, ctrl in enumerate(controllers):
+        for j, t in enumerate(targets):
+            ax = axes[i][j]
+            y = [100 * e["fill"] for e in episodes if e["controller"] == ctrl
+                 and e["target"] == t and e["fill"] is not None]
+            ax.hist(y, bins=bins, color=COLOURS.get(ctrl, "grey"), alpha=0.85)
+            ax.axvspan(100 * t - 10, 100 * t + 10, color="grey", alpha=0.15)
+            ax.axvline(100 * t, color="k", lw=1)
+            ax.set_title(f"{ctrl}, target {target_key(t)} %", fontsize=9)
+            if i == len(controllers) - 1:
+                ax.set_xlabel("fill factor (% of struck capacity)")
+            if j == 0:
+                ax.set_ylabel("episodes")
+    fig.tight_layout()
+    report.figure("closed_loop_hist.png", fig,
+                  "Achieved fill factors per controller (rows) and target (columns); the line is "
+                  "the target, the band ±10 points (cf. seed Fig 4-6).")
+
+
+def _rmse_plot(report: Report, stats: dict[str, dict[str, dict[str, Any]]],
+               targets: tuple[float, ...]) -> None:
+    fig, axes = new_figure(ncols=2, size=(4.6, 3.4))
+    x = np.arange(len(targets))
+    width = 0.8 / max(1, len(stats))
+    for i, (ctrl, per) in enumerate(stats.items()):
+        for ax, stat in zip(axes[0], ("rmse", "mean"), strict=True):
+            vals = np.array([per[target_key(t)][stat] for t in targets])
+            lo = np.array([per[target_key(t)]["ci"][stat][0] for t in targets])
+            hi = np.array([per[target_key(t)]["ci"][stat][1] for t in targets])
+            err = np.vstack([np.maximum(vals - lo, 0), np.maximum(hi - vals, 0)])
+            ax.bar(x + (i - (len(stats) - 1) / 2) * width, vals, width, yerr=err, capsize=3,
+                   label=ctrl, color=COLOURS.get(ctrl, "grey"))
+    axes[0][0].axhline(GOAL_RMSE_POINTS, color="k", ls="--", lw=1, label="goal 8 points")
+    axes[0][0].set_ylabel("RMSE to target (points)")
+    axes[0][1].scatter(x, [100 * t for t in targets], marker="_", s=600, color="k",
+                       label="target", zorder=3)
+    axes[0][1].set_ylabel("mean fill factor (%)")
+    for ax in axes[0]:
+        ax.set_xticks(x, [f"{target_key(t)} %" for t in targets])
+        ax.set_xlabel("target")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    report.figure("closed_loop_rmse.png", fig,
+                  "RMSE to target and mean fill per controller with 95 % bootstrap intervals.")
+
+
+def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
+                    data: str | Path | None = None, bundles: str | Path | None = None,
+                    trained: dict[str, ControllerBundle] | None = None,
+                    progress: bool = True, echo: Echo = _print) -> ClosedLoopResult:
+    """Run the closed-loop experiment into the report folder ``out`` (see the module docstring).
+
+    ``data``: a trial data set to train on (default: collect ``settings.data.trials`` into
+    ``out/trials``); ``bundles``: a root holding trained ``vhgpr/`` and ``homoscedastic/``
+    bundle sets to use instead of training (then ``data`` defaults to their training data);
+    ``trained``: already loaded bundle sets by kind (used by ``experiment all``).
+    """
+    from bucketfill.client.backends.sim import SimDepthCamera, SimRig, SimRobot
+    from bucketfill.client.loop import (
+        Controller,
+        DigLoop,
+        HeuristicController,
+        RigSpec,
+        TrialPlan,
+        make_plans,
+    )
+    from bucketfill.client.store import TrialStore
+
+    s = settings
+    out = Path(out)
+    report = Report(out, "Closed-loop fill control on the simulator")
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    kinds = tuple(c for c in s.controllers if c != "heuristic")
+
+    t = time.perf_counter()
+    models: dict[str, ControllerBundle] = {}
+    if trained is not None:
+        models = {k: trained[k] for k in kinds}
+    elif bundles is not None and kinds:
+        models = load_controllers(bundles, kinds)
+    data_path: Path | None = None
+    if data is not None or not models:
+        data_path = ensure_data(out, data, s.data, progress=progress, echo=echo)
+    else:
+        guess = Path(next(iter(models.values())).manifest.get("training", {}).get("data_dir", ""))
+        data_path = guess if (guess / "manifest.json").is_file() else None
+    if kinds and not models:
+        assert data_path is not None
+        models = train_controllers(data_path, out / "models", s.data, kinds, echo=echo)
+    timings["data_and_training"] = time.perf_counter() - t
+
+    if data_path is not None:
+        ds = TrialDataset(data_path)
+        params = WorldParams.from_dict(ds.manifest["world"]) if ds.manifest.get("world") \
+            else WorldParams()
+        spec = DepthMapSpec.from_dict(ds.manifest["depth_map"])
+    else:
+        man = next(iter(models.values())).manifest.get("world", {}) if models else {}
+        params = WorldParams.from_dict(man["world"]) if man.get("world") else WorldParams()
+        spec = DepthMapSpec.from_dict(man["depth_map"]) if man.get("depth_map") \
+            else DepthMapSpec()
+    rig = RigSpec.from_world_params(params, spec=spec)
+    for kind, b in models.items():
+        if tuple(b.depth_map_shape) != spec.shape:
+            raise InputError(f"the {kind} bundle's depth maps are {b.depth_map_shape}, the "
+                             f"rig's {spec.shape}", field="bundles")
+    lo, hi = s.depth_range
+    if lo < rig.depth_range[0] or hi > rig.depth_range[1]:
+        raise InputError(f"depth range {s.depth_range} m outside the world's "
+                         f"{rig.depth_range} m", field="depth_range")
+
+    base = make_plans(rig, s.targets[0], s.episodes, depth_range=s.depth_range, seed=s.seed)
+    plans = {t: [TrialPlan(t, p.depth, p.seed) for p in base] for t in s.targets}
+    sim = SimRig(seed=s.seed, params=params)
+    robot, camera = SimRobot(rig=sim), SimDepthCamera(rig=sim)
+
+    def reset(plan: TrialPlan) -> None:
+        sim.reset(plan.seed)
+
+    log_path = out / "closed_loop_log.sqlite"
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{log_path}{suffix}").unlink(missing_ok=True)
+    episodes: list[dict[str, Any]] = []
+    with TrialStore(log_path) as store, robot, camera:
+        for ctrl_name in s.controllers:
+            inner: Controller
+            if ctrl_name == "heuristic":
+                inner = HeuristicController(rig)
+            else:
+                inner = BundleController(models[ctrl_name], name=ctrl_name, samples=s.samples)
+            ctrl = RecordingController(inner)
+            loop = DigLoop(robot, camera, store, ctrl, rig, fallback="stop",
+                           prepare_trial=reset,
+                           run_config={"command": "experiment closed-loop",
+                                       "controller": ctrl_name},
+                           run_seed=s.seed)
+            t = time.perf_counter()
+            total = len(s.targets) * s.episodes
+            bar = None
+            if progress:
+                from tqdm import tqdm
+
+                bar = tqdm(total=total, unit="episode", desc=f"closed-loop {ctrl_name}")
+            try:
+                for target in s.targets:
+                    for ep, plan in enumerate(plans[target]):
+                        outcome = loop.run_trial(plan)
+                        logs = ctrl.trials[-1] if ctrl.trials else []
+                        episodes.append(_episode_record(ctrl_name, ep, plan, outcome, logs))
+                        if bar is not None:
+                            bar.update(1)
+                            if outcome.fill_factor is not None:
+                                bar.set_postfix(target=target, fill=f"{outcome.fill_factor:.3f}")
+            finally:
+                if bar is not None:
+                    bar.close()
+            timings[f"run_{ctrl_name}"] = time.perf_counter() - t
+            echo(f"[closed-loop] {ctrl_name}: {total} episodes in "
+                 f"{timings[f'run_{ctrl_name}']:.1f} s")
+
+    stats: dict[str, dict[str, dict[str, Any]]] = {}
+    for ctrl_name in s.controllers:
+        stats[ctrl_name] = {}
+        for t in s.targets:
+            fills = [e["fill"] for e in episodes if e["controller"] == ctrl_name
+                     and e["target"] == t and e["fill"] is not None]
+            stats[ctrl_name][target_key(t)] = summarise(fills, t, s.stats)
+    summary = {c: {k: {f: v[f] for f in ("n", "mean", "std", "rmse", "within_10")}
+                   for k, v in per.items()} for c, per in stats.items()}
+    paired: dict[str, dict[str, Any]] = {}
+    if "vhgpr" in s.controllers:
+        for other in s.controllers:
+            if other == "vhgpr":
+                continue
+            paired[other] = {}
+            for t in s.targets:
+                a = {e["episode"]: e["fill"] for e in episodes if e["controller"] == "vhgpr"
+                     and e["target"] == t and e["fill"] is not None}
+                b = {e["episode"]: e["fill"] for e in episodes if e["controller"] == other
+                     and e["target"] == t and e["fill"] is not None}
+                common = sorted(set(a) & set(b))
+                if common:
+                    paired[other][target_key(t)] = paired_difference(
+                        [a[i] for i in common], [b[i] for i in common], t, s.stats)
+    model_floor: dict[str, dict[str, Any]] = {}
+    for ctrl_name in kinds:
+        model_floor[ctrl_name] = {}
+        for t in s.targets:
+            eps = [e for e in episodes if e["controller"] == ctrl_name and e["target"] == t
+                   and e["predicted_sd"] is not None and e["fill"] is not None]
+            if eps:
+                sd = np.array([e["predicted_sd"] for e in eps]) * 100
+                pm = np.array([e["predicted_fill"] for e in eps]) * 100
+                model_floor[ctrl_name][target_key(t)] = {
+                    "predicted_rmse": float(np.sqrt(np.mean(sd**2 + (pm - 100 * t) ** 2))),
+                    "mean_predicted_sd": float(np.mean(sd)),
+                    "mean_predicted_fill": float(np.mean(pm)),
+                }
+    reach = _reachability(data_path, params, s.targets)
+    goals = _goals(stats, s.targets)
+    timings["total"] = time.perf_counter() - t_all
+
+    report.json("closed_loop.json", summary)
+    report.json("closed_loop_details.json", {
+        "settings": asdict(s), "stats": stats, "paired_rmse_vs_vhgpr": paired,
+        "model_predicted": model_floor, "reachability": reach, "goals": goals,
+        "timings_s": timings, "episodes": episodes,
+        "bundles": {k: {"name": b.name, "version": b.version, "metrics": b.metrics}
+                    for k, b in models.items()},
+        "data": str(data_path) if data_path is not None else None,
+    })
+    _write_report(report, s, stats, episodes, paired, model_floor, reach, goals, timings)
+    _histograms(report, episodes, s.controllers, s.targets)
+    _rmse_plot(report, stats, s.targets)
+    report.write()
+    return ClosedLoopResult(stats=stats, episodes=episodes, summary=summary, goals=goals,
+                            timings=timings, out=out)
+
+
+def _write_report(report: Report, s: ClosedLoopSettings,
+                  stats: dict[str, dict[str, dict[str, Any]]], episodes: list[dict[str, Any]],
+                  paired: dict[str, dict[str, Any]], model_floor: dict[str, dict[str, Any]],
+                  reach: dict[str, Any], goals: dict[str, Any], timings: dict[str, float],
+                  ) -> None:
+    report.section("Set-up", f"""
+{s.episodes} episodes per target and controller, targets
+{', '.join(target_key(t) + ' %' for t in s.targets)}; the same seeded worlds and penetration
+depths (uniform in {s.depth_range[0]:g}–{s.depth_range[1]:g} m, seed {s.seed}) for every
+controller and target. Models trained on {s.data.trials} simulator trials (unless a data set was
+given) with {s.data.fill_points} fill points and {s.data.soil_points} soil points per component;
+importance samples per drag option: {s.samples or 'the controller default'}. Fill factors in
+percent of struck capacity; RMSE = sqrt(mean((y − y_d)²)), std with n − 1; "within ±10" is the
+share of episodes within 10 points of the target; intervals are 95 % bootstrap percentile
+intervals over episodes ({s.stats.resamples} resamples).""")
+    report.section("Results")
+    report.text("```\n" + results_table(stats, episodes) + "\n```")
+    if paired:
+        rows = []
+        for other, per in paired.items():
+            for k, d in per.items():
+                rows.append([f"{k} %", f"vhgpr − {other}", fmt(d["rmse_diff"]),
+                             f"[{fmt(d['ci'][0])}, {fmt(d['ci'][1])}]", fmt(d["p_better"], 2)])
+        report.section("Paired RMSE differences (same worlds)",
+                       "Negative: VHGPR closer to the target. `P(better)` is the bootstrap "
+                       "share of resamples in which VHGPR's RMSE is lower.")
+        report.table(["target", "difference", "RMSE diff (points)", "95 % CI", "P(better)"],
+                     rows)
+    if goals:
+        report.section("Goals", "\n".join(f"- `{k}`: {v if not isinstance(v, float) else fmt(v)}"
+                                          for k, v in goals.items()))
+    rows = []
+    for ctrl, per in model_floor.items():
+        for k, m in per.items():
+            rows.append([f"{k} %", ctrl, fmt(m["mean_predicted_fill"]),
+                         fmt(m["mean_predicted_sd"]), fmt(m["predicted_rmse"]),
+                         fmt(stats[ctrl][k]["rmse"])])
+    if rows:
+        report.section("What the models expected",
+                       "Mean predicted fill and predicted standard deviation at the scoop each "
+                       "GP controller ran, and the RMSE those predictions imply "
+                       "(sqrt(mean(σ² + (ŷ − y_d)²))), beside the RMSE achieved. A predicted "
+                       "standard deviation above 8 points means the model itself expects the "
+                       "world's scatter to exceed the RMSE goal.")
+        report.table(["target", "controller", "predicted fill", "predicted sd",
+                      "implied RMSE", "achieved RMSE"], rows)
+    lines = [f"- Largest fill a lifted bucket can hold (steepest heap): "
+             f"{fmt(reach['heaped_fill_max'])} %."]
+    if "training_fill" in reach:
+        tf = reach["training_fill"]
+        lines.append(f"- Training trials (random actions, {tf['n']}): fill min {fmt(tf['min'])}, "
+                     f"5 % {fmt(tf['p05'])}, median {fmt(tf['median'])}, 95 % {fmt(tf['p95'])}, "
+                     f"max {fmt(tf['max'])} %.")
+        lf = reach["training_fill_long_drags"]
+        lines.append(f"- Training trials dragged (nearly) the whole stroke ({lf['n']}): median "
+                     f"{fmt(lf['median'])} %, max {fmt(lf['max'])} %.")
+        lines.append("- Share of training trials within ±10 points of each target: " + ", ".join(
+            f"{k} %: {fmt(v, 2)}" for k, v in reach["training_within_10"].items()) + ".")
+    report.section("Reachability", "\n".join(lines))
+    report.section("Run time", ", ".join(f"{k}: {v:.0f} s" for k, v in timings.items()))

@@ -1,0 +1,109 @@
+"""In-process controllers for the dig loop (:mod:`bucketfill.client.loop`) in experiments.
+
+:class:`BundleController` drives :class:`~bucketfill.client.loop.DigLoop` from a loaded
+:class:`~bucketfill.models.bundleset.ControllerBundle` directly (no HTTP service): the same
+decisions the service sells — encode the depth map, ``decide_transition`` (scoop now or drag one
+step), ``optimise_scoop`` when the stroke is spent. :class:`RecordingController` wraps any
+controller and keeps every decision's log per trial, for the experiment's analysis.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from bucketfill.client.loop import Controller, Decision, TrialPlan
+from bucketfill.core.errors import InputError
+from bucketfill.models.bundleset import ControllerBundle
+from bucketfill.models.control import ScoopResult
+
+
+def _scoop_log(r: ScoopResult) -> dict[str, Any]:
+    return {"action": np.asarray(r.action, dtype=float).tolist(), "predicted_fill": r.mean,
+            "predicted_var": r.var, "scoop_cost": r.cost, "status": r.status,
+            "iterations": r.iterations}
+
+
+class BundleController:
+    """A :class:`~bucketfill.client.loop.Controller` over a loaded bundle set, in process.
+
+    ``name`` is the controller's name in logs (``"vhgpr"``, ``"homoscedastic"``); ``samples``
+    the importance samples per drag option (None: the bundle's settings).
+    """
+
+    def __init__(self, bundle: ControllerBundle, *, name: str | None = None,
+                 samples: int | None = None) -> None:
+        if not isinstance(bundle, ControllerBundle):
+            raise InputError("bundle must be a ControllerBundle", field="bundle")
+        if samples is not None and (isinstance(samples, bool) or not isinstance(samples, int)
+                                    or samples < 1):
+            raise InputError(f"samples must be a positive integer, got {samples!r}",
+                             field="samples")
+        self.bundle = bundle
+        self.name = name or bundle.model_kind
+        self.model_name: str | None = bundle.name
+        self.model_version: str | None = bundle.version
+        self.samples = samples
+
+    def begin_trial(self, plan: TrialPlan) -> None:
+        return None
+
+    def _state(self, depth_map: np.ndarray) -> np.ndarray:
+        return self.bundle.encode(np.asarray(depth_map, dtype=float)[None])
+
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+        t0 = time.perf_counter()
+        s = self._state(depth_map)
+        d = self.bundle.decide_transition(s, target, remaining_stroke, k=self.samples)
+        log = {"controller": self.name, "decision": d.decision,
+               "soil_state": s[0].tolist(), **_scoop_log(d.scoop),
+               "drag_options": [{"length": o.length, "cost": o.cost, "stderr": o.stderr,
+                                 "ess": o.ess} for o in d.drag_options],
+               "model_version": self.model_version,
+               "latency_s": time.perf_counter() - t0}
+        return Decision(d.decision, np.asarray(d.scoop.action, dtype=float), d.drag_step, log)
+
+    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+        t0 = time.perf_counter()
+        s = self._state(depth_map)
+        r = self.bundle.optimise_scoop(s, target)[0]
+        log = {"controller": self.name, "decision": "scoop", "soil_state": s[0].tolist(),
+               **_scoop_log(r), "model_version": self.model_version,
+               "latency_s": time.perf_counter() - t0}
+        return Decision("scoop", np.asarray(r.action, dtype=float), 0.0, log)
+
+
+class RecordingController:
+    """Wraps a controller and records each decision's log (``trials[-1]`` is the current
+    trial's list)."""
+
+    def __init__(self, inner: Controller) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.trials: list[list[dict[str, Any]]] = []
+
+    @property
+    def model_name(self) -> str | None:
+        return self.inner.model_name
+
+    @property
+    def model_version(self) -> str | None:
+        return self.inner.model_version
+
+    def begin_trial(self, plan: TrialPlan) -> None:
+        self.trials.append([])
+        self.inner.begin_trial(plan)
+
+    def _keep(self, d: Decision) -> Decision:
+        if not self.trials:
+            self.trials.append([])
+        self.trials[-1].append(dict(d.log))
+        return d
+
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+        return self._keep(self.inner.decide(depth_map, target, remaining_stroke))
+
+    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+        return self._keep(self.inner.scoop(depth_map, target))
