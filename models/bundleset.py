@@ -38,6 +38,7 @@ from bucketfill.models.bundle import read_bundle, write_bundle
 from bucketfill.models.control import ControlSettings, ScoopResult, TransitionDecision
 from bucketfill.models.encoder import PCAEncoder
 from bucketfill.models.gp import VHGPR, HomoscedasticGP
+from bucketfill.models.predictive import central_interval
 
 SCHEMA_VERSION = 1
 KIND = "controller-bundle"
@@ -58,6 +59,11 @@ class FillPrediction:
     c2: np.ndarray
     mu: np.ndarray
     s2: np.ndarray
+
+    def interval(self, probability: float) -> tuple[np.ndarray, np.ndarray]:
+        """Central predictive interval (lower, upper) (b,) of ``probability``: the exact
+        quantiles of the Gauss–Hermite mixture (see :mod:`bucketfill.models.predictive`)."""
+        return central_interval(self.a, self.c2, self.mu, self.s2, probability)
 
 
 def _finite_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.ndarray:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Sequence
-from statistics import NormalDist
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -369,11 +368,10 @@ def predict(body: PredictRequest, request: Request, response: Response) -> Predi
         U = np.asarray([q.action for q in body.fill], dtype=np.float64)
         _check_actions(model, U, "fill.")
         p = model.bundle.predict_fill(S, U)
-        z = NormalDist().inv_cdf(0.5 + body.interval / 2.0)
+        lower, upper = p.interval(body.interval)
         for i in range(len(body.fill)):
             mean = _finite(p.mean[i], "mean")
             var = _finite(p.var[i], "variance")
-            half = z * math.sqrt(max(var, 0.0))
             fill_out.append(
                 FillPredictionOut(
                     mean=mean,
@@ -385,7 +383,9 @@ def predict(body: PredictRequest, request: Request, response: Response) -> Predi
                         s2=_finite(p.s2[i], "s2"),
                     ),
                     interval=Interval(
-                        probability=body.interval, lower=mean - half, upper=mean + half
+                        probability=body.interval,
+                        lower=_finite(lower[i], "interval"),
+                        upper=_finite(upper[i], "interval"),
                     ),
                 )
             )

@@ -119,9 +119,10 @@ class Interval(BaseModel):
     probability: float
     lower: float
     upper: float
-    method: Literal["normal-moments"] = Field(
-        "normal-moments",
-        description="mean ± z·sd from the exact predictive mean and variance.",
+    method: Literal["gauss-hermite-mixture"] = Field(
+        "gauss-hermite-mixture",
+        description="Exact central quantiles of the predictive distribution: the scale mixture "
+        "of normals over the noise g, by Gauss–Hermite quadrature.",
     )
 
 

@@ -62,10 +62,15 @@ def test_predict_interval_is_central_at_requested_probability(
 ):
     body = {"fill": [{"soil_state": _soil(bundle), "action": _mid_action(bundle)}], "interval": 0.8}
     got = _post(client, "/v1/predict", body)["fill"][0]
-    half = NormalDist().inv_cdf(0.9) * math.sqrt(got["variance"])
+    pred = bundle.predict_fill(np.array([_soil(bundle)]), np.array([_mid_action(bundle)]))
+    lower, upper = pred.interval(0.8)
     assert got["interval"]["probability"] == 0.8
-    assert got["interval"]["lower"] == pytest.approx(got["mean"] - half, rel=1e-12)
-    assert got["interval"]["upper"] == pytest.approx(got["mean"] + half, rel=1e-12)
+    assert got["interval"]["method"] == "gauss-hermite-mixture"
+    assert got["interval"]["lower"] == pytest.approx(lower[0], rel=1e-12)
+    assert got["interval"]["upper"] == pytest.approx(upper[0], rel=1e-12)
+    # central: symmetric about the mean of the symmetric mixture
+    assert got["mean"] - got["interval"]["lower"] == pytest.approx(
+        got["interval"]["upper"] - got["mean"], rel=1e-9)
 
 
 def test_predict_soil_equals_bundle_prediction(client: TestClient, bundle: ControllerBundle):
