@@ -6,8 +6,6 @@ add no math of its own, only validation and shaping.
 
 from __future__ import annotations
 
-import math
-from statistics import NormalDist
 from typing import Any
 
 import numpy as np
