@@ -52,9 +52,14 @@ def _pair(text: str, name: str) -> tuple[float, float]:
 
 
 def _threads(n: int) -> None:
+    """Run torch with ``n`` threads until the command ends (then restore the count)."""
     import torch
 
+    prev = torch.get_num_threads()
     torch.set_num_threads(n)
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None:
+        ctx.call_on_close(lambda: torch.set_num_threads(prev))
 
 
 def _say(msg: str) -> None:

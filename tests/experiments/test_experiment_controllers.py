@@ -1,0 +1,105 @@
+"""The in-process bundle controller of the experiments, the closed-loop command on trained
+bundles, and the world replays of the cost trace."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bucketfill.cli import main
+from bucketfill.client.loop import TrialPlan
+from bucketfill.core.errors import InputError
+from bucketfill.experiments.controllers import BundleController, RecordingController
+from bucketfill.experiments.cost_trace import replay_costs
+from bucketfill.experiments.data import load_controllers
+from bucketfill.sim.collector import observe
+from bucketfill.sim.world import World
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def bundles(suite_out):
+    return load_controllers(suite_out / "models")
+
+
+@pytest.fixture(scope="module")
+def depth_map(bundles) -> np.ndarray:
+    from bucketfill.core.geometry import DepthMapSpec
+
+    w = World(seed=5)
+    w.tare()
+    w.penetrate(0.02)
+    return observe(w, DepthMapSpec())
+
+
+def test_bundle_controller_scoops_when_no_stroke_is_left(bundles, depth_map) -> None:
+    ctrl = BundleController(bundles["vhgpr"], name="vhgpr", samples=8)
+    d = ctrl.decide(depth_map, 0.65, 0.0)
+    assert d.decision == "scoop"
+    assert d.log["drag_options"] == []
+    box = bundles["vhgpr"].action_bounds
+    assert np.all(d.action >= box[:, 0] - 1e-9) and np.all(d.action <= box[:, 1] + 1e-9)
+
+
+def test_bundle_controller_weighs_every_drag_option_of_the_stroke(bundles, depth_map) -> None:
+    ctrl = BundleController(bundles["homoscedastic"], name="homoscedastic", samples=8)
+    d = ctrl.decide(depth_map, 0.95, 0.09)
+    assert [o["length"] for o in d.log["drag_options"]] == pytest.approx([0.03, 0.06, 0.09])
+    assert d.decision in ("scoop", "drag")
+    assert d.drag_step == pytest.approx(bundles["homoscedastic"].drag_step)
+
+
+def test_bundle_controller_scoop_matches_the_bundle_optimiser(bundles, depth_map) -> None:
+    b = bundles["vhgpr"]
+    d = BundleController(b).scoop(depth_map, 0.4)
+    ref = b.optimise_scoop(b.encode(depth_map[None]), 0.4)[0]
+    assert d.action == pytest.approx(ref.action)
+    assert d.log["predicted_fill"] == pytest.approx(ref.mean)
+
+
+def test_bundle_controller_refuses_bad_samples(bundles) -> None:
+    with pytest.raises(InputError, match="samples"):
+        BundleController(bundles["vhgpr"], samples=0)
+
+
+def test_recording_controller_keeps_each_trials_decisions(bundles, depth_map) -> None:
+    rec = RecordingController(BundleController(bundles["vhgpr"], samples=8))
+    for _ in range(2):
+        rec.begin_trial(TrialPlan(0.65, 0.02, 1))
+        rec.decide(depth_map, 0.65, 0.0)
+    rec.scoop(depth_map, 0.65)
+    assert [len(t) for t in rec.trials] == [1, 2]
+    assert rec.model_version == bundles["vhgpr"].version
+
+
+def test_replays_leave_the_world_unchanged_and_vary(depth_map) -> None:
+    w = World(seed=9)
+    w.tare()
+    w.penetrate(0.03)
+    w.drag(0.09)
+    before, fill_before = w.heights(), w.fill_factor()
+    fills = replay_costs(w, np.array([0.02, 0.04, 0.03]), 0.65, 4, seed=1)
+    assert np.array_equal(w.heights(), before) and w.fill_factor() == fill_before
+    assert fills.shape == (4,) and np.all(fills > 0)
+    assert np.std(fills) > 0
+    again = replay_costs(w, np.array([0.02, 0.04, 0.03]), 0.65, 4, seed=1)
+    assert np.array_equal(fills, again)
+
+
+def test_closed_loop_command_is_reproducible_from_its_seed(suite_out, tmp_path, capsys) -> None:
+    args = ["experiment", "closed-loop", "--bundles", str(suite_out / "models"),
+            "--data", str(suite_out / "trials"), "--episodes", "2", "--targets", "0.65",
+            "--controllers", "vhgpr,heuristic", "--samples", "8", "--seed", "11",
+            "--bootstrap", "50", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    printed = capsys.readouterr().out
+    assert "RMSE [95% CI]" in printed and "vhgpr_rmse_below_heuristic_every_target" in printed
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    a = json.loads((tmp_path / "a" / "closed_loop.json").read_text())
+    b = json.loads((tmp_path / "b" / "closed_loop.json").read_text())
+    assert a == b
+    assert set(a) == {"vhgpr", "heuristic"} and set(a["vhgpr"]) == {"65"}
+    assert not (tmp_path / "a" / "trials").exists()  # used the given data, collected nothing

@@ -1,0 +1,143 @@
+"""``bucketfill experiment all`` with tiny sizes: every report folder, its JSON and figures.
+
+The session fixture (conftest) runs the whole suite once (about a minute on two cores)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bucketfill.client.store import TrialStore
+from bucketfill.experiments.settings import CONTROLLERS
+
+pytestmark = pytest.mark.slow
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+TARGETS = {"40": 40.0, "65": 65.0, "95": 95.0}
+EPISODES = 2  # as in conftest.SUITE_ARGS
+
+
+def _json(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def test_all_writes_every_report_folder(suite_out) -> None:
+    for sub in ("heteroscedasticity", "learning-curves", "closed-loop", "cost-trace"):
+        md = (suite_out / sub / "report.md").read_text()
+        assert md.startswith("# ")
+        for png in (suite_out / sub).glob("*.png"):
+            assert png.read_bytes()[:8] == PNG_MAGIC
+            assert f"]({png.name})" in md
+    index = _json(suite_out / "all.json")
+    assert index["seed"] == 3
+    assert set(index["times_s"]) >= {"heteroscedasticity", "learning_curves", "closed_loop",
+                                     "cost_trace", "total"}
+
+
+def test_closed_loop_json_has_the_documented_schema(suite_out) -> None:
+    summary = _json(suite_out / "closed-loop" / "closed_loop.json")
+    assert set(summary) == set(CONTROLLERS)
+    for per in summary.values():
+        assert set(per) == set(TARGETS)
+        for st in per.values():
+            assert set(st) == {"n", "mean", "std", "rmse", "within_10"}
+            assert st["n"] == EPISODES
+            assert all(math.isfinite(st[k]) for k in ("mean", "std", "rmse"))
+            assert 0.0 <= st["within_10"] <= 1.0
+
+
+def test_closed_loop_rmse_is_consistent_with_mean_and_std(suite_out) -> None:
+    summary = _json(suite_out / "closed-loop" / "closed_loop.json")
+    for per in summary.values():
+        for key, st in per.items():
+            n = st["n"]
+            expected = st["std"] ** 2 * (n - 1) / n + (st["mean"] - TARGETS[key]) ** 2
+            assert st["rmse"] ** 2 == pytest.approx(expected, rel=1e-9, abs=1e-9)
+
+
+def test_closed_loop_intervals_contain_the_point_estimates(suite_out) -> None:
+    stats = _json(suite_out / "closed-loop" / "closed_loop_details.json")["stats"]
+    for per in stats.values():
+        for st in per.values():
+            for k in ("mean", "std", "rmse", "within_10"):
+                lo, hi = st["ci"][k]
+                assert lo - 1e-9 <= st[k] <= hi + 1e-9
+
+
+def test_closed_loop_statistics_come_from_the_logged_fills(suite_out) -> None:
+    cl = suite_out / "closed-loop"
+    details = _json(cl / "closed_loop_details.json")
+    with TrialStore(cl / "closed_loop_log.sqlite") as store:
+        logged = [t.fill_factor for t in store.trials()]
+    fills = [e["fill"] for e in details["episodes"]]
+    assert len(logged) == len(fills) == len(CONTROLLERS) * len(TARGETS) * EPISODES
+    assert sorted(logged) == pytest.approx(sorted(fills))
+    summary = _json(cl / "closed_loop.json")
+    for ctrl, per in summary.items():
+        for key, st in per.items():
+            y = [100 * e["fill"] for e in details["episodes"]
+                 if e["controller"] == ctrl and str(round(100 * e["target"])) == key]
+            assert st["mean"] == pytest.approx(float(np.mean(y)))
+
+
+def test_closed_loop_runs_every_controller_on_the_same_worlds(suite_out) -> None:
+    eps = _json(suite_out / "closed-loop" / "closed_loop_details.json")["episodes"]
+    plans = {c: [(e["depth"], e["seed"]) for e in eps if e["controller"] == c]
+             for c in CONTROLLERS}
+    assert plans["vhgpr"] == plans["homoscedastic"] == plans["heuristic"]
+    depths = {d for d, _ in plans["vhgpr"]}
+    assert len(depths) == EPISODES  # varied depths, repeated for each target
+    assert all(0.005 <= d <= 0.05 for d in depths)
+
+
+def test_closed_loop_histogram_and_table_are_in_the_report(suite_out) -> None:
+    md = (suite_out / "closed-loop" / "report.md").read_text()
+    assert "closed_loop_hist.png" in md and "RMSE [95% CI]" in md
+    for ctrl in CONTROLLERS:
+        assert ctrl in md
+
+
+def test_learning_curves_cover_each_size_for_both_kinds(suite_out) -> None:
+    lc = _json(suite_out / "learning-curves" / "learning_curves.json")
+    assert set(lc["curves"]) == {"fill", "pc1", "pc2"}
+    for model, per in lc["curves"].items():
+        sizes = [10, 25] if model == "fill" else [20, 50]
+        for kind in ("vhgpr", "homoscedastic"):
+            assert per[kind]["n"] == sizes
+            assert all(math.isfinite(v) and v >= 0 for v in per[kind]["nmse"])
+            assert all(math.isfinite(v) for v in per[kind]["nlpd"])
+
+
+def test_learning_curve_nmse_uses_the_training_mean(suite_out) -> None:
+    lc = _json(suite_out / "learning-curves" / "learning_curves.json")
+    # a fit no better than the training mean has NMSE about 1; the tiny fill model beats it
+    assert lc["curves"]["fill"]["vhgpr"]["nmse"][-1] < 1.0
+
+
+def test_cost_trace_actual_cost_is_the_mean_squared_error_of_its_replays(suite_out) -> None:
+    ct = _json(suite_out / "cost-trace" / "cost_trace.json")
+    steps = ct["steps"]
+    assert len(steps) == 13  # penetrate, then every step of the 0.36 m stroke by 0.03 m
+    target = ct["settings"]["target"]
+    for st in steps:
+        y = np.array(st["replay_fills"])
+        assert y.size == 3
+        assert st["actual_cost"] == pytest.approx(float(np.mean((y - target) ** 2)))
+        assert st["predicted_cost"] > 0 and math.isfinite(st["predicted_cost"])
+    assert any(np.std(st["replay_fills"]) > 0 for st in steps)
+    assert [st["dragged"] for st in steps] == pytest.approx([0.03 * i for i in range(13)])
+
+
+def test_heteroscedasticity_table_f_is_the_variance_ratio(suite_out) -> None:
+    het = _json(suite_out / "heteroscedasticity" / "heteroscedasticity.json")
+    assert het["pairs"] == 6 and len(het["tests"]) == 6
+    for t in het["tests"]:
+        va = np.var(het["fills"][t["a"]], ddof=1)
+        vb = np.var(het["fills"][t["b"]], ddof=1)
+        assert t["F"] == pytest.approx(va / vb)
+        assert 0.0 <= t["p"] <= 1.0
+        assert t["significant"] == (t["p"] < het["alpha"])
+    assert het["significant"] == sum(t["significant"] for t in het["tests"])
