@@ -1,4 +1,4 @@
-# bucketfill deployment (docs/deployment.md). Settings: copy .env.example to .env and edit;
+# bucketfill deployment (README.md, "Deployment"). Settings: copy .env.example to .env and edit;
 # every ${VAR:-default} below falls back to the value .env.example documents.
 #
 #   docker compose up -d                          the model service only (port 8000 on loopback)

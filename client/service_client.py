@@ -2,7 +2,7 @@
 
 It sends the requests of ``service/schemas.py`` and reads **only** the fields of the edge
 client's consumer contract (the pact of ``tests/contract/test_contract_edge_pact.py``; the same
-list is in ``docs/http-api.md`` under "What the edge client relies on"):
+list is in README.md under "What the edge client relies on"):
 
 - ``GET /readyz``: the status code only (200 = ready).
 - ``GET /v1/models[/{name}]`` (the start-up check of the token and the model name): the status

@@ -2,7 +2,8 @@
 
 Every knob of the service lives here (one settings object, no scattered literals). The names are
 the field names upper-cased with the ``BUCKETFILL_`` prefix, e.g. ``BUCKETFILL_MODEL_DIR``,
-``BUCKETFILL_AUTH_TOKENS`` (comma-separated or a JSON list). ``docs/http-api.md`` lists them.
+``BUCKETFILL_AUTH_TOKENS`` (comma-separated or a JSON list). README.md lists them (the model
+service's "Settings").
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Consumer side: the requests the edge client makes (readiness probe, decide-transition,
 optimise-scoop, predict) and only the fields it reads, written as a pact file. Provider side:
 the pact is replayed against ``bucketfill serve`` running under uvicorn on 127.0.0.1.
-docs/http-api.md lists the same fields under "What the edge client relies on".
+README.md lists the same fields under "What the edge client relies on".
 """
 
 from __future__ import annotations

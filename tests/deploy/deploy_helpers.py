@@ -1,7 +1,7 @@
 """Helpers of the deployment tests: the compose file resolved by ``docker-compose config``, the
 Dockerfiles' instructions, and the mapping of container paths onto this machine.
 
-The container commands run outside Docker with only these replacements (docs/deployment.md):
+The container commands run outside Docker with only these replacements (README, "Deployment"):
 
 - image paths that a Dockerfile ``COPY`` fills from the repository map to those repository files;
 - volume paths (``/models``, ``/data``) and image data paths map to temporary folders;
