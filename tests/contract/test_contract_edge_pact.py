@@ -1,14 +1,27 @@
 """The edge client's consumer contract (pact-python v4), verified against the real service.
 
-Consumer side: the requests the edge client makes (readiness probe, decide-transition,
-optimise-scoop, predict) and only the fields it reads, written as a pact file. Provider side:
-the pact is replayed against ``bucketfill serve`` running under uvicorn on 127.0.0.1.
-README.md lists the same fields under "What the edge client relies on".
+Consumer side: the REAL edge client produces the interactions. ``bucketfill-edge run`` (the
+command line, with the simulated arm and camera) runs one closed-loop trial against pact's mock
+service, once as deployed by default (no ``--model``) and once with ``--model``: the readiness
+probe, the start-up access check (``GET /v1/models`` or ``GET /v1/models/{name}``), then
+``decide-transition`` with each observed depth map and ``optimise-scoop`` once the stroke is
+spent, all sent by :class:`~bucketfill.client.loop.ServiceController` through
+:class:`~bucketfill.client.service_client.ServiceClient`. ``ServiceClient.predict_fill`` (client
+API, not called in a trial) adds the predict request. Requests are matched by shape (a depth map
+of the bundle's H×W numbers, numbers where the loop's values vary); responses pin only the
+fields the client reads. The mock fails the consumer side if the client sends anything else or
+leaves an interaction unused.
+
+Provider side: the written pact is replayed against ``bucketfill serve`` running under uvicorn on
+127.0.0.1, with example requests the service accepts (a real depth map: the bundle encoder's
+reconstruction of a training soil state). README.md lists the same fields under "What the edge
+client relies on".
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -16,171 +29,271 @@ import httpx
 import numpy as np
 import pytest
 from pact import Pact, Verifier, match
-from service_fixtures import served
+from service_fixtures import NAME, served
 
+from bucketfill.client.cli import main as edge_main
+from bucketfill.client.service_client import ServiceClient
+from bucketfill.client.store import TrialStore
 from bucketfill.models.bundleset import ControllerBundle
 
 pytestmark = pytest.mark.slow
 
 CONSUMER = "bucketfill-edge"
 PROVIDER = "bucketfill-service"
-STATE = "a controller bundle set trained on simulator data is active"
+STATE = f"the bundle set {NAME!r} trained on simulator data is active"
+#: The target fill factor (fraction) of the consumer's trials.
+TARGET = 0.65
+#: Example answers of the mock for the fields whose value the provider decides.
+SCOOP_COST, DRAG_COST, MEAN, VARIANCE = 0.05, 0.04, 0.62, 0.004
 
 
-class EdgeCalls:
-    """What the edge client asks the service, reading only the fields it uses."""
+@dataclass(frozen=True)
+class Examples:
+    """Example values taken from the session's real bundle set.
 
-    def __init__(self, base_url: str) -> None:
-        self.http = httpx.Client(base_url=base_url, timeout=5.0)
+    ``depth_map`` (H, W) (m): the encoder's reconstruction of a training soil state;
+    ``action`` (3,) (m): the centre of the action bounds; ``drag_step`` (m); ``stroke`` (m): the
+    remaining stroke of the example decision; ``version``: the bundle set's version.
+    """
 
-    def ready(self) -> bool:
-        return self.http.get("/readyz").status_code == 200
-
-    def decide(self, soil: list[float], target: float, stroke: float) -> dict[str, Any]:
-        body = {"soil_state": soil, "target_fill": target, "remaining_stroke": stroke}
-        data = self.http.post("/v1/decide-transition", json=body).json()
-        return {
-            "decision": data["decision"],
-            "action": data["scoop"]["action"],
-            "scoop_cost": data["scoop_cost"],
-            "drag_step": data["drag_step"],
-            "drag_costs": [(o["length"], o["cost"]) for o in data["drag_options"]],
-            "model_version": data["model"]["version"],
-        }
-
-    def optimise(self, soil: list[float], target: float) -> dict[str, Any]:
-        body = {"soil_state": soil, "target_fill": target}
-        data = self.http.post("/v1/optimise-scoop", json=body).json()
-        return {
-            "action": data["action"],
-            "mean": data["mean"],
-            "variance": data["variance"],
-            "status": data["status"],
-            "model_version": data["model"]["version"],
-        }
-
-    def predict(self, soil: list[float], action: list[float]) -> dict[str, Any]:
-        body = {"fill": [{"soil_state": soil, "action": action}]}
-        data = self.http.post("/v1/predict", json=body).json()
-        return {"mean": data["fill"][0]["mean"], "variance": data["fill"][0]["variance"]}
+    depth_map: list[list[float]]
+    action: list[float]
+    drag_step: float
+    stroke: float
+    version: str
 
 
-def _inputs(bundle: ControllerBundle) -> tuple[list[float], list[float], float]:
+def examples_of(bundle: ControllerBundle) -> Examples:
+    """Example request and answer values the real service accepts for ``bundle``."""
     X = np.asarray(bundle.fill_model.train_X, dtype=float)
-    n_s = len(bundle.soil_names)
-    soil = [round(float(v), 6) for v in X[len(X) // 2, :n_s]]
-    action = [round(float(v), 6) for v in np.asarray(bundle.action_bounds).mean(axis=1)]
-    return soil, action, 2 * float(bundle.drag_step)
+    state = X[len(X) // 2, : bundle.n_soil]
+    (dm,) = bundle.encoder.inverse_transform(state[None, :])
+    return Examples(
+        depth_map=np.round(dm, 6).tolist(),
+        action=[round(float(v), 6) for v in bundle.action_bounds.mean(axis=1)],
+        drag_step=float(bundle.drag_step),
+        stroke=2 * float(bundle.drag_step),
+        version=bundle.version,
+    )
 
 
-def write_edge_pact(bundle: ControllerBundle, out_dir: Path) -> Path:
-    """Run the consumer side against pact's mock service and write the pact file."""
-    soil, action, stroke = _inputs(bundle)
+def depth_map_matcher(example: list[list[float]]) -> Any:
+    """Any depth map of exactly the example's H rows of W numbers (the bundle's shape)."""
+    h, w = len(example), len(example[0])
+    return match.like([match.like(row, min=w, max=w) for row in example], min=h, max=h)
+
+
+def _soil_body(ex: Examples, model: str | None, **fields: Any) -> dict[str, Any]:
+    body: dict[str, Any] = {"depth_map": depth_map_matcher(ex.depth_map), **fields}
+    if model is not None:
+        body["model"] = model
+    return body
+
+
+def _answers(ex: Examples) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The decide-transition and optimise-scoop answers: only the fields the client reads."""
+    action = match.like(ex.action, min=3, max=3)
+    model = {"version": match.str(ex.version)}
+    decide = {
+        # the mock says "drag", so the consumer's trial drags until its stroke is spent and then
+        # asks optimise-scoop; the provider may answer either
+        "decision": match.regex("drag", regex="^(scoop|drag)$"),
+        "scoop": {"action": action},
+        "scoop_cost": match.number(SCOOP_COST),
+        "drag_step": match.number(ex.drag_step),
+        "drag_options": match.each_like(
+            {"length": match.number(ex.drag_step), "cost": match.number(DRAG_COST)}, min=1
+        ),
+        "model": model,
+    }
+    scoop = {
+        "action": action,
+        "mean": match.number(MEAN),
+        "variance": match.number(VARIANCE),
+        "status": match.regex("converged", regex="^(converged|max_iter|failed)$"),
+        "model": model,
+    }
+    return decide, scoop
+
+
+def _get(pact: Pact, description: str, path: str) -> None:
+    # the client reads only the status code, but parses every 2xx answer as JSON: a JSON object
+    (
+        pact.upon_receiving(description)
+        .given(STATE)
+        .with_request("GET", path)
+        .will_respond_with(200)
+        .with_body({}, content_type="application/json")
+    )
+
+
+def _post(pact: Pact, description: str, path: str, body: Any, answer: Any) -> None:
+    (
+        pact.upon_receiving(description)
+        .given(STATE)
+        .with_request("POST", path)
+        .with_body(body, content_type="application/json")
+        .will_respond_with(200)
+        .with_body(answer, content_type="application/json")
+    )
+
+
+def edge_pact(ex: Examples) -> Pact:
+    """The edge client's expectations of the service (no traffic yet)."""
     pact = Pact(CONSUMER, PROVIDER).with_specification("V4")
-    model = {"version": match.str("v0001")}
-    number = match.number
-    (
-        pact.upon_receiving("a readiness probe")
-        .given(STATE)
-        .with_request("GET", "/readyz")
-        .will_respond_with(200)
-    )
-    (
-        pact.upon_receiving("a transition decision")
-        .given(STATE)
-        .with_request("POST", "/v1/decide-transition")
-        .with_body(
-            {"soil_state": soil, "target_fill": 0.65, "remaining_stroke": stroke},
-            content_type="application/json",
-        )
-        .will_respond_with(200)
-        .with_body(
-            {
-                "decision": match.regex("scoop", regex="^(scoop|drag)$"),
-                "scoop": {"action": match.like([0.005, 0.02, 0.03], min=3, max=3)},
-                "scoop_cost": number(0.01),
-                "drag_step": number(0.05),
-                "drag_options": match.each_like(
-                    {"length": number(0.05), "cost": number(0.01)}, min=1
-                ),
-                "model": model,
-            },
-            content_type="application/json",
-        )
-    )
-    (
-        pact.upon_receiving("an optimal scoop request")
-        .given(STATE)
-        .with_request("POST", "/v1/optimise-scoop")
-        .with_body({"soil_state": soil, "target_fill": 0.65}, content_type="application/json")
-        .will_respond_with(200)
-        .with_body(
-            {
-                "action": match.like([0.005, 0.02, 0.03], min=3, max=3),
-                "mean": number(0.6),
-                "variance": number(0.01),
-                "status": match.regex("converged", regex="^(converged|max_iter|failed)$"),
-                "model": model,
-            },
-            content_type="application/json",
-        )
-    )
-    (
-        pact.upon_receiving("a fill prediction")
-        .given(STATE)
-        .with_request("POST", "/v1/predict")
-        .with_body(
-            {"fill": [{"soil_state": soil, "action": action}]}, content_type="application/json"
-        )
-        .will_respond_with(200)
-        .with_body(
-            {"fill": match.each_like({"mean": number(0.6), "variance": number(0.01)}, min=1)},
-            content_type="application/json",
-        )
-    )
+    decide, scoop = _answers(ex)
+    stroke = match.number(ex.stroke)
+    target = match.number(TARGET)
+    _get(pact, "a readiness probe", "/readyz")
+    _get(pact, "an access check of the active models", "/v1/models")
+    _get(pact, "an access check of a named model", f"/v1/models/{NAME}")
+    for model, of in ((None, ""), (NAME, " of a named model")):
+        _post(pact, f"a transition decision{of}", "/v1/decide-transition",
+              _soil_body(ex, model, target_fill=target, remaining_stroke=stroke), decide)
+        _post(pact, f"an optimal scoop request{of}", "/v1/optimise-scoop",
+              _soil_body(ex, model, target_fill=target), scoop)
+    predict_body = {"fill": [{"depth_map": depth_map_matcher(ex.depth_map),
+                              "action": match.like(ex.action, min=3, max=3)}]}
+    predict_answer = {"fill": match.each_like(
+        {"mean": match.number(MEAN), "variance": match.number(VARIANCE)}, min=1, max=1)}
+    _post(pact, "a fill prediction", "/v1/predict", predict_body, predict_answer)
+    return pact
+
+
+@dataclass(frozen=True)
+class ConsumerRun:
+    """What the edge client did against the mock: the CLI exit codes per ``--model`` setting,
+    the logged trials (status, steps' decision records) and the predict answer."""
+
+    exit_codes: dict[str | None, int]
+    trials: dict[str | None, list[tuple[str, list[dict[str, Any]]]]]
+    predicted: tuple[float, float]
+
+
+def _edge_trial(url: str, log: Path, model: str | None) -> tuple[int, list[Any]]:
+    argv = ["run", "--service", url, "--target", str(TARGET), "--log", str(log),
+            "--trials", "1", "--seed", "0", "--no-progress", "--fallback", "stop"]
+    if model is not None:
+        argv += ["--model", model]
+    code = edge_main(argv)
+    with TrialStore(log) as store:
+        trials = [(t.status, [s.decision for s in store.steps(t.id) if s.decision is not None])
+                  for t in store.trials()]
+    return code, trials
+
+
+def run_consumer(ex: Examples, out_dir: Path, work: Path) -> tuple[Path, ConsumerRun]:
+    """Run the real edge client against pact's mock service; write the pact file."""
+    pact = edge_pact(ex)
+    codes: dict[str | None, int] = {}
+    trials: dict[str | None, list[Any]] = {}
     with pact.serve() as mock:
-        edge = EdgeCalls(str(mock.url))
-        assert edge.ready()
-        decision = edge.decide(soil, 0.65, stroke)
-        assert decision["decision"] in ("scoop", "drag") and len(decision["action"]) == 3
-        scoop = edge.optimise(soil, 0.65)
-        assert scoop["status"] in ("converged", "max_iter", "failed")
-        assert edge.predict(soil, action)["variance"] >= 0
+        url = str(mock.url).rstrip("/")
+        for model, log in ((None, work / "default.sqlite"), (NAME, work / "named.sqlite")):
+            codes[model], trials[model] = _edge_trial(url, log, model)
+        with ServiceClient(url) as client:
+            (fill,) = client.predict_fill([ex.action], depth_maps=[np.array(ex.depth_map)])
     pact.write_file(out_dir, overwrite=True)
     (path,) = out_dir.glob("*.json")
-    return path
+    return path, ConsumerRun(codes, trials, (fill.mean, fill.variance))
 
 
 @pytest.fixture(scope="module")
-def pact_file(contract_bundle: ControllerBundle, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_edge_pact(contract_bundle, tmp_path_factory.mktemp("pacts"))
+def examples(contract_bundle: ControllerBundle) -> Examples:
+    return examples_of(contract_bundle)
 
 
-def test_edge_pact_holds_the_four_interactions(pact_file: Path):
-    pact = json.loads(pact_file.read_text())
+@pytest.fixture(scope="module")
+def consumer(examples: Examples,
+             tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, ConsumerRun]:
+    return run_consumer(examples, tmp_path_factory.mktemp("pacts"),
+                        tmp_path_factory.mktemp("edge-logs"))
+
+
+def test_edge_cli_trials_run_to_the_end_against_the_pact(consumer: tuple[Path, ConsumerRun]):
+    _, run = consumer
+    assert run.exit_codes == {None: 0, NAME: 0}
+    for model in (None, NAME):
+        ((status, _),) = run.trials[model]
+        assert status == "ok"
+
+
+def test_edge_trial_drags_on_the_answers_then_asks_for_the_scoop(
+    consumer: tuple[Path, ConsumerRun], examples: Examples
+):
+    _, run = consumer
+    for model in (None, NAME):
+        ((_, decisions),) = run.trials[model]
+        endpoints = [d["endpoint"] for d in decisions]
+        assert len(endpoints) >= 2
+        assert set(endpoints[:-1]) == {"decide-transition"}
+        assert endpoints[-1] == "optimise-scoop"
+        assert [d["decision"] for d in decisions[:-1]] == ["drag"] * (len(decisions) - 1)
+        assert decisions[-1]["action"] == pytest.approx(examples.action)
+        assert {d["model_version"] for d in decisions} == {examples.version}
+        assert decisions[0]["drag_costs"] == [[examples.drag_step, DRAG_COST]]
+
+
+def test_edge_client_reads_the_predicted_fill(consumer: tuple[Path, ConsumerRun]):
+    _, run = consumer
+    assert run.predicted == (MEAN, VARIANCE)
+
+
+def test_edge_pact_holds_every_request_of_the_edge_client(consumer: tuple[Path, ConsumerRun]):
+    path, _ = consumer
+    pact = json.loads(path.read_text())
     assert (pact["consumer"]["name"], pact["provider"]["name"]) == (CONSUMER, PROVIDER)
-    paths = sorted(i["request"]["path"] for i in pact["interactions"])
-    assert paths == ["/readyz", "/v1/decide-transition", "/v1/optimise-scoop", "/v1/predict"]
+    requests = sorted(
+        (i["request"]["method"], i["request"]["path"], "model" in i["request"].get("body", {})
+         .get("content", {}))
+        for i in pact["interactions"]
+    )
+    assert requests == [
+        ("GET", "/readyz", False),
+        ("GET", "/v1/models", False),
+        ("GET", f"/v1/models/{NAME}", False),
+        ("POST", "/v1/decide-transition", False),
+        ("POST", "/v1/decide-transition", True),
+        ("POST", "/v1/optimise-scoop", False),
+        ("POST", "/v1/optimise-scoop", True),
+        ("POST", "/v1/predict", False),
+    ]
 
 
-def test_real_service_honours_edge_pact(pact_file: Path, contract_bundle_root: Path):
+def test_edge_pact_sends_depth_maps_of_the_bundle_shape(
+    consumer: tuple[Path, ConsumerRun], contract_bundle: ControllerBundle
+):
+    path, _ = consumer
+    pact = json.loads(path.read_text())
+    for i in pact["interactions"]:
+        if i["request"]["method"] != "POST":
+            continue
+        content = i["request"]["body"]["content"]
+        soil = content["fill"][0] if "fill" in content else content
+        assert "soil_state" not in soil
+        assert np.asarray(soil["depth_map"]).shape == contract_bundle.depth_map_shape
+
+
+def test_real_service_honours_edge_pact(consumer: tuple[Path, ConsumerRun],
+                                        contract_bundle_root: Path):
+    path, _ = consumer
     states: list[str] = []
 
     with served(contract_bundle_root) as (url, _proc):
 
         def on_state(state: str, action: str, parameters: dict[str, Any] | None = None) -> None:
-            # the one provider state: a bundle set is active, which the readiness answer says
+            # the one provider state: the named bundle set is active, as readiness reports
             if state == STATE and action == "setup":
                 ready = httpx.get(f"{url}/readyz", timeout=5.0).json()
-                if not ready.get("models"):
+                if NAME not in {m.get("name") for m in ready.get("models", [])}:
                     raise RuntimeError(f"provider state {state!r} does not hold: {ready}")
             states.append(state)
 
         verifier = (
             Verifier(PROVIDER, host="127.0.0.1")
             .add_transport(url=url)
-            .add_source(pact_file)
+            .add_source(path)
             .state_handler(on_state, teardown=False)
         )
         verifier.verify()
-    assert STATE in states
+    assert states.count(STATE) == 8
