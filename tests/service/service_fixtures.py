@@ -9,18 +9,12 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import shutil
-import signal
-import socket
 import subprocess
-import sys
-import tempfile
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
+from bucketfill.experiments import demo
 
 NAME = "excavator"
 VERSION = "v0001"
@@ -58,60 +52,19 @@ def build_bundle_root(base: Path) -> Path:
 
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
+    return demo.free_port()
 
 
 @contextlib.contextmanager
 def served(
     model_dir: Path, env: dict[str, str] | None = None, timeout_s: float = 120.0
 ) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
-    """Run ``bucketfill serve`` on a free loopback port until ready; yield (base URL, process)."""
-    port = free_port()
-    command = [
-        sys.executable,
-        "-m",
-        "bucketfill.cli",
-        "serve",
-        "--model-dir",
-        str(model_dir),
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--log-level",
-        "warning",
-    ]
-    full_env = {**os.environ, "BUCKETFILL_TORCH_THREADS": "1", **(env or {})}
-    log = tempfile.TemporaryFile()
-    proc = subprocess.Popen(command, env=full_env, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            if proc.poll() is not None:
-                log.seek(0)
-                out = log.read().decode(errors="replace")
-                raise RuntimeError(f"bucketfill serve exited with {proc.returncode}: {out}")
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("bucketfill serve did not become ready in time")
-            time.sleep(0.1)
+    """Run ``bucketfill serve`` on a free loopback port until ready; yield (base URL, process).
+
+    The demo's launcher, the way users start the service (a real uvicorn subprocess).
+    """
+    with demo.serve(model_dir, env=env, timeout_s=timeout_s) as (url, proc):
         yield url, proc
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        log.close()
 
 
 def add_version(model_dir: Path, name: str, source: str, version: str) -> Path:
