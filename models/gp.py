@@ -30,6 +30,7 @@ import numpy as np
 import scipy.optimize
 import torch
 from gpytorch.constraints import Positive
+from threadpoolctl import threadpool_limits
 
 from bucketfill.core.errors import BundleError, InputError, ModelFitError
 
@@ -285,7 +286,11 @@ class _GPModel:
         if n < self.settings.single_thread_below:
             torch.set_num_threads(1)
         try:
-            info = self._fit_normalised(xn, yn)
+            # scipy's L-BFGS-B calls the OpenBLAS bundled with scipy/numpy on vectors of a few
+            # hundred entries; that pool's threads spin after every call and, on a loaded
+            # 2-core machine, made a fit several times slower (torch's threads are separate)
+            with threadpool_limits(limits=1, user_api="blas"):
+                info = self._fit_normalised(xn, yn)
         finally:
             torch.set_num_threads(threads)
         info["seconds"] = time.perf_counter() - started
@@ -553,11 +558,9 @@ class HomoscedasticGP(_GPModel):
         return {"gp": self.gp, "likelihood": self.likelihood}
 
     def _mll(self, xn: torch.Tensor, yn: torch.Tensor) -> torch.Tensor:
-        n = yn.shape[0]
         k = dense_kernel(self.gp.covar_module, xn, xn)
         noise = self.likelihood.noise.reshape(())
-        out: torch.Tensor = _GaussianLogLik.apply(k + noise * torch.eye(n, dtype=k.dtype), yn,
-                                                  self.settings)
+        out: torch.Tensor = _GaussianLogLik.apply(k, noise, yn, self.settings)
         return out
 
     def _initialise(self, xn: torch.Tensor, lengthscale_scale: torch.Tensor | None = None) -> None:
@@ -650,8 +653,9 @@ class HomoscedasticGP(_GPModel):
 class VHGPR(_GPModel):
     """Variational heteroscedastic GP regression (Lázaro-Gredilla & Titsias 2011; METHOD.md §2).
 
-    Training (settings give the iteration caps): a homoscedastic GP initialises k_f and
-    μ0 = its log noise variance, λ_i = ½ (so μ starts at μ0); L-BFGS-B then maximises the bound F
+    Training (settings give the iteration caps): a homoscedastic GP initialises k_f,
+    μ0 = its log noise variance, λ_i = ½ (so μ starts at μ0) and k_g from its residuals (see
+    ``_initialise_from``); L-BFGS-B then maximises the bound F
     over Λ alone with the hyperparameters held, then over everything jointly. With
     ``restarts`` > 0, further runs start from randomly scaled lengthscales (seeded) and the
     largest F is kept. ``bound_`` is F in raw units (F_normalised − N log s_y).
@@ -675,23 +679,40 @@ class VHGPR(_GPModel):
         for p, m in self._modules().items():
             m.load_state_dict({k: state[f"{p}.{k}"] for k in m.state_dict()})
 
-    def _initialise_from(self, homo: HomoscedasticGP, scale: torch.Tensor | None,
-                         scale_g: torch.Tensor | None) -> None:
+    def _initialise_from(self, homo: HomoscedasticGP, xn: torch.Tensor, yn: torch.Tensor,
+                         scale: torch.Tensor | None, scale_g: torch.Tensor | None) -> None:
+        """Start from the fitted homoscedastic GP ``homo`` (normalised data xn (N, d), yn (N,)).
+
+        k_f and μ0 = log σ² come from ``homo``; λ_i = ½ (so μ = μ0). The noise kernel k_g starts
+        from the residuals e = y − E[f | y] = σ² (K_f + σ²I)^{-1} y: lengthscales those of k_f
+        (the noise is taken to vary on the signal's scale), outputscale var(log e²) − π²/2
+        (the excess over the log χ²₁ spread of homoscedastic noise), floored at
+        ``settings.noise_init_min_outputscale``. ``scale``/``scale_g`` (1, d) multiply the
+        starting lengthscales of k_f/k_g for random restarts.
+        """
         s = self.settings
         with torch.no_grad():
+            noise = homo.likelihood.noise.detach().reshape(())
+            k = dense_kernel(homo.gp.covar_module, xn, xn)
+            chol, _ = robust_cholesky(k + noise * torch.eye(k.shape[0], dtype=k.dtype), s,
+                                      "K_f + σ²I")
+            resid = noise * torch.cholesky_solve(yn[:, None], chol).squeeze(-1)
+            log_e2 = torch.log(resid.pow(2).clamp_min(s.noise_init_residual_floor * noise))
+            excess = float(log_e2.var()) - math.pi**2 / 2 if resid.numel() > 1 else 0.0
             self.gp.load_state_dict(homo.gp.state_dict())
             kf = self.gp.covar_module.base_kernel
-            if scale is not None:
-                kf.lengthscale = _clamped(kf.lengthscale * scale, s.lengthscale_bounds)
             kg = self.likelihood.noise_kernel
-            ls_g = torch.ones_like(kf.lengthscale)
+            ls_g = kf.lengthscale.clone()
             if scale_g is not None:
                 ls_g = ls_g * scale_g
+            if scale is not None:
+                kf.lengthscale = _clamped(kf.lengthscale * scale, s.lengthscale_bounds)
             kg.base_kernel.lengthscale = _clamped(ls_g, s.lengthscale_bounds)
-            kg.outputscale = _clamped(torch.tensor(1.0, dtype=torch.float64),
+            outputscale = max(excess, s.noise_init_min_outputscale) if math.isfinite(excess) \
+                else s.noise_init_min_outputscale
+            kg.outputscale = _clamped(torch.tensor(outputscale, dtype=torch.float64),
                                       s.noise_outputscale_bounds)
-            mu0 = torch.log(homo.likelihood.noise.detach().reshape(()))
-            self.likelihood.mu0.copy_(mu0.clamp(*s.mu0_bounds))
+            self.likelihood.mu0.copy_(torch.log(noise).clamp(*s.mu0_bounds))
             self.likelihood.raw_log_lambda.fill_(math.log(0.5))
 
     def _boxes(self, lambda_only: bool) -> list[_Box]:
@@ -732,7 +753,7 @@ class VHGPR(_GPModel):
                               * torch.randn(1, d, generator=gen, dtype=torch.float64))
                     for _ in range(2)
                 )
-            self._initialise_from(homo, scale, scale_g)
+            self._initialise_from(homo, xn, yn, scale, scale_g)
             try:
                 stage1 = _minimise(self._boxes(True), loss, s.lambda_maxiter, s)
                 stage2 = _minimise(self._boxes(False), loss,

@@ -50,9 +50,67 @@ def ard_se_kernel(d: int) -> ScaleKernel:
     return kernel.double()
 
 
+class _ARDSquaredExponential(torch.autograd.Function):
+    """k(x1, x2) = σ0² exp(−½ Σ_k (x1_ik − x2_jk)² / l_k²), (n1, n2), with a hand-written backward.
+
+    Inputs x1 (n1, d), x2 (n2, d), lengthscale (1, d), outputscale (). The squared distances use
+    the expansion |z1|² + |z2|² − 2 z1·z2 of the scaled inputs z = x / l, centred on the mean of
+    z2 for accuracy (as gpytorch does), so the forward is one (n1, d)×(d, n2) product and a few
+    elementwise passes; the backward needs one product for x1 and the lengthscales (and one more
+    when x2 requires a gradient) instead of a pass back through every elementwise step.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x1: torch.Tensor, x2: torch.Tensor, lengthscale: torch.Tensor,
+                outputscale: torch.Tensor) -> Any:
+        same = x1 is x2
+        z2 = x2 / lengthscale
+        centre = z2.mean(dim=0, keepdim=True)
+        z2 = z2 - centre
+        z1 = z2 if same else x1 / lengthscale - centre
+        sq = z1 @ z2.T
+        sq.mul_(-2.0).add_(z1.pow(2).sum(1, keepdim=True)).add_(z2.pow(2).sum(1)[None, :])
+        sq.clamp_min_(0.0)
+        if same:
+            sq.fill_diagonal_(0.0)
+        e = sq.mul_(-0.5).exp_()
+        ctx.save_for_backward(z1, z2, e, lengthscale, outputscale)
+        return e * outputscale
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> Any:
+        z1, z2, e, lengthscale, outputscale = ctx.saved_tensors
+        need_x1, need_x2, need_ls, need_os = ctx.needs_input_grad
+        ge = grad * e  # dF/dK ∘ exp(...): the kernel entries' sensitivities without σ0²
+        grad_x1 = grad_x2 = grad_ls = grad_os = None
+        if need_os:
+            grad_os = ge.sum().reshape(outputscale.shape)
+        if need_x1 or need_x2 or need_ls:
+            row, col = ge.sum(1)[:, None], ge.sum(0)[:, None]
+            ge_z2 = ge @ z2  # (n1, d): Σ_j ge_ij z2_j
+            scale = outputscale / lengthscale
+            if need_ls:
+                # Σ_ij ge_ij (z1_ik − z2_jk)², expanded
+                dist = ((z1.pow(2) * row).sum(0) + (z2.pow(2) * col).sum(0)
+                        - 2.0 * (z1 * ge_z2).sum(0))
+                grad_ls = (scale * dist).reshape(lengthscale.shape)
+            if need_x1:
+                grad_x1 = -scale * (z1 * row - ge_z2)
+            if need_x2:
+                grad_x2 = -scale * (z2 * col - ge.T @ z1)
+        return grad_x1, grad_x2, grad_ls, grad_os
+
+
 def dense_kernel(kernel: ScaleKernel, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
-    """The dense matrix k(x1, x2), (n1, n2), differentiable in x1, x2 and the hyperparameters."""
-    return torch.as_tensor(kernel.forward(x1, x2))
+    """The dense matrix k(x1, x2), (n1, n2), differentiable in x1, x2 and the hyperparameters.
+
+    ``kernel`` is an :func:`ard_se_kernel` (the module holds the parameters); the matrix equals
+    ``kernel.forward(x1, x2)`` but is computed by :class:`_ARDSquaredExponential`. Pass the same
+    tensor object as x1 and x2 for a symmetric matrix with an exact diagonal σ0².
+    """
+    out: torch.Tensor = _ARDSquaredExponential.apply(
+        x1, x2, kernel.base_kernel.lengthscale, kernel.outputscale)
+    return out
 
 
 def robust_cholesky(
@@ -61,16 +119,31 @@ def robust_cholesky(
     """Lower Cholesky factor of ``matrix + jitter I``, escalating the jitter ×10 on failure.
 
     Returns (L, jitter used). Raises ``ModelFitError`` naming ``what`` when even
-    ``settings.max_jitter`` fails or the matrix is not finite.
+    ``settings.max_jitter`` fails or the matrix is not finite (a NaN or infinity in the lower
+    triangle always reaches a pivot, so a successful factorisation certifies finiteness; the
+    full check runs only after a failure). ``matrix`` is not modified.
     """
-    if not bool(torch.isfinite(matrix).all()):
-        raise ModelFitError(f"{what} has non-finite entries")
-    eye = torch.eye(matrix.shape[-1], dtype=matrix.dtype, device=matrix.device)
+    work = matrix.clone()
+    return _cholesky_in_place(work, torch.diagonal(matrix), settings, what)
+
+
+def _cholesky_in_place(
+    work: torch.Tensor, diag: torch.Tensor, settings: NumericalSettings, what: str
+) -> tuple[torch.Tensor, float]:
+    """Cholesky factor of ``work`` with its diagonal set to ``diag + jitter`` (work is
+    overwritten on the diagonal; ``diag`` must not be a view of ``work``)."""
     jitter = settings.jitter
+    work_diag = torch.diagonal(work)
+    checked = False
     while True:
-        factor, info = torch.linalg.cholesky_ex(matrix + jitter * eye)
+        work_diag.copy_(diag).add_(jitter)
+        factor, info = torch.linalg.cholesky_ex(work)
         if int(info) == 0:
             return factor, jitter
+        if not checked:
+            checked = True
+            if not (bool(torch.isfinite(work).all()) and bool(torch.isfinite(diag).all())):
+                raise ModelFitError(f"{what} has non-finite entries")
         jitter *= 10.0
         if jitter > settings.max_jitter * (1 + 1e-12):
             raise ModelFitError(
@@ -79,18 +152,24 @@ def robust_cholesky(
 
 
 class _GaussianLogLik(torch.autograd.Function):
-    """log N(y | 0, A) with the analytic gradient ½(ααᵀ − A^{-1}) (α = A^{-1} y).
+    """log N(y | 0, K + diag(r)) with the analytic gradient ½(ααᵀ − A^{-1}) (A = K + diag r,
+    α = A^{-1} y).
 
-    The forward factorises A once (Cholesky with the settings' jitter) and keeps A^{-1}, so the
-    backward is O(N²) instead of differentiating through the factorisation.
+    Inputs k (N, N), r (N,) (or a tensor broadcastable to it), y (N,). The forward factorises A
+    once (Cholesky with the settings' jitter, the diagonal added in place) and keeps A^{-1}, so
+    the backward is O(N²) instead of differentiating through the factorisation.
     """
 
     @staticmethod
-    def forward(ctx: Any, a: torch.Tensor, y: torch.Tensor, settings: NumericalSettings) -> Any:
-        chol, _ = robust_cholesky(a, settings, "K_f + R")
+    def forward(ctx: Any, k: torch.Tensor, r: torch.Tensor, y: torch.Tensor,
+                settings: NumericalSettings) -> Any:
+        work = k.clone()
+        diag = torch.diagonal(k) + r
+        chol, _ = _cholesky_in_place(work, diag, settings, "K_f + R")
         a_inv = torch.cholesky_inverse(chol)
         alpha = a_inv @ y
         ctx.save_for_backward(a_inv, alpha)
+        ctx.r_shape = r.shape
         n = y.shape[0]
         return (-0.5 * (y * alpha).sum() - torch.log(torch.diagonal(chol)).sum()
                 - 0.5 * n * LOG_2PI)
@@ -98,26 +177,42 @@ class _GaussianLogLik(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> Any:
         a_inv, alpha = ctx.saved_tensors
-        grad_a = 0.5 * grad * (alpha[:, None] * alpha[None, :] - a_inv)
-        return grad_a, -grad * alpha, None
+        half = 0.5 * float(grad)
+        grad_k = torch.addr(a_inv, alpha, alpha, beta=-half, alpha=half)
+        grad_r = torch.diagonal(grad_k)
+        if grad_r.shape != ctx.r_shape:
+            grad_r = grad_r.sum().reshape(ctx.r_shape)
+        else:
+            grad_r = grad_r.clone()
+        return grad_k, grad_r, -float(grad) * alpha, None
 
 
 class _InverseDiagLogdet(torch.autograd.Function):
-    """(diag(B^{-1}), log|B|) of a symmetric positive-definite B, with the analytic gradient
-    g_ld B^{-1} − B^{-1} diag(g_diag) B^{-1} (one matrix product in the backward)."""
+    """(diag(B^{-1}), log|B|) of B = I + Λ^½ K_g Λ^½, from k_g (N, N) and sqrt_lam = λ^½ (N,).
+
+    The gradient in B is G = g_ld B^{-1} − B^{-1} diag(g_diag) B^{-1} (one matrix product);
+    then dF/dK_g = Λ^½ G Λ^½ and dF/dλ^½_i = 2 Σ_j G_ij [K_g]_ij λ^½_j.
+    """
 
     @staticmethod
-    def forward(ctx: Any, b: torch.Tensor, settings: NumericalSettings) -> Any:
-        chol, _ = robust_cholesky(b, settings, "B = I + Λ^½ K_g Λ^½")
+    def forward(ctx: Any, k_g: torch.Tensor, sqrt_lam: torch.Tensor,
+                settings: NumericalSettings) -> Any:
+        b = k_g * sqrt_lam[:, None]
+        b.mul_(sqrt_lam[None, :])
+        diag = torch.diagonal(b) + 1.0
+        chol, _ = _cholesky_in_place(b, diag, settings, "B = I + Λ^½ K_g Λ^½")
         b_inv = torch.cholesky_inverse(chol)
-        ctx.save_for_backward(b_inv)
+        ctx.save_for_backward(b_inv, k_g, sqrt_lam)
         return torch.diagonal(b_inv).clone(), 2.0 * torch.log(torch.diagonal(chol)).sum()
 
     @staticmethod
     def backward(ctx: Any, grad_diag: torch.Tensor, grad_logdet: torch.Tensor) -> Any:
-        (b_inv,) = ctx.saved_tensors
-        grad_b = grad_logdet * b_inv - b_inv @ (grad_diag[:, None] * b_inv)
-        return grad_b, None
+        b_inv, k_g, sqrt_lam = ctx.saved_tensors
+        grad_b = b_inv @ (grad_diag[:, None] * b_inv)
+        grad_b.mul_(-1.0).add_(b_inv, alpha=float(grad_logdet))
+        grad_b.mul_(sqrt_lam[:, None]).mul_(sqrt_lam[None, :])  # now dF/dK_g
+        grad_s = 2.0 * (grad_b * k_g).sum(1) / sqrt_lam
+        return grad_b, grad_s, None
 
 
 @dataclass
@@ -151,17 +246,15 @@ def vhgpr_bound_terms(
     Args: k_f, k_g: (N, N) covariances; lam: (N,) λ > 0; mu0: scalar μ0; y: (N,) targets.
     """
     n = y.shape[0]
-    eye = torch.eye(n, dtype=y.dtype, device=y.device)
     sqrt_lam = lam.sqrt()
     beta = lam - 0.5
-    b = eye + sqrt_lam[:, None] * k_g * sqrt_lam[None, :]
-    b_inv_diag, logdet_b = _InverseDiagLogdet.apply(b, settings)
+    b_inv_diag, logdet_b = _InverseDiagLogdet.apply(k_g, sqrt_lam, settings)
     kg_beta = k_g @ beta
     mu = kg_beta + mu0
     sigma_diag = (1.0 - b_inv_diag) / lam
     clip = settings.log_noise_clip
     r = torch.exp((mu - 0.5 * sigma_diag).clamp(-clip, clip))
-    log_lik = _GaussianLogLik.apply(k_f + torch.diag(r), y, settings)
+    log_lik = _GaussianLogLik.apply(k_f, r, y, settings)
     trace_term = 0.25 * sigma_diag.sum()
     kl = 0.5 * (b_inv_diag.sum() + (beta * kg_beta).sum() - n + logdet_b)
     bound = log_lik - trace_term - kl

@@ -41,6 +41,12 @@ class NumericalSettings:
         outputscale_bounds: bounds of the signal variance σ0² of k_f.
         noise_outputscale_bounds: bounds of the signal variance of k_g (log-noise units²).
         noise_variance_bounds: bounds of the homoscedastic noise variance.
+        noise_init_min_outputscale: the smallest initial signal variance of k_g. VHGPR starts
+            k_g from the homoscedastic GP's residuals e_i: its outputscale is the variance of
+            log e_i² less π²/2 (the variance of log χ²₁, what pure homoscedastic noise gives),
+            floored here so that a nearly homoscedastic start can still move.
+        noise_init_residual_floor: before the log, each e_i² is floored at this fraction of
+            the homoscedastic noise variance (an exactly fitted point would give log 0).
         lambda_bounds: bounds of each variational parameter λ_i.
         mu0_bounds: bounds of the prior mean μ0 of the log noise variance.
         restart_log_spread: random restarts draw each log-lengthscale as the initial value plus
@@ -50,8 +56,10 @@ class NumericalSettings:
             wild line-search trial gives a finite, very poor bound instead of an overflow; the
             clip is far from any fitted value (e^{±30}).
         single_thread_below: fits with fewer training points than this run with one torch
-            thread (restored afterwards): small factorisations gain nothing from threads and lose
-            badly to thread oversubscription on a shared machine.
+            thread (restored afterwards). Measured on the shared 2-core machine (load 3-6) at
+            N = 1000: two threads gave a Cholesky no faster, ``cholesky_inverse`` 2-15× slower
+            and elementwise passes 10× slower than one, and a whole fit 9× slower, so fits of
+            every practical size run on one thread.
         min_variance: floor applied to predictive variances before a square root or a log.
         mc_samples: Monte Carlo sample count for checks of the quadrature (tests, diagnostics).
     """
@@ -69,17 +77,20 @@ class NumericalSettings:
     outputscale_bounds: tuple[float, float] = (1e-4, 1e2)
     noise_outputscale_bounds: tuple[float, float] = (1e-4, 1e2)
     noise_variance_bounds: tuple[float, float] = (1e-6, 10.0)
+    noise_init_min_outputscale: float = 0.1
+    noise_init_residual_floor: float = 1e-6
     lambda_bounds: tuple[float, float] = (1e-6, 1e3)
     mu0_bounds: tuple[float, float] = (-20.0, 5.0)
     restart_log_spread: float = 0.7
     log_noise_clip: float = 30.0
-    single_thread_below: int = 600
+    single_thread_below: int = 20_000
     min_variance: float = 1e-300
     mc_samples: int = 200_000
 
     def __post_init__(self) -> None:
         positive = ("jitter", "max_jitter", "ftol", "gtol", "restart_log_spread", "min_variance",
-                    "log_noise_clip")
+                    "log_noise_clip", "noise_init_min_outputscale",
+                    "noise_init_residual_floor")
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
