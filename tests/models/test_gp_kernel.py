@@ -1,11 +1,12 @@
-"""The hand-differentiated ARD squared-exponential kernel against gpytorch's own forward."""
+"""The hand-differentiated ARD squared-exponential kernel against gpytorch's own forward, and
+the blocked symmetric product used in the bound's backward."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from bucketfill.models.likelihood import ard_se_kernel, dense_kernel
+from bucketfill.models.likelihood import ard_se_kernel, dense_kernel, symmetric_sandwich
 
 
 def _kernel(d: int, seed: int):
@@ -51,3 +52,13 @@ def test_dense_kernel_gradients_match_gpytorch_autograd(same: bool) -> None:
     ref = torch.autograd.grad((kernel.forward(x1, x2) * weights).sum(), params + inputs)
     for got, want in zip(ours, ref, strict=True):
         torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [37, 611])
+def test_symmetric_sandwich_equals_dense_product(n: int) -> None:
+    gen = torch.Generator().manual_seed(n)
+    a = torch.randn(n, n, generator=gen, dtype=torch.float64)
+    p = a @ a.T / n + torch.eye(n, dtype=torch.float64)
+    d = torch.randn(n, generator=gen, dtype=torch.float64)
+    out = symmetric_sandwich(p, d)
+    torch.testing.assert_close(out, p @ torch.diag(d) @ p, rtol=1e-12, atol=1e-12)
