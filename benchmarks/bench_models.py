@@ -6,10 +6,15 @@ Measures, in one run on the same data:
 - prediction time (mean and variance) for 10⁴ test points from the n = 250, d = 5 model
   (goal ≤ 50 ms), and from the n = 1000 model for information;
 
+- ``latent()`` forward and forward+backward for m = 2000 test points from the n = 250, d = 5
+  model (what the controller calls), for information;
+
 each against a homoscedastic GPyTorch ``ExactGP`` (ARD SE kernel, Gaussian likelihood, exact
 marginal likelihood, torch L-BFGS for the same number of iterations as our homoscedastic
-initialisation) fitted on the same standardised data. Prints times, ratios and the goals; the
-machine is shared, so the numbers are noisy.
+initialisation) fitted on the same standardised data. Fits run on one torch thread whatever the
+caller's setting (``NumericalSettings.single_thread_below``); prediction and ``latent`` are timed
+with 1 and 2 torch threads. Prints times, ratios and the goals; the machine is shared, so the
+numbers are noisy.
 
 Run: ``python benchmarks/run.py models`` or ``python benchmarks/bench_models.py``.
 """
@@ -95,6 +100,22 @@ def _time_predict(model: VHGPR | HomoscedasticGP, xs: np.ndarray, repeats: int =
     return float(best)
 
 
+def _time_latent(model: VHGPR, d: int, backward: bool, repeats: int = 7) -> float:
+    xs = torch.from_numpy(np.random.default_rng(3).uniform(-2, 2, (2000, d)))
+    best = np.inf
+    for _ in range(repeats):
+        x = xs.clone().requires_grad_(backward)
+        started = time.perf_counter()
+        if backward:
+            lat = model.latent(x)
+            (lat.a.sum() + lat.c2.sum() + lat.mu.sum() + lat.s2.sum()).backward()
+        else:
+            with torch.no_grad():
+                model.latent(x)
+        best = min(best, time.perf_counter() - started)
+    return float(best)
+
+
 def main() -> dict[str, float]:
     print(f"torch {torch.__version__}, gpytorch {gpytorch.__version__}, "
           f"{torch.get_num_threads()} torch threads")
@@ -123,13 +144,26 @@ def main() -> dict[str, float]:
         print(f"    test NLPD VHGPR {m_vh['nlpd']:.3f} vs homoscedastic {m_homo['nlpd']:.3f}; "
               f"NMSE {m_vh['nmse']:.4f} vs {m_homo['nmse']:.4f}")
         xs = np.random.default_rng(2).uniform(-2, 2, (10_000, d))
-        t_pred = _time_predict(vh, xs)
-        t_pred_ref = _predict_exact_gp(handle, xs, x)
-        results[f"predict_1e4_n{n}"] = t_pred
-        goal = f" | goal <= 50 ms: {'met' if t_pred <= GOALS['predict_1e4'] else 'MISSED'}" \
-            if n == 250 else " (for information)"
-        print(f"predict 1e4 points, n={n}: VHGPR {t_pred * 1e3:7.1f} ms | GPyTorch ExactGP "
-              f"{t_pred_ref * 1e3:7.1f} ms | ratio {t_pred / t_pred_ref:5.2f}x{goal}")
+        threads = torch.get_num_threads()
+        for nt in (1, 2):
+            torch.set_num_threads(nt)
+            try:
+                t_pred = _time_predict(vh, xs)
+                t_pred_ref = _predict_exact_gp(handle, xs, x)
+                latent = (_time_latent(vh, d, False), _time_latent(vh, d, True)) \
+                    if n == 250 else None
+            finally:
+                torch.set_num_threads(threads)
+            results[f"predict_1e4_n{n}_t{nt}"] = t_pred
+            goal = f" | goal <= 50 ms: {'met' if t_pred <= GOALS['predict_1e4'] else 'MISSED'}" \
+                if n == 250 else " (for information)"
+            print(f"predict 1e4 points, n={n}, {nt} thread(s): VHGPR {t_pred * 1e3:7.1f} ms | "
+                  f"GPyTorch ExactGP {t_pred_ref * 1e3:7.1f} ms | ratio "
+                  f"{t_pred / t_pred_ref:5.2f}x{goal}")
+            if latent is not None:
+                results[f"latent_2000_t{nt}"] = latent[1]
+                print(f"latent m=2000, n={n}, d={d}, {nt} thread(s): forward "
+                      f"{latent[0] * 1e3:6.1f} ms, forward+backward {latent[1] * 1e3:6.1f} ms")
     return results
 
 

@@ -627,7 +627,7 @@ class HomoscedasticGP(_GPModel):
                                       "K_f + σ²I")
             self._xn = xn
             self._alpha = torch.cholesky_solve(yn[:, None], chol).squeeze(-1)
-            self._chol_t = chol.T.contiguous()  # upper factor: v = k* L^{-T} by one solve
+            self._chol = chol  # v = (L^{-1} k*ᵀ)ᵀ by one triangular solve
             self._signal_var = self.gp.covar_module.outputscale.detach().reshape(())
             self._log_noise = torch.log(noise)
             if math.isnan(self.bound_):
@@ -636,7 +636,7 @@ class HomoscedasticGP(_GPModel):
     def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
         k_star = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)
         a = k_star @ self._alpha
-        v = torch.linalg.solve_triangular(self._chol_t, k_star, upper=True, left=False)
+        v = torch.linalg.solve_triangular(self._chol, k_star.T, upper=False).T
         c2 = (self._signal_var - v.pow(2).sum(dim=1)).clamp_min(0.0)
         mu = self._log_noise.expand_as(a)
         return LatentMoments(a=a, c2=c2, mu=mu, s2=torch.zeros_like(a))
@@ -785,13 +785,13 @@ class VHGPR(_GPModel):
             k_g = dense_kernel(self.likelihood.noise_kernel, xn, xn)
             chol_f, _ = robust_cholesky(k_f + torch.diag(terms.r), self.settings, "K_f + R")
             self._alpha = torch.cholesky_solve(yn[:, None], chol_f).squeeze(-1)
-            self._chol_f_t = chol_f.T.contiguous()
+            self._chol_f = chol_f
             # (K_g + Λ^{-1})^{-1} = Λ^½ B^{-1} Λ^½ = Mᵀ M with M = chol(B)^{-1} Λ^½
             sqrt_lam = self.likelihood.lam.detach().sqrt()
             b = eye + sqrt_lam[:, None] * k_g * sqrt_lam[None, :]
             chol_b, _ = robust_cholesky(b, self.settings, "B = I + Λ^½ K_g Λ^½")
             # w = k_g* M^T = (k_g* ∘ λ^½) chol(B)^{-T}, one triangular solve per prediction
-            self._chol_b_t = chol_b.T.contiguous()
+            self._chol_b = chol_b
             self._sqrt_lam = sqrt_lam
             self._beta = terms.beta
             self._mu0 = self.likelihood.mu0.detach().clone()
@@ -804,11 +804,12 @@ class VHGPR(_GPModel):
         k_f = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)
         k_g = dense_kernel(self.likelihood.noise_kernel, xn, self._xn)
         a = k_f @ self._alpha
-        v = torch.linalg.solve_triangular(self._chol_f_t, k_f, upper=True, left=False)
+        # left solves on k*ᵀ: at m = 10⁴ a right-sided solve on k* was twice as slow
+        v = torch.linalg.solve_triangular(self._chol_f, k_f.T, upper=False).T
         c2 = (self._signal_var - v.pow(2).sum(dim=1)).clamp_min(0.0)
         mu = k_g @ self._beta + self._mu0
-        w = torch.linalg.solve_triangular(self._chol_b_t, k_g * self._sqrt_lam, upper=True,
-                                          left=False)
+        w = torch.linalg.solve_triangular(self._chol_b, (k_g * self._sqrt_lam).T,
+                                          upper=False).T
         s2 = (self._noise_signal_var - w.pow(2).sum(dim=1)).clamp_min(0.0)
         return LatentMoments(a=a, c2=c2, mu=mu, s2=s2)
 
@@ -828,9 +829,9 @@ class VHGPR(_GPModel):
         """λ_i − [½ − ½ R_ii((K_f + R)^{-1}_ii − α_i²)] (N,): zero at a stationary point in Λ."""
         self._require_fitted()
         terms = self._terms
-        eye = torch.eye(self._chol_f_t.shape[0], dtype=torch.float64)
-        # L^{-T} from one solve; [A^{-1}]_ii = Σ_j (L^{-1})_ji² = row sums of (L^{-T})²
-        a_inv_diag = torch.linalg.solve_triangular(self._chol_f_t, eye, upper=True,
-                                                   left=False).pow(2).sum(dim=1)
+        eye = torch.eye(self._chol_f.shape[0], dtype=torch.float64)
+        # [A^{-1}]_ii = Σ_j (L^{-1})_ji², column sums of (L^{-1})²
+        a_inv_diag = torch.linalg.solve_triangular(self._chol_f, eye,
+                                                   upper=False).pow(2).sum(dim=0)
         target = 0.5 - 0.5 * terms.r * (a_inv_diag - self._alpha.pow(2))
         return (self.likelihood.lam.detach() - target).numpy().copy()
