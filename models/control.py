@@ -12,7 +12,8 @@ Units: soil state in encoder coordinates, actions in metres (``u = [u1, u2, u3]`
 in metres, fill factor as a fraction.
 
 Any object with ``latent(X) -> LatentMoments`` (torch, raw units, differentiable),
-``log_density(X, y)`` (for the soil models), ``train_X`` and ``train_y`` serves as a model here:
+``log_density_from_latent(lat, y)`` (for the soil models), ``train_X`` and ``train_y`` serves as
+a model here:
 :class:`~bucketfill.models.VHGPR`, :class:`~bucketfill.models.HomoscedasticGP` and the
 volume-swept heuristic of :mod:`bucketfill.models.heuristic` all do.
 """
@@ -53,7 +54,7 @@ class SoilModel(Protocol):
 
     def latent(self, X: torch.Tensor) -> Any: ...
 
-    def log_density(self, X: torch.Tensor, y: torch.Tensor) -> torch.Tensor: ...
+    def log_density_from_latent(self, lat: Any, y: torch.Tensor) -> torch.Tensor: ...
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,7 @@ class ControlSettings:
     """Forward-difference step in normalised action coordinates."""
     samples: int = 64
     """k, importance samples per drag option."""
-    sample_max_iter: int = 8
+    sample_max_iter: int = 4
     """Newton iterations for the samples, warm-started from their option's optimum."""
     max_samples: int = 2048
     proposal_widening: float = 1.5
@@ -445,18 +446,26 @@ def decide_transition(
     if n_v:
         Xi = torch.as_tensor(np.column_stack([np.repeat(s_now, n_v, axis=0), lengths]))
         with torch.no_grad():
-            mean, var = soil_predictive(soil_models, Xi)  # (n_v, n_s)
+            lats = [mdl.latent(Xi) for mdl in soil_models]  # one evaluation per option
+            mean = torch.stack([lat.a for lat in lats], dim=-1)  # (n_v, n_s)
+            var = torch.stack([lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2) for lat in lats], -1)
             sd_q = settings.proposal_widening * var.sqrt()
             gen = torch.Generator().manual_seed(settings.seed)
             eps = torch.randn((k, n_s), generator=gen, dtype=torch.float64)
             draws = mean[:, None, :] + sd_q[:, None, :] * eps[None, :, :]  # (n_v, k, n_s)
-            log_q = (-0.5 * eps**2 - torch.log(sd_q[:, None, :]) - 0.5 * math.log(2 * math.pi)).sum(
-                -1
-            )
-            Xi_rep = Xi.repeat_interleave(k, dim=0)
+            log_q = (
+                -0.5 * eps**2 - torch.log(sd_q[:, None, :]) - 0.5 * math.log(2 * math.pi)
+            ).sum(-1)
             flat = draws.reshape(-1, n_s)
+            # P(s*|ξ) by the soil models' quadrature, from the moments of each option repeated
+            # over its k draws (the samples of one option share its inputs)
             log_p = torch.stack(
-                [mdl.log_density(Xi_rep, flat[:, j]) for j, mdl in enumerate(soil_models)]
+                [
+                    mdl.log_density_from_latent(
+                        type(lat)(*(t.repeat_interleave(k) for t in lat)), flat[:, j]
+                    )
+                    for j, (mdl, lat) in enumerate(zip(soil_models, lats, strict=True))
+                ]
             ).sum(0).reshape(n_v, k)
             log_w = log_p - log_q
         samples = flat.numpy()

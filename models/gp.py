@@ -377,6 +377,17 @@ class _GPModel:
         lat = self.latent(X)
         return self._gh_log_density(lat, yt)
 
+    def log_density_from_latent(self, lat: LatentMoments, y: torch.Tensor) -> torch.Tensor:
+        """log p(y* | x*, D) (m,) from latent moments already computed by :meth:`latent`.
+
+        For many outputs at the same inputs (importance sampling), repeat the moments instead of
+        evaluating the kernels again.
+        """
+        if y.shape != lat.a.shape:
+            raise InputError(f"y has shape {tuple(y.shape)}, the moments {tuple(lat.a.shape)}",
+                             field="y")
+        return self._gh_log_density(lat, y)
+
     def _gh_log_density(self, lat: LatentMoments, y: torch.Tensor) -> torch.Tensor:
         floor = self.settings.min_variance
         s = torch.sqrt(lat.s2.clamp_min(floor)) if bool((lat.s2 > 0).any()) else lat.s2

@@ -39,3 +39,23 @@ def test_heavy_tails_widen_the_interval_beyond_the_moment_matched_normal():
 def test_probability_outside_the_open_unit_interval_is_refused(p):
     with pytest.raises(InputError):
         central_interval(np.zeros(1), np.ones(1), np.zeros(1), np.zeros(1), p)
+
+
+def test_density_from_repeated_moments_equals_the_density_at_repeated_inputs():
+    import torch
+
+    from bucketfill.models import VHGPR
+
+    rng = np.random.default_rng(1)
+    X = rng.uniform(0, 1, (40, 2))
+    y = np.sin(3 * X[:, 0]) + (0.05 + 0.2 * X[:, 1]) * rng.normal(size=40)
+    m = VHGPR(seed=0).fit(X, y)
+    Xs = torch.as_tensor(rng.uniform(0, 1, (3, 2)))
+    ys = torch.as_tensor(rng.normal(size=12))
+    lat = m.latent(Xs)
+    repeated = type(lat)(*(t.repeat_interleave(4) for t in lat))
+    direct = m.log_density(Xs.repeat_interleave(4, dim=0), ys)
+    np.testing.assert_allclose(m.log_density_from_latent(repeated, ys).numpy(), direct.numpy(),
+                               rtol=1e-12)
+    with pytest.raises(InputError):
+        m.log_density_from_latent(lat, ys)
