@@ -33,7 +33,11 @@ def run_one(name: str, path: Path) -> bool:
     if main is None:
         print(f"{path.name} has no main()")
         return False
-    result = main()
+    argv, sys.argv = sys.argv, [str(path)]  # benchmarks parse their own flags: give them none
+    try:
+        result = main()
+    finally:
+        sys.argv = argv
     return result is None or result == 0 or not isinstance(result, int)
 
 
