@@ -305,18 +305,6 @@ class ControllerBundle:
             settings=settings,
         )
 
-    def save(self, root: str | os.PathLike[str]) -> Path:
-        """Write this bundle set to ``root/<name>/<version>/`` atomically; return that path."""
-        return write_bundle_set(
-            root,
-            name=self.name,
-            version=self.version,
-            manifest=self.manifest,
-            encoder=self.encoder,
-            fill_model=self.fill_model,
-            soil_models=self.soil_models,
-        )
-
 
 ENCODER_KIND = "pca_encoder"
 
