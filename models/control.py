@@ -214,7 +214,7 @@ def minimise_on_unit_box(
     b, p = z0.shape
     z = z0.detach().clone().clamp(0.0, 1.0)
     all_idx = torch.arange(b)
-    f = fn(z, all_idx).detach()
+    f = torch.full((b,), math.inf, dtype=z.dtype)  # set from each iteration's first evaluation
     iters = torch.zeros(b, dtype=torch.long)
     done = torch.zeros(b, dtype=torch.bool)
     alphas = torch.tensor(settings.line_search, dtype=z.dtype)
@@ -228,7 +228,9 @@ def minimise_on_unit_box(
         zd = z[idx]
         if settings.hessian == "autograd":
             zi = zd.clone().requires_grad_(True)
-            (g,) = torch.autograd.grad(fn(zi, idx).sum(), zi, create_graph=True)
+            fi = fn(zi, idx)
+            (g,) = torch.autograd.grad(fi.sum(), zi, create_graph=True)
+            f0 = fi.detach()
             rows = [torch.autograd.grad(g[:, k].sum(), zi, retain_graph=k < p - 1)[0]
                     for k in range(p)]
             H = torch.stack(rows, dim=1).detach()
@@ -239,16 +241,25 @@ def minimise_on_unit_box(
             h = settings.fd_step
             zs = torch.cat([zd[None], zd[None] + h * eye[:, None, :]], dim=0).reshape(-1, p)
             zs.requires_grad_(True)
-            (gs,) = torch.autograd.grad(fn(zs, idx.repeat(p + 1)).sum(), zs)
+            fs = fn(zs, idx.repeat(p + 1))
+            (gs,) = torch.autograd.grad(fs.sum(), zs)
+            f0 = fs.detach()[:r]
             gs = gs.reshape(p + 1, r, p)
             g = gs[0]
             H = ((gs[1:] - g[None]) / h).permute(1, 2, 0)
+        f[idx] = torch.where(torch.isfinite(f0), f0, torch.full_like(f0, math.inf))
         H = 0.5 * (H + H.transpose(1, 2))
         held = ((zd <= 1e-12) & (g > 0)) | ((zd >= 1.0 - 1e-12) & (g < 0))
         free = (~held).to(z.dtype)
         g_free = g * free
         pg = g_free.abs().amax(dim=1)
         conv_now = pg < settings.gtol
+        iters[idx] += 1
+        done[idx[conv_now]] = True
+        go = ~conv_now  # the others take a step
+        if not bool(go.any()):
+            continue
+        idx, zd, H, g_free, free = idx[go], zd[go], H[go], g_free[go], free[go]
         # restrict the Hessian to the free variables: identity on held ones
         mask = free[:, :, None] * free[:, None, :]
         Hf = H * mask + eye * (1.0 - free)[:, :, None]
@@ -268,8 +279,7 @@ def minimise_on_unit_box(
         new_z = cand[torch.arange(idx.numel()), best_k]
         z[idx] = torch.where(improved[:, None], new_z, zd)
         f[idx] = torch.where(improved, best_f, f[idx])
-        iters[idx] += 1
-        done[idx] = conv_now | ~improved
+        done[idx] = ~improved
     return BoxResult(z=z, f=f, iterations=iters, converged=done)
 
 
