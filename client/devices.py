@@ -293,16 +293,20 @@ def _load_builtins() -> None:
                 raise
 
 
+def _register(table: dict[str, Any], base: type, kind: str, name: str, cls: Any) -> None:
+    if not (isinstance(cls, type) and issubclass(cls, base)):
+        raise TypeError(f"{cls!r} is not a {base.__name__} subclass")
+    if name in table and table[name] is not cls:
+        raise ValueError(f"{kind} backend {name!r} is already registered")
+    cls.name = name
+    table[name] = cls
+
+
 def register_camera(name: str) -> Callable[[_C], _C]:
     """Class decorator: register a :class:`Camera` backend under ``name``."""
 
     def deco(cls: _C) -> _C:
-        if not (isinstance(cls, type) and issubclass(cls, Camera)):
-            raise TypeError(f"{cls!r} is not a Camera subclass")
-        if name in _CAMERAS and _CAMERAS[name] is not cls:
-            raise ValueError(f"camera backend {name!r} is already registered")
-        cls.name = name
-        _CAMERAS[name] = cls
+        _register(_CAMERAS, Camera, "camera", name, cls)
         return cls
 
     return deco
@@ -312,12 +316,7 @@ def register_robot(name: str) -> Callable[[_R], _R]:
     """Class decorator: register a :class:`Robot` backend under ``name``."""
 
     def deco(cls: _R) -> _R:
-        if not (isinstance(cls, type) and issubclass(cls, Robot)):
-            raise TypeError(f"{cls!r} is not a Robot subclass")
-        if name in _ROBOTS and _ROBOTS[name] is not cls:
-            raise ValueError(f"robot backend {name!r} is already registered")
-        cls.name = name
-        _ROBOTS[name] = cls
+        _register(_ROBOTS, Robot, "robot", name, cls)
         return cls
 
     return deco
