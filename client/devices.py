@@ -294,7 +294,7 @@ def _load_builtins() -> None:
 
 
 def _register(table: dict[str, Any], base: type, kind: str, name: str, cls: Any) -> None:
-    if not (isinstance(cls, type) and issubclass(cls, base)):
+    if not (isinstance(cls, type) and issubclass(cls, Device) and issubclass(cls, base)):
         raise TypeError(f"{cls!r} is not a {base.__name__} subclass")
     if name in table and table[name] is not cls:
         raise ValueError(f"{kind} backend {name!r} is already registered")
