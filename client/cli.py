@@ -142,6 +142,25 @@ class _Devices:
             self.camera.disconnect()
 
 
+def _fits_the_model(facts: Any, spec: Any, samples: int | None) -> None:
+    """Refuse, before anything moves, the settings that the model service would refuse in the
+    middle of a trial: ``--samples`` over its limit, a rig stroke allowing more drag options than
+    it takes, depth maps of another shape than the model's (``facts``: the service client's
+    ``ModelFacts``, ``spec``: the rig's ``RigSpec``)."""
+    if samples is not None and samples > facts.max_samples:
+        raise InputError(f"--samples {samples} is over the service's limit of "
+                         f"{facts.max_samples} importance samples", field="samples")
+    options = spec.stroke / facts.drag_step
+    if options >= facts.max_drag_options + 1:
+        raise InputError(f"the rig's stroke {spec.stroke:g} m allows {int(options)} drag steps of "
+                         f"model {facts.name}'s {facts.drag_step:g} m; the service takes at most "
+                         f"{facts.max_drag_options}", field="stroke")
+    if tuple(spec.spec.shape) != tuple(facts.depth_map_shape):
+        rows, cols = facts.depth_map_shape
+        raise InputError(f"the rig's depth maps are {spec.spec.rows}×{spec.spec.cols} cells, "
+                         f"model {facts.name} takes {rows}×{cols}", field="depth_map")
+
+
 def _tracer(enabled: bool) -> Callable[[int, int, str], None] | None:
     if not enabled:
         return None
@@ -239,6 +258,8 @@ def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str
                          field="fallback")
     if not (math.isfinite(deadline) and deadline > 0):
         raise InputError(f"--deadline must be > 0 s, got {deadline:g}", field="deadline")
+    if samples is not None and samples < 1:
+        raise InputError(f"--samples must be an integer >= 1, got {samples}", field="samples")
     client_settings = ServiceClientSettings(deadline_s=deadline,
                                             read_timeout_s=min(15.0, deadline))
     client = ServiceClient(service_url, token=token, model=model_name, settings=client_settings)
@@ -251,7 +272,7 @@ def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str
                        depth_range=depth_range if random_depth else None, seed=seed)
     # 2. the service must answer, accept the token and know the model before anything moves
     client.probe()
-    client.check_access()
+    _fits_the_model(client.check_access(), devices.spec, samples)
     # 3. devices, log, run
     with TrialStore(log_path) as store:
         store.close_interrupted()

@@ -5,8 +5,10 @@ client's consumer contract (the pact of ``tests/contract/test_contract_edge_pact
 list is in README.md under "What the edge client relies on"):
 
 - ``GET /readyz``: the status code only (200 = ready).
-- ``GET /v1/models[/{name}]`` (the start-up check of the token and the model name): the status
-  code only.
+- ``GET /v1/models[/{name}]`` (the start-up check of the token, the model name and the edge's
+  settings): ``name``, ``drag_step``, ``depth_map_shape``, ``limits.max_samples``,
+  ``limits.max_drag_options`` (of ``models[0]``, the model that answers without a name, for
+  ``GET /v1/models``).
 - ``POST /v1/decide-transition``: ``decision``, ``scoop.action``, ``scoop_cost``, ``drag_step``,
   ``drag_options[].length``, ``drag_options[].cost``, ``model.version``.
 - ``POST /v1/optimise-scoop``: ``action``, ``mean``, ``variance``, ``status``, ``model.version``.
@@ -145,6 +147,20 @@ class ScoopAnswer:
         """JSON-ready record of the answer (for the trial log)."""
         return {"action": self.action.tolist(), "mean": self.mean, "variance": self.variance,
                 "status": self.status, "model_version": self.model_version}
+
+
+@dataclass(frozen=True)
+class ModelFacts:
+    """What the start-up check learns of the model that will answer: its ``name``, drag step d
+    (m), depth-map shape (H, W) and the service's limits on ``samples`` and on the drag options
+    ``remaining_stroke / d`` of a decision (the edge checks its settings against them before
+    anything moves)."""
+
+    name: str
+    drag_step: float
+    depth_map_shape: tuple[int, int]
+    max_samples: int
+    max_drag_options: int
 
 
 @dataclass(frozen=True)
@@ -413,15 +429,17 @@ class ServiceClient:
                                          f"{detail}") from None
             time.sleep(min(0.2, max(0.0, end - time.monotonic())))
 
-    def check_access(self, deadline_s: float | None = None) -> None:
+    def check_access(self, deadline_s: float | None = None) -> ModelFacts:
         """Check, before anything moves, that the ``/v1`` API accepts this client's token and
         knows its model: ``GET /v1/models/{model}`` (or ``GET /v1/models`` when no model is
-        named), reading only the status code. Raises :class:`ServiceRejected` (401/403: the
-        token; 404: no such model) or :class:`ServiceUnavailable`."""
-        path = "/v1/models" if self.model is None else f"/v1/models/{self.model}"
+        named; its first model is the one that answers requests without a name). Returns the
+        :class:`ModelFacts` of that model. Raises :class:`ServiceRejected` (401/403: the token;
+        404: no such model), :class:`ServiceUnavailable` or :class:`ServiceContractError`."""
+        named = self.model is not None
+        path = f"/v1/models/{self.model}" if named else "/v1/models"
         budget = self.settings.probe_timeout_s if deadline_s is None else deadline_s
-        self._call("GET", path, None, idempotent=True, deadline_s=budget,
-                   parse=lambda _data: None)
+        return self._call("GET", path, None, idempotent=True, deadline_s=budget,
+                          parse=lambda data: _parse_facts(data, named=named))
 
     def _with_model(self, body: dict[str, Any]) -> dict[str, Any]:
         if self.model is not None:
@@ -536,6 +554,37 @@ def _parse_scoop(data: Any) -> ScoopAnswer:
     )
 
 
+def _count(data: Any, path: str, lo: int) -> int:
+    v = _get(data, path)
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ServiceContractError(f"the service's {path!r} is not an integer >= {lo}: {v!r}",
+                                   field=path)
+    return v
+
+
+def _parse_facts(data: Any, *, named: bool) -> ModelFacts:
+    info = data
+    if not named:
+        models = _get(data, "models")
+        if not isinstance(models, list) or not models:
+            raise ServiceContractError("the service's 'models' is not a non-empty list",
+                                       field="models")
+        info = models[0]
+    shape = _get(info, "depth_map_shape")
+    if not isinstance(shape, list) or len(shape) != 2 or any(
+            isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in shape):
+        raise ServiceContractError(f"the service's 'depth_map_shape' is not [H, W]: {shape!r}",
+                                   field="depth_map_shape")
+    step = _num(info, "drag_step")
+    if not step > 0:
+        raise ServiceContractError(f"the service's 'drag_step' is not > 0: {step!r}",
+                                   field="drag_step")
+    return ModelFacts(name=_text(info, "name"), drag_step=step,
+                      depth_map_shape=(int(shape[0]), int(shape[1])),
+                      max_samples=_count(info, "limits.max_samples", 1),
+                      max_drag_options=_count(info, "limits.max_drag_options", 0))
+
+
 def _parse_predict(data: Any, n: int) -> list[FillAnswer]:
     fill = _get(data, "fill")
     if not isinstance(fill, list) or len(fill) != n:
@@ -546,6 +595,7 @@ def _parse_predict(data: Any, n: int) -> list[FillAnswer]:
 
 __all__ = [
     "FillAnswer",
+    "ModelFacts",
     "ScoopAnswer",
     "ServiceClient",
     "ServiceClientSettings",

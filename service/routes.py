@@ -42,6 +42,7 @@ from bucketfill.service.schemas import (
     PredictResponse,
     ReadyResponse,
     ReloadResponse,
+    RequestLimits,
     ScoopOut,
     SoilInput,
     SoilPredictionOut,
@@ -251,7 +252,7 @@ async def metrics(request: Request) -> Response:
 
 
 # --------------------------------------------------------------------------- models
-def _info(registry: ModelRegistry, model: LoadedModel) -> ModelInfo:
+def _info(registry: ModelRegistry, model: LoadedModel, settings: ServiceSettings) -> ModelInfo:
     b = model.bundle
     created = b.manifest.get("created_at")
     return ModelInfo(
@@ -270,6 +271,12 @@ def _info(registry: ModelRegistry, model: LoadedModel) -> ModelInfo:
         metrics=_json_safe(b.metrics),
         created_at=str(created) if created is not None else None,
         loaded_at=model.loaded_at,
+        limits=RequestLimits(
+            max_batch=settings.max_batch,
+            max_samples=settings.max_samples,
+            max_drag_options=settings.max_drag_options,
+            max_trajectory_points=settings.max_trajectory_points,
+        ),
     )
 
 
@@ -299,7 +306,8 @@ def list_models(request: Request) -> ModelsResponse:
     active = registry.active_models()
     if not active:
         raise ApiError(503, "not_ready", registry.not_ready_reason())
-    return ModelsResponse(models=[_info(registry, m) for m in active])
+    settings = _settings(request)
+    return ModelsResponse(models=[_info(registry, m, settings) for m in active])
 
 
 @v1.get(
@@ -312,7 +320,7 @@ def list_models(request: Request) -> ModelsResponse:
 def get_model(name: str, request: Request, response: Response) -> ModelInfo:
     """The active version of model ``name``: versions, inputs, bounds, metrics."""
     model = _use(request, response, name)
-    return _info(_registry(request), model)
+    return _info(_registry(request), model, _settings(request))
 
 
 @v1.post(

@@ -246,6 +246,18 @@ class VersionOut(BaseModel):
     error: str | None = None
 
 
+class RequestLimits(BaseModel):
+    """The service's request limits (its settings), so a client can check its own settings
+    before it acts on anything."""
+
+    max_batch: int = Field(description="Most fill / soil items in one predict.")
+    max_samples: int = Field(description="Most importance samples of a decide-transition.")
+    max_drag_options: int = Field(
+        description="Most drag options remaining_stroke / drag_step of a decide-transition."
+    )
+    max_trajectory_points: int = Field(description="Most trajectory.n_points of a scoop.")
+
+
 class ModelInfo(BaseModel):
     name: str
     version: str = Field(description="The active version.")
@@ -259,6 +271,7 @@ class ModelInfo(BaseModel):
     metrics: dict[str, Any] = Field(description="Training metrics (NMSE, NLPD per model).")
     created_at: str | None = None
     loaded_at: str
+    limits: RequestLimits = Field(description="The service's request limits.")
 
 
 class ModelsResponse(BaseModel):

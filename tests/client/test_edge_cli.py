@@ -3,9 +3,13 @@ collect and export write the trial data set."""
 
 from __future__ import annotations
 
+import http.server
+import json
 import socket
 import subprocess
 import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -134,3 +138,131 @@ def test_export_of_a_missing_log_is_one_line_and_creates_nothing(
 def test_collect_needs_a_log_or_an_output(capsys: pytest.CaptureFixture[str]) -> None:
     rc, err = _run(["collect", "--trials", "1"], capsys)
     assert rc == 2 and len(err) == 1 and "--out" in err[0]
+
+
+# --------------------------------------------------------------------------------------------
+# Settings the service or the loop would refuse mid-trial are refused before anything moves
+
+
+def _model_info(**over: object) -> dict[str, object]:
+    info: dict[str, object] = {
+        "name": "excavator", "version": "v0001", "drag_step": 0.03, "depth_map_shape": [24, 32],
+        "limits": {"max_batch": 256, "max_samples": 256, "max_drag_options": 64,
+                   "max_trajectory_points": 1000}}
+    info.update(over)
+    return info
+
+
+@pytest.fixture()
+def stub_service() -> Iterator[tuple[str, dict[str, object], list[str]]]:
+    """A service that is ready and lists one model (``info``, editable); it records the paths
+    asked and answers 500 to any control request (none may come)."""
+    info = _model_info()
+    paths: list[str] = []
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def log_message(self, *args: object) -> None:
+            pass
+
+        def _send(self, status: int, body: object) -> None:
+            raw = json.dumps(body).encode()
+            self.send_response(status)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(raw)))
+            self.end_headers()
+            self.wfile.write(raw)
+
+        def do_GET(self) -> None:
+            paths.append(self.path)
+            if self.path == "/readyz":
+                self._send(200, {"status": "ready", "models": []})
+            elif self.path == "/v1/models":
+                self._send(200, {"models": [info]})
+            elif self.path == f"/v1/models/{info['name']}":
+                self._send(200, info)
+            else:
+                self._send(404, {"error": {"code": "not_found", "message": "no", "field": None}})
+
+        def do_POST(self) -> None:
+            paths.append(self.path)
+            self._send(500, {"error": {"code": "internal_error", "message": "unexpected",
+                                       "field": None}})
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}", info, paths
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def _run_against(url: str, tmp_path: Path, extra: list[str],
+                 capsys: pytest.CaptureFixture[str]) -> tuple[int, list[str]]:
+    return _run(["run", "--service", url, "--target", "0.65", "--log",
+                 str(tmp_path / "log.sqlite"), "--trials", "2", "--no-progress", *extra], capsys)
+
+
+@pytest.mark.parametrize("samples", ["-5", "0"])
+def test_samples_below_one_are_refused_before_the_service_is_asked(
+        samples: str, tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    url, _, paths = stub_service
+    rc, err = _run_against(url, tmp_path, ["--samples", samples], capsys)
+    assert (rc, len(err)) == (2, 1)
+    assert err[0] == f"error (samples): --samples must be an integer >= 1, got {samples}"
+    assert connects == [] and paths == [] and not (tmp_path / "log.sqlite").exists()
+
+
+def test_samples_over_the_service_limit_are_refused_before_anything_moves(
+        tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    url, _, paths = stub_service
+    rc, err = _run_against(url, tmp_path, ["--samples", "100000"], capsys)
+    assert (rc, len(err)) == (2, 1)
+    assert err[0] == ("error (samples): --samples 100000 is over the service's limit of 256 "
+                      "importance samples")
+    assert connects == [] and not (tmp_path / "log.sqlite").exists()
+    assert paths == ["/readyz", "/v1/models"]
+
+
+def test_samples_within_the_limit_of_a_named_model_pass_the_start_up_check(
+        tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    # the check passes, the arm connects, and the stub's 500 to the first decision ends the
+    # trial (fallback stop): the settings were not what stopped it
+    url, _, paths = stub_service
+    rc, _ = _run_against(url, tmp_path, ["--samples", "256", "--model", "excavator",
+                                         "--trials", "1"], capsys)
+    assert rc == 1 and connects == ["connect"]
+    assert paths[:3] == ["/readyz", "/v1/models/excavator", "/v1/decide-transition"]
+
+
+def test_a_stroke_with_more_drag_options_than_the_service_takes_is_refused(
+        tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    url, info, _ = stub_service
+    info["drag_step"] = 0.001  # a stroke of many hundred steps against at most 64
+    rc, err = _run_against(url, tmp_path, [], capsys)
+    assert (rc, len(err)) == (2, 1)
+    assert err[0].startswith("error (stroke): the rig's stroke ")
+    assert "the service takes at most 64" in err[0]
+    assert connects == [] and not (tmp_path / "log.sqlite").exists()
+
+
+def test_a_model_of_another_depth_map_shape_is_refused_before_anything_moves(
+        tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    url, info, _ = stub_service
+    info["depth_map_shape"] = [16, 16]
+    rc, err = _run_against(url, tmp_path, [], capsys)
+    assert (rc, len(err)) == (2, 1)
+    assert err[0] == ("error (depth_map): the rig's depth maps are 24×32 cells, model excavator "
+                      "takes 16×16")
+    assert connects == [] and not (tmp_path / "log.sqlite").exists()

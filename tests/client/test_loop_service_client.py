@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from bucketfill.client.service_client import (
+    ModelFacts,
     ServiceClient,
     ServiceClientSettings,
     ServiceContractError,
@@ -309,10 +310,36 @@ def test_check_access_asks_for_the_named_model_and_maps_a_bad_token() -> None:
         paths.append(request.url.path)
         if request.headers.get("Authorization") != "Bearer good-token":
             return _error(403, "forbidden", "the bearer token is not accepted", "Authorization")
-        return httpx.Response(200, json={"name": "excavator"})
+        return httpx.Response(200, json=INFO)
 
-    _client(handler, token="good-token", model="excavator").check_access()
+    facts = _client(handler, token="good-token", model="excavator").check_access()
+    assert facts == ModelFacts(name="excavator", drag_step=0.03, depth_map_shape=(24, 32),
+                               max_samples=256, max_drag_options=64)
     with pytest.raises(ServiceRejected, match="not accepted") as err:
         _client(handler, token="bad-token-x").check_access()
     assert err.value.status == 403
     assert paths == ["/v1/models/excavator", "/v1/models"]
+
+
+INFO = {"name": "excavator", "version": "v0007", "drag_step": 0.03, "depth_map_shape": [24, 32],
+        "limits": {"max_batch": 256, "max_samples": 256, "max_drag_options": 64,
+                   "max_trajectory_points": 1000}}
+
+
+def test_check_access_without_a_model_reads_the_first_listed_model() -> None:
+    other = {**INFO, "name": "loader", "drag_step": 0.05}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, json={"models": [INFO, other]})
+
+    assert _client(handler).check_access().name == "excavator"
+
+
+@pytest.mark.parametrize("broken", [{"drag_step": 0}, {"depth_map_shape": [24]},
+                                    {"limits": {"max_samples": "many"}}])
+def test_check_access_refuses_model_facts_outside_the_contract(broken: dict) -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, json={**INFO, **broken})
+
+    with pytest.raises(ServiceContractError):
+        _client(handler, model="excavator").check_access()

@@ -116,15 +116,27 @@ def _answers(ex: Examples) -> tuple[dict[str, Any], dict[str, Any]]:
     return decide, scoop
 
 
-def _get(pact: Pact, description: str, path: str) -> None:
-    # the client reads only the status code, but parses every 2xx answer as JSON: a JSON object
+def _get(pact: Pact, description: str, path: str, answer: Any = None) -> None:
+    # the readiness probe reads only the status code, but the client parses every 2xx answer as
+    # JSON: a JSON object
     (
         pact.upon_receiving(description)
         .given(STATE)
         .with_request("GET", path)
         .will_respond_with(200)
-        .with_body({}, content_type="application/json")
+        .with_body({} if answer is None else answer, content_type="application/json")
     )
+
+
+def _model_facts(ex: Examples, shape: tuple[int, int]) -> dict[str, Any]:
+    """The fields of a model description that the start-up check reads (the model's drag step
+    and depth-map shape, the service's limits on samples and drag options)."""
+    return {
+        "name": match.str(NAME),
+        "drag_step": match.number(ex.drag_step),
+        "depth_map_shape": [match.integer(shape[0]), match.integer(shape[1])],
+        "limits": {"max_samples": match.integer(256), "max_drag_options": match.integer(64)},
+    }
 
 
 def _post(pact: Pact, description: str, path: str, body: Any, answer: Any) -> None:
@@ -144,9 +156,12 @@ def edge_pact(ex: Examples) -> Pact:
     decide, scoop = _answers(ex)
     stroke = match.number(ex.stroke)
     target = match.number(TARGET)
+    shape = (len(ex.depth_map), len(ex.depth_map[0]))
+    facts = _model_facts(ex, shape)
     _get(pact, "a readiness probe", "/readyz")
-    _get(pact, "an access check of the active models", "/v1/models")
-    _get(pact, "an access check of a named model", f"/v1/models/{NAME}")
+    _get(pact, "an access check of the active models", "/v1/models",
+         {"models": match.each_like(facts, min=1)})
+    _get(pact, "an access check of a named model", f"/v1/models/{NAME}", facts)
     for model, of in ((None, ""), (NAME, " of a named model")):
         _post(pact, f"a transition decision{of}", "/v1/decide-transition",
               _soil_body(ex, model, target_fill=target, remaining_stroke=stroke), decide)

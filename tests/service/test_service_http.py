@@ -217,6 +217,16 @@ def test_model_info_by_name(client: TestClient, bundle: ControllerBundle):
     assert response.json()["drag_step"] == pytest.approx(bundle.drag_step)
 
 
+def test_model_info_carries_the_request_limits_of_the_settings(client: TestClient,
+                                                              bundle: ControllerBundle):
+    settings = client.app.state.settings  # type: ignore[attr-defined]
+    expected = {"max_batch": settings.max_batch, "max_samples": settings.max_samples,
+                "max_drag_options": settings.max_drag_options,
+                "max_trajectory_points": settings.max_trajectory_points}
+    assert client.get(f"/v1/models/{bundle.name}").json()["limits"] == expected
+    assert client.get("/v1/models").json()["models"][0]["limits"] == expected
+
+
 def test_unknown_model_name_in_path_is_404(client: TestClient):
     response = client.get("/v1/models/no-such-model")
     assert response.status_code == 404
