@@ -9,7 +9,8 @@
 Everything is validated before anything moves: backend names, the service URL, the target, the
 log path, then the service is probed (``GET /readyz``) and only then are the devices connected.
 A bad configuration prints ONE line on stderr (``error: ...``) and exits with status 2; a run
-cut short by an aborted trial exits with status 1.
+cut short by an aborted trial exits with status 1; an export that skipped damaged trials (rows
+not matching their digests, implausible values) after writing the others exits with status 3.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ ROBOTS = ("sim", "ur10e")
 #: ``controller`` is ``"random"``).
 COLLECT_NOMINAL_TARGET = 0.5
 CAMERAS = ("sim", "realsense", "replay")
+#: Exit status of an export that skipped damaged trials (the others are written).
+EXIT_DAMAGED = 3
 
 
 # ---------------------------------------------------------------------------------------------
@@ -275,6 +278,7 @@ def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str
     _fits_the_model(client.check_access(), devices.spec, samples)
     # 3. devices, log, run
     with TrialStore(log_path) as store:
+        store.check_pages()
         store.close_interrupted()
         devices.connect()
         try:
@@ -335,6 +339,7 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
     written = 0
     try:
         with TrialStore(log_path) as store:
+            store.check_pages()
             store.close_interrupted()
 
             def exported(outcome_tid: int) -> None:
@@ -392,12 +397,17 @@ def export_cmd(log: str, out: str, statuses: str) -> None:
 
     path = _log_path(log, must_exist=True)
     wanted = tuple(s.strip() for s in statuses.split(",") if s.strip())
-    with TrialStore(path) as store:
+    with TrialStore(path, readonly=True) as store:
         res = store.export(out, statuses=wanted)
     click.echo(f"{res.written} trials written to {res.path}, {res.present} already there, "
-               f"{len(res.skipped)} skipped")
+               f"{len(res.skipped)} skipped" + (f", {len(res.damaged)} damaged and skipped"
+                                                if res.damaged else ""))
     for tid, why in res.skipped:
         click.echo(f"  skipped trial {tid}: {why}", err=True)
+    for tid, why in res.damaged:
+        click.echo(f"  damaged trial {tid} skipped: {' '.join(why.split())}", err=True)
+    if res.damaged:
+        raise SystemExit(EXIT_DAMAGED)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -107,6 +107,68 @@ class TrialRecord:
         return len(self.drag_lengths)
 
 
+#: Plausibility limits of logged trial values. Each lies far outside any real trial of the rig,
+#: so a value beyond it is a sensor, logging or storage fault, not soil:
+#: the largest |height| (m) of a depth-map cell above or below the bucket centre,
+PLAUSIBLE_HEIGHT_M = 1.0
+#: the largest penetration depth or total drag (m) when the world records no depth_max/stroke,
+PLAUSIBLE_LENGTH_M = 2.0
+#: the fill-factor range (fraction of the struck capacity; a weighing may read a little below
+#: its tare),
+PLAUSIBLE_FILL = (-0.5, 3.0)
+#: and the slack (m) on the scoop box, the stroke and the depth range.
+PLAUSIBLE_SLACK_M = 1e-6
+
+
+def implausible_values(record: TrialRecord, manifest: dict[str, Any]) -> list[str]:
+    """What in ``record`` cannot come from the rig that ``manifest`` describes (empty: nothing).
+
+    Checked: the depth maps have the manifest's grid shape and every cell within
+    ±:data:`PLAUSIBLE_HEIGHT_M`; the scoop action lies in the manifest's scoop box; the
+    penetration depth lies in [0, world depth_max] and the drag lengths add up to at most the
+    world's stroke (:data:`PLAUSIBLE_LENGTH_M` where the world records neither); the fill factor
+    lies in :data:`PLAUSIBLE_FILL`. Units: metres, fill factor as a fraction.
+    """
+    faults: list[str] = []
+    tol = PLAUSIBLE_SLACK_M
+    try:
+        spec = manifest["depth_map"]
+        shape = (int(spec["rows"]), int(spec["cols"]))
+        box = np.asarray(manifest["scoop_box"], dtype=float).reshape(3, 2)
+    except (KeyError, TypeError, ValueError):
+        return ["its data-set manifest lacks a depth-map grid or a scoop box"]
+    world = manifest.get("world") if isinstance(manifest.get("world"), dict) else {}
+
+    def limit(key: str) -> float:
+        v = world.get(key) if isinstance(world, dict) else None
+        if isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v) and v > 0:
+            return float(v)
+        return PLAUSIBLE_LENGTH_M
+
+    maps = record.maps
+    if maps.shape[1:] != shape:
+        faults.append(f"depth maps of {maps.shape[1]}×{maps.shape[2]} cells, the rig's are "
+                      f"{shape[0]}×{shape[1]}")
+    elif maps.size and float(np.max(np.abs(maps))) > PLAUSIBLE_HEIGHT_M:
+        k, i, j = np.unravel_index(int(np.argmax(np.abs(maps))), maps.shape)
+        faults.append(f"depth map {k} cell ({i}, {j}) is {float(maps[k, i, j]):.6g} m from the "
+                      f"bucket centre (at most {PLAUSIBLE_HEIGHT_M:g} m)")
+    if np.any(record.u < box[:, 0] - tol) or np.any(record.u > box[:, 1] + tol):
+        faults.append(f"scoop action {np.round(record.u, 6).tolist()} m outside the rig's box "
+                      f"{box.tolist()}")
+    depth_max = limit("depth_max")
+    if not 0.0 <= record.drag_depth <= depth_max + tol:
+        faults.append(f"penetration depth {record.drag_depth:.6g} m outside [0, {depth_max:g}]")
+    stroke = limit("stroke")
+    total = float(np.sum(record.drag_lengths))
+    if total > stroke + tol:
+        faults.append(f"drag steps add up to {total:.6g} m, more than the stroke {stroke:g} m")
+    lo, hi = PLAUSIBLE_FILL
+    if not lo <= record.fill_factor <= hi:
+        faults.append(f"fill factor {record.fill_factor:.6g} outside [{lo:g}, {hi:g}]")
+    return faults
+
+
 def _fsync_dir(path: Path) -> None:
     try:
         fd = os.open(path, os.O_RDONLY)
@@ -186,7 +248,14 @@ class TrialWriter:
                 raise InputError(f"manifest lacks {key!r}", field="manifest")
         manifest = {**manifest, "format": FORMAT, "version": VERSION}
         manifest = json.loads(json.dumps(manifest))
-        (self.path / TRIALS).mkdir(parents=True, exist_ok=True)
+        if self.path.exists() and not self.path.is_dir():
+            raise InputError(f"trial data set {self.path} exists and is not a directory",
+                             field="out")
+        try:
+            (self.path / TRIALS).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot create the trial data set {self.path}: "
+                             f"{exc.strerror or exc}", field="out") from None
         if (self.path / MANIFEST).exists():
             existing = _read_manifest(self.path)
             if existing != manifest:

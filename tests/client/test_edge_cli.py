@@ -6,12 +6,14 @@ from __future__ import annotations
 import http.server
 import json
 import socket
+import sqlite3
 import subprocess
 import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bucketfill.client.backends import sim as sim_backend
@@ -266,3 +268,157 @@ def test_a_model_of_another_depth_map_shape_is_refused_before_anything_moves(
     assert err[0] == ("error (depth_map): the rig's depth maps are 24×32 cells, model excavator "
                       "takes 16×16")
     assert connects == [] and not (tmp_path / "log.sqlite").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# One writer per log; damaged logs; one line instead of a traceback
+
+
+def _collected(tmp_path: Path, trials: int = 3) -> Path:
+    log = tmp_path / "log.sqlite"
+    assert main(["collect", "--trials", str(trials), "--log", str(log), "--max-steps", "2",
+                 "--no-progress"]) == 0
+    return log
+
+
+def test_a_second_run_on_a_log_in_use_is_refused_and_the_live_trial_is_untouched(
+        tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    url, _, paths = stub_service
+    log = tmp_path / "log.sqlite"
+    with TrialStore(log) as first:
+        live = first.begin_trial(config={"robot": "sim"}, target=0.65)
+        rc, err = _run_against(url, tmp_path, [], capsys)
+        assert (rc, len(err)) == (2, 1)
+        assert err[0].startswith(f"error (log): trial log {log} is in use by another client")
+        assert connects == [] and "/v1/decide-transition" not in paths
+        assert first.trial(live).status == "running"
+        first.add_step(live, "observe")  # the first client goes on writing
+
+
+def test_export_works_while_a_writer_holds_the_log(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    log = _collected(tmp_path, trials=2)
+    capsys.readouterr()
+    with TrialStore(log) as writer:
+        writer.begin_trial(config={}, target=0.65)
+        assert main(["export", "--log", str(log), "--out", str(tmp_path / "ds")]) == 0
+    assert "2 trials written" in capsys.readouterr().out
+    assert len(TrialDataset(tmp_path / "ds")) == 2
+
+
+def _damage_depth_map(log: Path, trial_id: int) -> np.ndarray:
+    """Change bytes of one depth map of ``trial_id`` in the file itself (not through SQLite);
+    return the map as it was."""
+    db = sqlite3.connect(log)
+    blob = db.execute("SELECT depth_map FROM steps WHERE trial_id=? AND kind='observe' "
+                      "ORDER BY idx", (trial_id,)).fetchone()[0]
+    db.close()
+    raw = bytearray(log.read_bytes())
+    at = raw.find(blob)
+    assert at > 0 and raw.find(blob, at + 1) < 0
+    raw[at + 100:at + 1600] = bytes(1500)
+    log.write_bytes(bytes(raw))
+    return np.frombuffer(blob, dtype="<f4")
+
+
+def test_export_skips_a_trial_with_damaged_bytes_exports_the_rest_and_exits_3(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = _collected(tmp_path)
+    _damage_depth_map(log, 2)
+    capsys.readouterr()
+    rc, err = _run(["export", "--log", str(log), "--out", str(tmp_path / "ds")], capsys)
+    assert rc == 3
+    assert [e.strip() for e in err] == [
+        f"damaged trial 2 skipped: step 2 of trial 2 of trial log {log} is damaged: the stored "
+        "row does not match its digest"]
+    assert sorted(r.trial_id for r in TrialDataset(tmp_path / "ds")) == [1, 3]
+
+
+def test_export_skips_a_trial_with_an_implausible_depth_cell(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = _collected(tmp_path, trials=1)
+    with TrialStore(log) as store:
+        (first,) = store.trials()
+        steps = store.steps(first.id)
+        tid = store.begin_trial(config=first.config, target=first.target)
+        for s in steps:
+            dm = s.depth_map
+            if dm is not None and s.kind == "observe":
+                dm = dm.copy()
+                dm[3, 4] = 3e38
+            store.add_step(tid, s.kind, depth_map=dm, action=s.action, decision=s.decision,
+                           data=s.data)
+        store.end_trial(tid, "ok", fill_factor=first.fill_factor)
+    capsys.readouterr()
+    rc, err = _run(["export", "--log", str(log), "--out", str(tmp_path / "ds")], capsys)
+    assert rc == 3 and len(err) == 1
+    assert err[0].strip().startswith(f"damaged trial {tid} skipped: implausible values: depth "
+                                     "map 0 cell (3, 4) is 3e+38 m from the bucket centre")
+    assert [r.trial_id for r in TrialDataset(tmp_path / "ds")] == [first.id]
+
+
+def _damage_page(log: Path, page: int) -> None:
+    raw = bytearray(log.read_bytes())
+    raw[(page - 1) * 4096:page * 4096] = b"\xa5" * 4096
+    log.write_bytes(bytes(raw))
+
+
+def test_run_on_a_log_with_a_damaged_page_is_one_line(
+        tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    url, _, _ = stub_service
+    log = _collected(tmp_path)
+    _damage_page(log, 2)  # the root page of the trials table
+    before = log.read_bytes()
+    connects.clear()  # (the collection connected)
+    capsys.readouterr()
+    rc, err = _run_against(url, tmp_path, [], capsys)
+    assert (rc, len(err)) == (2, 1)
+    assert err[0].startswith(f"error (log): trial log {log} is damaged")
+    assert connects == [] and log.read_bytes() == before
+
+
+def test_export_of_a_log_with_a_damaged_page_is_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = _collected(tmp_path)
+    _damage_page(log, 2)
+    capsys.readouterr()
+    rc, err = _run(["export", "--log", str(log), "--out", str(tmp_path / "ds")], capsys)
+    assert (rc, len(err)) == (2, 1) and "is damaged" in err[0]
+    assert not (tmp_path / "ds").exists()
+
+
+@pytest.mark.parametrize("command", ["export", "collect"])
+def test_an_output_that_is_an_existing_file_is_one_line_and_left_intact(
+        command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = _collected(tmp_path, trials=1)
+    out = tmp_path / "notes.txt"
+    out.write_text("keep me")
+    capsys.readouterr()
+    argv = ["export", "--log", str(log), "--out", str(out)] if command == "export" else \
+        ["collect", "--trials", "1", "--out", str(out), "--no-progress"]
+    rc, err = _run(argv, capsys)
+    assert (rc, len(err)) == (2, 1)
+    assert err[0] == f"error (out): trial data set {out} exists and is not a directory" or \
+        err[0] == f"error (out): export target {out} exists and is not a directory"
+    assert out.read_text() == "keep me"
+
+
+def test_run_on_a_log_with_a_damaged_steps_page_stops_before_the_arm_moves(
+        tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    url, _, _ = stub_service
+    log = _collected(tmp_path)
+    db = sqlite3.connect(log)
+    ((last,),) = db.execute("PRAGMA page_count").fetchall()
+    db.close()
+    _damage_page(log, last)  # the newest steps, which closing interrupted trials does not read
+    connects.clear()
+    capsys.readouterr()
+    rc, err = _run_against(url, tmp_path, [], capsys)
+    assert (rc, len(err)) == (2, 1) and "is damaged" in err[0]
+    assert connects == []

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bucketfill.client.store import SCHEMA_VERSION, TrialStore
+from bucketfill.client.store import SCHEMA_VERSION, DamagedLogError, LogInUseError, TrialStore
 from bucketfill.core.errors import InputError
 
 
@@ -172,3 +172,141 @@ def test_client_killed_mid_trial_leaves_every_completed_step_and_reopens(tmp_pat
         # And it takes writes again.
         assert store.close_interrupted() == [trial.id]
     assert json.loads(json.dumps(done)) == list(range(len(done)))
+
+
+# --------------------------------------------------------------------------------------------
+# One writer per log; readers beside it
+
+
+def test_a_second_writer_is_refused_at_once_and_the_first_keeps_writing(tmp_path: Path) -> None:
+    path = tmp_path / "log.db"
+    with TrialStore(path) as first:
+        tid = _trial(first)
+        with pytest.raises(LogInUseError, match=f"in use by another client \\(pid {os.getpid()}"):
+            TrialStore(path)
+        first.add_step(tid, "observe", depth_map=np.zeros((2, 3)))
+        first.end_trial(tid, "ok", fill_factor=0.5)
+        assert first.trial(tid).status == "ok"
+    with TrialStore(path) as again:  # closing released the lock
+        assert [t.status for t in again.trials()] == ["ok"]
+
+
+_HOLDER = textwrap.dedent(
+    """
+    import sys, time
+    from bucketfill.client.store import TrialStore
+    store = TrialStore(sys.argv[1])
+    tid = store.begin_trial(config={}, target=0.65)
+    print(tid, flush=True)
+    time.sleep(600)
+    """
+)
+
+
+def test_a_crashed_writer_leaves_the_log_unlocked(tmp_path: Path) -> None:
+    path = tmp_path / "log.db"
+    proc = subprocess.Popen([sys.executable, "-c", _HOLDER, str(path)], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "1"
+        with pytest.raises(LogInUseError, match=f"pid {proc.pid} "):
+            TrialStore(path)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    with TrialStore(path) as store:
+        assert store.close_interrupted() == [1]
+
+
+def test_a_reader_sees_the_committed_trials_while_a_writer_runs_and_writes_nothing(
+        tmp_path: Path) -> None:
+    path = tmp_path / "log.db"
+    with TrialStore(path) as writer:
+        done = _trial(writer)
+        writer.end_trial(done, "ok", fill_factor=0.5)
+        live = _trial(writer)
+        with TrialStore(path, readonly=True) as reader:
+            assert [(t.id, t.status) for t in reader.trials()] == [(done, "ok"),
+                                                                   (live, "running")]
+            with pytest.raises(InputError, match="read-only"):
+                reader.add_fault(live, "a reader must not write")
+            with pytest.raises(InputError, match="read-only"):
+                reader.close_interrupted()
+        writer.add_step(live, "observe")
+        assert writer.trial(live).faults == []
+
+
+def test_a_reader_needs_an_existing_log(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="does not exist"):
+        TrialStore(tmp_path / "none.db", readonly=True)
+    assert not (tmp_path / "none.db").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# Row digests
+
+
+def test_a_changed_value_is_reported_as_damage_on_read(tmp_path: Path) -> None:
+    path = tmp_path / "log.db"
+    with TrialStore(path) as store:
+        tid = _trial(store)
+        store.add_step(tid, "observe", depth_map=np.full((3, 4), 0.02))
+        store.end_trial(tid, "ok", fill_factor=0.61)
+    db = sqlite3.connect(path)
+    db.execute("UPDATE trials SET fill_factor=0.99 WHERE id=?", (tid,))
+    blob = bytearray(db.execute("SELECT depth_map FROM steps").fetchone()[0])
+    blob[5] ^= 0x40
+    db.execute("UPDATE steps SET depth_map=?", (bytes(blob),))
+    db.commit()
+    db.close()
+    with TrialStore(path, readonly=True) as store:
+        with pytest.raises(DamagedLogError, match=f"trial {tid} of trial log .* is damaged"):
+            store.trial(tid)
+        with pytest.raises(DamagedLogError, match=f"step 0 of trial {tid}"):
+            list(store.iter_steps(tid))
+        assert [t for t, _ in store.check()] == [tid]
+
+
+def test_a_damaged_running_trial_is_left_alone_by_close_interrupted(tmp_path: Path) -> None:
+    path = tmp_path / "log.db"
+    with TrialStore(path) as store:
+        bad, good = _trial(store), _trial(store)
+    db = sqlite3.connect(path)
+    db.execute("UPDATE trials SET target=0.7 WHERE id=?", (bad,))
+    db.commit()
+    db.close()
+    with TrialStore(path) as store:
+        assert store.close_interrupted() == [good]
+        assert store.trial(good).status == "aborted"
+
+
+_SCHEMA_1 = """
+CREATE TABLE trials (id INTEGER PRIMARY KEY AUTOINCREMENT, started_at REAL NOT NULL,
+    ended_at REAL, config TEXT NOT NULL, target REAL NOT NULL, model_name TEXT,
+    model_version TEXT, status TEXT NOT NULL, fill_factor REAL, faults TEXT NOT NULL DEFAULT '[]');
+CREATE TABLE steps (trial_id INTEGER NOT NULL REFERENCES trials(id), idx INTEGER NOT NULL,
+    kind TEXT NOT NULL, started_at REAL NOT NULL, duration_s REAL, depth_map BLOB,
+    depth_rows INTEGER, depth_cols INTEGER, action TEXT, decision TEXT, data TEXT,
+    PRIMARY KEY (trial_id, idx));
+INSERT INTO trials VALUES (1, 10.0, 20.0, '{"robot": "sim"}', 0.65, NULL, NULL, 'ok', 0.6,
+    '["a fault"]');
+INSERT INTO steps VALUES (1, 0, 'drag', 11.0, 0.5, NULL, NULL, NULL, '[0.03]', NULL, NULL);
+PRAGMA user_version=1;
+"""
+
+
+def test_a_schema_1_log_is_upgraded_by_a_writer_and_keeps_its_trials(tmp_path: Path) -> None:
+    path = tmp_path / "old.db"
+    db = sqlite3.connect(path)
+    db.executescript(_SCHEMA_1)
+    db.close()
+    with pytest.raises(InputError, match="schema version 1"):
+        TrialStore(path, readonly=True)
+    with TrialStore(path) as store:
+        (trial,) = store.trials()
+        assert (trial.status, trial.fill_factor, trial.faults) == ("ok", 0.6, ["a fault"])
+        assert [(s.kind, s.action) for s in store.steps(1)] == [("drag", [0.03])]
+        tid = _trial(store)
+    with TrialStore(path, readonly=True) as store:
+        assert [t.id for t in store.trials()] == [1, tid] and store.check() == []
+    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
