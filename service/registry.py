@@ -31,6 +31,8 @@ if TYPE_CHECKING:
 logger = logging.getLogger("bucketfill.service")
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+#: An absolute path of two or more parts in a message (reduced to its last part in answers).
+_ABS_PATH = re.compile(r"(?<![\w.~-])/(?:[^\s/:'\",;()]+/)+([^\s/:'\",;()]+)")
 
 VersionStatus = Literal["active", "not_loaded", "invalid"]
 
@@ -152,6 +154,16 @@ class ModelRegistry:
         self.loaded = threading.Event()  # set once the first full load has finished
         self.load_error: str | None = None
 
+    def public(self, message: str) -> str:
+        """``message`` as clients may see it: files under the model directory named relative to
+        it (``excavator/v0002/manifest.json``), any other absolute path cut to its last part
+        (``…/name``). The server's log keeps the full text."""
+        prefixes = {str(self.root), str(self.root.absolute()), str(self.root.resolve())}
+        for prefix in sorted(prefixes, key=len, reverse=True):
+            message = re.sub(r"(?<![\w.~/-])" + re.escape(prefix.rstrip("/")) + "/", "",
+                             message)
+        return _ABS_PATH.sub(lambda m: "…/" + m.group(1), message)
+
     # ------------------------------------------------------------------ disk
     def _versions_on_disk(self, name: str) -> list[str]:
         directory = self.root / name
@@ -176,11 +188,15 @@ class ModelRegistry:
         except BucketfillError as exc:
             if self._on_load:
                 self._on_load(name, False)
-            raise BundleError(f"{name}/{version}: {exc.message}", field=exc.field) from exc
+            logger.warning("bundle set %s failed to load: %s", path, exc.message)
+            raise BundleError(f"{name}/{version}: {self.public(exc.message)}",
+                              field=exc.field) from exc
         except Exception as exc:  # a corrupt file can make any library raise
             if self._on_load:
                 self._on_load(name, False)
-            raise BundleError(f"{name}/{version}: {type(exc).__name__}: {exc}") from exc
+            logger.warning("bundle set %s failed to load: %s: %s", path, type(exc).__name__, exc)
+            raise BundleError(
+                f"{name}/{version}: {type(exc).__name__}: {self.public(str(exc))}") from exc
         if self._on_load:
             self._on_load(name, True)
         return LoadedModel(
@@ -214,6 +230,18 @@ class ModelRegistry:
             entry = self._entries.setdefault(name, _Entry())
             entry.versions[version] = VersionRecord(version, status, error)
 
+    def _forget_deleted(self, name: str, on_disk: list[str]) -> None:
+        """Drop the records of versions whose directories are gone (the active one stays: it
+        serves from memory until another replaces it)."""
+        with self._lock:
+            entry = self._entries.get(name)
+            if entry is None:
+                return
+            active = entry.active.version if entry.active is not None else None
+            for version in list(entry.versions):
+                if version not in on_disk and version != active:
+                    del entry.versions[version]
+
     # ------------------------------------------------------------------ loading
     def load_all(self) -> None:
         """Load every name under the root: the newest valid version of each becomes active."""
@@ -224,11 +252,14 @@ class ModelRegistry:
                 return
             for name in self._names_on_disk():
                 self._load_name(name)
+            for name in set(self.names()) - set(self._names_on_disk()):
+                self._forget_deleted(name, [])
         finally:
             self.loaded.set()
 
     def _load_name(self, name: str) -> None:
         with self._reload_lock(name):
+            self._forget_deleted(name, self._versions_on_disk(name))
             for version in self._versions_on_disk(name):
                 self._record(name, version, "not_loaded", None)
             activated = False
@@ -255,6 +286,7 @@ class ModelRegistry:
             raise ApiError(404, "model_not_found", f"no model named {name!r}", "name")
         with self._reload_lock(name):
             versions = self._versions_on_disk(name)
+            self._forget_deleted(name, versions)
             with self._lock:
                 entry = self._entries.get(name)
                 current = entry.active if entry else None
@@ -264,7 +296,7 @@ class ModelRegistry:
                 raise ApiError(
                     409,
                     "reload_failed",
-                    f"no versions of {name!r} found under {self.root}; "
+                    f"no versions of {name!r} found in the model directory; "
                     f"version {current.version} keeps serving",
                     "name",
                 )
@@ -357,7 +389,7 @@ class ModelRegistry:
         if not self.loaded.is_set():
             return "models are still loading"
         if self.load_error:
-            return self.load_error
+            return self.public(self.load_error)
         invalid = [
             f"{name}/{r.version}: {r.error}"
             for name in self.names()
@@ -366,7 +398,7 @@ class ModelRegistry:
         ]
         if invalid:
             return "no valid model bundle set: " + "; ".join(invalid)
-        return f"no model bundle sets found under {self.root}"
+        return "no model bundle sets found in the model directory"
 
     def describe(self) -> dict[str, Any]:
         """A summary for logs: name -> active version."""
