@@ -192,6 +192,11 @@ def check_base_url(url: Any) -> str:
     if parts.query or parts.fragment:
         raise InputError(f"malformed service URL {text!r}: no query or fragment allowed",
                          field="service")
+    if parts.username is not None or parts.password is not None:
+        host = parts.hostname + (f":{port}" if port else "")
+        raise InputError(f"the service URL must not carry credentials (user:password@ before "
+                         f"{host}): give the bearer token with --token or BUCKETFILL_TOKEN",
+                         field="service")
     return text.rstrip("/")
 
 
@@ -319,21 +324,21 @@ class ServiceClient:
 
     # -- transport --------------------------------------------------------------------------
 
-    def _timeout(self, left: float) -> httpx.Timeout:
+    def _timeout(self, left: float, read_s: float | None = None) -> httpx.Timeout:
         s = self.settings
-        read = max(1e-3, min(s.read_timeout_s, left))
+        read = max(1e-3, min(s.read_timeout_s if read_s is None else read_s, left))
         conn = max(1e-3, min(s.connect_timeout_s, left))
         return httpx.Timeout(connect=conn, read=read, write=read, pool=conn)
 
     def _attempt(self, method: str, path: str, body: dict[str, Any] | None,
-                 left: float) -> httpx.Response:
+                 left: float, read_s: float | None = None) -> httpx.Response:
         """One request, waited on for at most ``left`` seconds (in a worker thread)."""
         fut: Future[httpx.Response] = Future()
 
         def work() -> None:
             try:
                 fut.set_result(self._http.request(method, path, json=body,
-                                                  timeout=self._timeout(left)))
+                                                  timeout=self._timeout(left, read_s)))
             except BaseException as err:  # handed to the waiting caller
                 fut.set_exception(err)
 
@@ -345,7 +350,10 @@ class ServiceClient:
 
     def _call(self, method: str, path: str, body: dict[str, Any] | None, *,
               idempotent: bool, deadline_s: float | None,
-              parse: Callable[[Any], _T]) -> _T:
+              parse: Callable[[Any], _T], read_s: float | None = None) -> _T:
+        """One call within its deadline. ``read_s`` overrides the settings' read timeout of
+        each attempt (the start-up checks wait by their own budget, not by the control calls'
+        ``--deadline``)."""
         s = self.settings
         budget = s.deadline_s if deadline_s is None else _finite_arg(deadline_s, "deadline_s",
                                                                      1e-3)
@@ -354,15 +362,20 @@ class ServiceClient:
         attempts = 1 + (s.retries if idempotent else 0)
         pause = s.backoff_s
         last = "no attempt made"
+        made = 0
+        timed_out = False
         for k in range(attempts):
             left = end - time.monotonic()
             if left <= 0:
                 break
             self.calls += 1
+            made += 1
+            timed_out = False
             try:
-                resp = self._attempt(method, path, body, left)
+                resp = self._attempt(method, path, body, left, read_s)
             except httpx.TimeoutException as err:
                 last = f"timed out ({err})"
+                timed_out = True
             except httpx.TransportError as err:
                 last = f"unreachable ({type(err).__name__}: {err})"
             else:
@@ -387,9 +400,15 @@ class ServiceClient:
                     break
                 time.sleep(pause)
                 pause *= 2
+        elapsed = time.monotonic() - t0
+        if timed_out and elapsed >= budget:
+            raise ServiceUnavailable(
+                f"service {self.base_url} gave no answer to {method} {path} within {budget:g} "
+                f"s: {last}")
+        # not the deadline: say how many attempts failed and how long they took
         raise ServiceUnavailable(
-            f"service {self.base_url} gave no answer to {method} {path} within {budget:g} s: "
-            f"{last}")
+            f"service {self.base_url} failed {method} {path} {made} time"
+            f"{'s' if made != 1 else ''} in {elapsed:.2g} s (deadline {budget:g} s): {last}")
 
     # -- calls ------------------------------------------------------------------------------
 
@@ -401,7 +420,7 @@ class ServiceClient:
         budget = self.settings.probe_timeout_s if deadline_s is None else deadline_s
         try:
             return self._call("GET", "/readyz", None, idempotent=False, deadline_s=budget,
-                              parse=lambda _data: True)
+                              parse=lambda _data: True, read_s=budget)
         except ServiceUnavailable as err:
             if "HTTP 503" in str(err):
                 return False
@@ -423,6 +442,9 @@ class ServiceClient:
                     return
             except ServiceUnavailable as err:
                 detail = err.message.split(": ", 1)[-1]
+                if detail.startswith("timed out"):
+                    raise ServiceUnavailable(f"service {self.base_url} gave no answer to GET "
+                                             f"/readyz within {budget:g} s") from None
                 if detail.startswith("unreachable (") and detail.endswith(")"):
                     detail = detail[len("unreachable ("):-1]
                 raise ServiceUnavailable(f"service {self.base_url} is unreachable: "
@@ -439,7 +461,7 @@ class ServiceClient:
         path = f"/v1/models/{self.model}" if named else "/v1/models"
         budget = self.settings.probe_timeout_s if deadline_s is None else deadline_s
         return self._call("GET", path, None, idempotent=True, deadline_s=budget,
-                          parse=lambda data: _parse_facts(data, named=named))
+                          parse=lambda data: _parse_facts(data, named=named), read_s=budget)
 
     def _with_model(self, body: dict[str, Any]) -> dict[str, Any]:
         if self.model is not None:

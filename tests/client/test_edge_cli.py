@@ -53,6 +53,8 @@ BAD = {
     "unknown camera": (["--camera", "kinect"], "unknown camera backend 'kinect'"),
     "malformed url": (["--service", "htp:/localhost"], "malformed service URL"),
     "url without host": (["--service", "http://:8000"], "no host"),
+    "url with credentials": (["--service", "http://edge:pw@127.0.0.1:8000"],
+                             "must not carry credentials"),
     "unreachable host": (["--service", "CLOSED"], "unreachable"),
     "target above range": (["--target", "1.7"], "target fill factor"),
     "target zero": (["--target", "0"], "target fill factor"),

@@ -343,3 +343,55 @@ def test_check_access_refuses_model_facts_outside_the_contract(broken: dict) -> 
 
     with pytest.raises(ServiceContractError):
         _client(handler, model="excavator").check_access()
+
+
+def test_a_refused_connection_is_reported_as_such_not_as_the_deadline() -> None:
+    settings = ServiceClientSettings(deadline_s=30.0, retries=2, backoff_s=0.01)
+    with ServiceClient(f"http://127.0.0.1:{_closed_port()}", settings=settings) as client:
+        with pytest.raises(ServiceUnavailable) as err:
+            client.decide_transition(soil_state=[0.0], target_fill=0.5, remaining_stroke=0.1)
+    message = err.value.message
+    assert "failed POST /v1/decide-transition 3 times in " in message
+    assert "(deadline 30 s): unreachable (ConnectError" in message
+    assert "no answer" not in message
+
+
+@pytest.fixture()
+def slow_ready_server() -> Iterator[str]:
+    """An HTTP server whose /readyz answers 200 only after the client has waited a while."""
+    import http.server
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def log_message(self, *args: object) -> None:
+            pass
+
+        def do_GET(self) -> None:
+            time.sleep(0.2)
+            raw = b'{"status": "ready", "models": []}'
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(raw)))
+            self.end_headers()
+            self.wfile.write(raw)
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+    server.server_close()
+
+
+def test_the_readiness_probe_waits_by_its_own_budget_not_the_calls_deadline(
+        slow_ready_server: str) -> None:
+    # --deadline 0.001 makes every control call's read timeout 1 ms; the probe waits its 5 s
+    settings = ServiceClientSettings(deadline_s=0.001, read_timeout_s=0.001)
+    with ServiceClient(slow_ready_server, settings=settings) as client:
+        client.probe()
+        assert client.is_ready()
+
+
+def test_a_service_url_with_credentials_is_refused() -> None:
+    with pytest.raises(InputError, match=r"must not carry credentials \(user:password@ before "
+                                         r"svc\.test:8000\): give the bearer token with --token"):
+        ServiceClient("http://edge:s3cret@svc.test:8000", token="the-real-token")
