@@ -308,16 +308,20 @@ class ServiceController:
 
 
 class HeuristicController:
-    """The volume-swept heuristic (Singh & Simmons), run locally: scoop once some scoop is
-    predicted within its tolerance of the target, else drag one step
-    (:meth:`SweptVolumeHeuristic.decide`)."""
+    """The volume-swept heuristic (Singh & Simmons), run locally and without torch
+    (:class:`bucketfill.core.heuristic.SweptVolumeHeuristic`): by default it compares the cost of
+    scooping now with the cost after each drag option, predicted by its own soil model
+    (``HeuristicSettings.decision = "transition"``, METHOD §3–4); ``"greedy"`` scoops once some
+    scoop is predicted within its tolerance of the target. ``settings`` is a
+    :class:`~bucketfill.core.heuristic.HeuristicSettings` (None: the defaults). Extra keyword
+    arguments of :meth:`decide` and :meth:`scoop` (the arm's state) are accepted and unused."""
 
     name = "heuristic"
     model_name: str | None = None
     model_version: str | None = None
 
     def __init__(self, rig: RigSpec, settings: Any = None) -> None:
-        from bucketfill.models.heuristic import SweptVolumeHeuristic
+        from bucketfill.core.heuristic import SweptVolumeHeuristic
 
         self.rig = rig
         self.heuristic = SweptVolumeHeuristic(rig.bucket, rig.spec, rig.theta_end,
@@ -326,23 +330,22 @@ class HeuristicController:
     def begin_trial(self, plan: TrialPlan) -> None:
         return None
 
-    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float,
+               **_: Any) -> Decision:
         t0 = time.monotonic()
-        decision, best = self.heuristic.decide(depth_map, target, remaining_stroke,
-                                               self.rig.drag_step, self.rig.scoop_box_array)
-        log = {"controller": self.name, "decision": decision,
-               "action": np.asarray(best.action).tolist(), "predicted_fill": best.mean,
-               "scoop_cost": best.cost, "status": best.status, "drag_step": self.rig.drag_step,
-               "latency_s": time.monotonic() - t0}
-        return Decision(decision, np.asarray(best.action, dtype=float), self.rig.drag_step, log)
+        d = self.heuristic.decide(depth_map, target, remaining_stroke, self.rig.drag_step,
+                                  self.rig.scoop_box_array)
+        log = {"controller": self.name, **d.to_log(), "latency_s": time.monotonic() - t0}
+        return Decision(d.decision, np.asarray(d.scoop.action, dtype=float), self.rig.drag_step,
+                        log)
 
-    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+    def scoop(self, depth_map: np.ndarray, target: float, **_: Any) -> Decision:
         t0 = time.monotonic()
         best = self.heuristic.optimise_scoop(depth_map, target, self.rig.scoop_box_array)[0]
         log = {"controller": self.name, "decision": "scoop",
                "action": np.asarray(best.action).tolist(), "predicted_fill": best.mean,
                "scoop_cost": best.cost, "status": best.status,
-               "latency_s": time.monotonic() - t0}
+               "iterations": best.iterations, "latency_s": time.monotonic() - t0}
         return Decision("scoop", np.asarray(best.action, dtype=float), 0.0, log)
 
 
