@@ -15,7 +15,12 @@ Loading never runs code: safetensors and JSON only, no pickle.
 
 Reserved manifest fields (written by this module, refused in the caller's manifest):
 ``schema_version``, ``kind``, ``created_at`` (UTC ISO 8601), ``library_versions``, ``arrays``
-({name: {dtype, shape, sha256}}), ``weights_file``, ``weights_sha256``.
+({name: {dtype, shape, sha256}}), ``weights_file``, ``weights_sha256``, ``manifest_sha256``.
+
+``manifest_sha256`` seals the manifest: the sha256 of its canonical JSON (sorted keys, no
+spaces) without that field (:func:`manifest_digest`). The weights are covered through
+``weights_sha256``, so the seal is the bundle's one digest; an edited manifest (a changed
+number, a removed field) no longer matches it and the bundle is refused.
 """
 
 from __future__ import annotations
@@ -39,13 +44,44 @@ from bucketfill.core.errors import BundleError, InputError
 SCHEMA_VERSION = 1
 MANIFEST_FILE = "manifest.json"
 WEIGHTS_FILE = "weights.safetensors"
+DIGEST_FIELD = "manifest_sha256"
 RESERVED = frozenset({"schema_version", "kind", "created_at", "library_versions", "arrays",
-                      "weights_file", "weights_sha256"})
+                      "weights_file", "weights_sha256", DIGEST_FIELD})
 _LIBRARIES = ("bucketfill", "torch", "gpytorch", "numpy", "scipy", "safetensors")
 
 
 def _sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
+
+
+def manifest_digest(manifest: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of ``manifest`` without its ``manifest_sha256`` field.
+
+    Raises ``ValueError`` for a manifest that is not strict JSON (NaN, infinities)."""
+    body = {k: v for k, v in manifest.items() if k != DIGEST_FIELD}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False,
+                      ensure_ascii=True)
+    return _sha256_bytes(text.encode("ascii"))
+
+
+def seal_manifest(manifest: dict[str, Any]) -> dict[str, Any]:
+    """``manifest`` with its ``manifest_sha256`` (see :func:`manifest_digest`)."""
+    return {**manifest, DIGEST_FIELD: manifest_digest(manifest)}
+
+
+def check_seal(manifest: dict[str, Any], where: str) -> None:
+    """Raise ``BundleError`` unless ``manifest`` carries the digest of its own content."""
+    got = manifest.get(DIGEST_FIELD)
+    if not isinstance(got, str):
+        raise BundleError(f"{where}: the manifest carries no {DIGEST_FIELD} (written before "
+                          "manifests were sealed, or edited): write the bundle again")
+    try:
+        want = manifest_digest(manifest)
+    except (TypeError, ValueError):
+        want = None
+    if got != want:
+        raise BundleError(f"{where}: the manifest does not match its {DIGEST_FIELD} (edited "
+                          "or damaged)")
 
 
 def array_sha256(array: np.ndarray) -> str:
@@ -122,7 +158,7 @@ def write_bundle(
             **manifest,
         }
         try:
-            text = json.dumps(full, indent=2, sort_keys=True, allow_nan=False)
+            text = json.dumps(seal_manifest(full), indent=2, sort_keys=True, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise InputError(f"manifest is not JSON-serialisable: {exc}", field="manifest") from exc
         (tmp / MANIFEST_FILE).write_text(text + "\n", encoding="utf-8")
@@ -160,6 +196,7 @@ def read_manifest(path: str | os.PathLike[str]) -> dict[str, Any]:
             f"bundle {root} has schema version {version!r}; this bucketfill reads "
             f"version {SCHEMA_VERSION}"
         )
+    check_seal(manifest, str(mpath))
     return manifest
 
 

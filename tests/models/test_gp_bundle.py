@@ -16,6 +16,7 @@ from bucketfill.models.bundle import (
     SCHEMA_VERSION,
     WEIGHTS_FILE,
     read_bundle,
+    seal_manifest,
     write_bundle,
 )
 
@@ -30,9 +31,27 @@ def bundle(tmp_path: Path) -> Path:
 
 
 def _edit_manifest(path: Path, **changes) -> None:
+    """Change manifest fields and seal it again (as a bundle writer would: the checks behind
+    the seal must hold on their own)."""
     manifest = json.loads((path / MANIFEST_FILE).read_text())
     manifest.update(changes)
-    (path / MANIFEST_FILE).write_text(json.dumps(manifest))
+    (path / MANIFEST_FILE).write_text(json.dumps(seal_manifest(manifest)))
+
+
+def test_a_manifest_edited_without_its_seal_is_refused(bundle: Path) -> None:
+    manifest = json.loads((bundle / MANIFEST_FILE).read_text())
+    manifest["note"] = "changed"
+    (bundle / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="does not match its manifest_sha256"):
+        read_bundle(bundle, "thing")
+
+
+def test_a_manifest_without_its_seal_is_refused(bundle: Path) -> None:
+    manifest = json.loads((bundle / MANIFEST_FILE).read_text())
+    del manifest["manifest_sha256"]
+    (bundle / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="carries no manifest_sha256"):
+        read_bundle(bundle, "thing")
 
 
 def test_write_then_read_round_trips_arrays_and_manifest(bundle: Path) -> None:
@@ -217,7 +236,7 @@ def test_edited_normalisation_is_refused(saved_vhgpr, tmp_path: Path) -> None:
     path = _copy(saved_vhgpr[1], tmp_path)
     manifest = json.loads((path / MANIFEST_FILE).read_text())
     manifest["normalisation"]["y_std"] *= 2
-    (path / MANIFEST_FILE).write_text(json.dumps(manifest))
+    (path / MANIFEST_FILE).write_text(json.dumps(seal_manifest(manifest)))
     with pytest.raises(BundleError, match="normalisation arrays disagree"):
         VHGPR.load(path)
 
@@ -240,7 +259,7 @@ def test_manifest_missing_fields_is_refused(saved_vhgpr, tmp_path: Path) -> None
     path = _copy(saved_vhgpr[1], tmp_path)
     manifest = json.loads((path / MANIFEST_FILE).read_text())
     del manifest["settings"]
-    (path / MANIFEST_FILE).write_text(json.dumps(manifest))
+    (path / MANIFEST_FILE).write_text(json.dumps(seal_manifest(manifest)))
     with pytest.raises(BundleError, match="missing or has bad fields"):
         VHGPR.load(path)
 

@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from bucketfill.experiments import demo
+from bucketfill.models.bundle import seal_manifest
 
 NAME = "excavator"
 VERSION = "v0001"
@@ -73,7 +74,7 @@ def add_version(model_dir: Path, name: str, source: str, version: str) -> Path:
     shutil.copytree(model_dir / name / source, target)
     manifest = json.loads((target / "manifest.json").read_text())
     manifest["version"] = version
-    (target / "manifest.json").write_text(json.dumps(manifest))
+    (target / "manifest.json").write_text(json.dumps(seal_manifest(manifest)))
     return target
 
 
