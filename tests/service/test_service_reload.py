@@ -11,6 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 from service_fixtures import add_version, break_version
 
+from bucketfill.models.bundle import seal_manifest
 from bucketfill.models.bundleset import ControllerBundle
 from bucketfill.service.app import create_app
 from bucketfill.service.settings import ServiceSettings
@@ -120,7 +121,7 @@ def test_reload_picks_up_a_new_model_name(model_dir: Path, bundle: ControllerBun
         shutil.copytree(model_dir / bundle.name / bundle.version, target)
         manifest = json.loads((target / "manifest.json").read_text())
         manifest.update(name="second", version="v1")
-        (target / "manifest.json").write_text(json.dumps(manifest))
+        (target / "manifest.json").write_text(json.dumps(seal_manifest(manifest)))
         assert client.post("/v1/models/second/reload").status_code == 200
         names = [m["name"] for m in client.get("/v1/models").json()["models"]]
     assert sorted(names) == sorted([bundle.name, "second"])
@@ -167,3 +168,40 @@ def test_reload_refuses_path_like_names(model_dir: Path, name: str):
     with _client(model_dir) as client:
         response = client.post(f"/v1/models/{name}/reload")
     assert response.status_code == 404
+
+
+def test_errors_name_files_relative_to_the_model_directory(model_dir: Path,
+                                                           bundle: ControllerBundle):
+    newer = bundle.version + "-b"
+    break_version(add_version(model_dir, bundle.name, bundle.version, newer))
+    where = f"{bundle.name}/{newer}: {bundle.name}/{newer}/manifest.json: unreadable manifest: "
+    with _client(model_dir) as client:
+        (listed,) = [v for v in client.get(f"/v1/models/{bundle.name}").json()["versions"]
+                     if v["version"] == newer]
+        response = client.post(f"/v1/models/{bundle.name}/reload")
+    message = response.json()["error"]["message"]
+    assert response.status_code == 409
+    for text in (listed["error"], message):
+        assert text.startswith(where)
+        assert str(model_dir) not in text and str(model_dir.resolve()) not in text
+
+
+def test_the_registry_forgets_version_directories_deleted_from_disk(model_dir: Path,
+                                                                    bundle: ControllerBundle):
+    newer = add_version(model_dir, bundle.name, bundle.version, bundle.version + "-b")
+    break_version(newer)
+    with _client(model_dir) as client:
+        path = f"/v1/models/{bundle.name}"
+        assert [v["version"] for v in client.get(path).json()["versions"]] == [
+            newer.name, bundle.version]
+        shutil.rmtree(newer)
+        assert client.post(f"{path}/reload").status_code == 200
+        assert client.get(path).json()["versions"] == [
+            {"version": bundle.version, "status": "active", "error": None}]
+
+
+def test_a_missing_model_directory_is_not_named_in_the_not_ready_answer(tmp_path: Path):
+    missing = tmp_path / "nowhere" / "models"
+    with _client(missing) as client:
+        message = client.get("/readyz").json()["error"]["message"]
+    assert message == "model directory …/models does not exist"
