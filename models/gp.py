@@ -155,13 +155,17 @@ def _raw_box(param: torch.nn.Parameter, constraint: Positive, bounds: tuple[floa
 
 def _minimise(
     boxes: Sequence[_Box], loss_fn: Callable[[], torch.Tensor], maxiter: int,
-    settings: NumericalSettings,
+    settings: NumericalSettings, n_points: int = 1,
 ) -> dict[str, Any]:
     """Minimise ``loss_fn`` over the given parameters with scipy L-BFGS-B (torch gradients).
 
     Keeps the best finite point seen; a non-finite loss is reported to the line search as a large
-    value so that it backtracks. Returns a dict with the final loss, iterations, evaluations and
-    scipy's message. Raises ``ModelFitError`` when no finite loss was ever reached.
+    value so that it backtracks. Stops when scipy's own tests pass (``ftol``, ``gtol``) or when
+    the loss has plateaued: over the last ``settings.plateau_iterations`` iterations it fell by
+    less than ``settings.plateau_tol`` per training point (``n_points``). Returns a dict with
+    the final loss, iterations, evaluations, scipy's message and ``status``: ``"converged"``
+    (scipy's tests), ``"plateau"`` (the plateau test) or ``"max_iter"`` (stopped by the cap).
+    Raises ``ModelFitError`` when no finite loss was ever reached.
     """
     params = [b.param for b in boxes]
     shapes = [p.shape for p in params]
@@ -204,17 +208,35 @@ def _minimise(
             best["loss"], best["x"] = value, x.copy()
         return value, g
 
+    window = settings.plateau_iterations
+    tol = settings.plateau_tol * max(1, n_points)
+    trace: list[float] = []
+    plateau = {"hit": False}
+
+    def callback(intermediate_result: scipy.optimize.OptimizeResult) -> None:
+        trace.append(float(intermediate_result.fun))
+        if len(trace) > window and trace[-window - 1] - trace[-1] < tol:
+            plateau["hit"] = True
+            raise StopIteration
+
     result = scipy.optimize.minimize(
         fun, x0, jac=True, method="L-BFGS-B", bounds=list(zip(low, high, strict=True)),
         options={"maxiter": maxiter, "ftol": settings.ftol, "gtol": settings.gtol,
                  "maxcor": 20},
+        callback=callback,
     )
     if best["x"] is None:
         reason = best["error"] or "no finite value of the objective"
         raise ModelFitError(f"fit failed at the initial point: {reason}")
     assign(best["x"])
+    if plateau["hit"]:
+        status = "plateau"
+    elif int(result.nit) >= maxiter:
+        status = "max_iter"
+    else:
+        status = "converged" if result.success else "stopped"
     return {"loss": best["loss"], "iterations": int(result.nit), "evaluations": int(result.nfev),
-            "message": str(result.message), "last_error": best["error"]}
+            "message": str(result.message), "status": status, "last_error": best["error"]}
 
 
 # --------------------------------------------------------------------------- base model
@@ -298,8 +320,9 @@ class _GPModel:
         self._build_cache()
         if not math.isfinite(self.bound_):
             raise ModelFitError("the fitted bound is not finite")
-        self.fit_info_ = info
         self._fitted = True
+        self.fit_info_ = info
+        info["report"] = self._convergence_report(info)
         return self
 
     def _set_normalisation(
@@ -336,6 +359,56 @@ class _GPModel:
     def hyperparameters(self) -> dict[str, Any]:
         """Human-readable hyperparameters (normalised units), JSON-ready."""
         raise NotImplementedError
+
+    def _bounded_values(self) -> list[tuple[str, float, tuple[float, float]]]:
+        """(name, value, (low, high)) of every bounded hyperparameter, normalised units."""
+        raise NotImplementedError
+
+    def _stage_statuses(self, info: dict[str, Any]) -> dict[str, dict[str, Any]]:
+        raise NotImplementedError
+
+    def _convergence_report(self, info: dict[str, Any]) -> dict[str, Any]:
+        """How the fit ended (see :attr:`fit_report`)."""
+        at_bounds = []
+        for name, value, (lo, hi) in self._bounded_values():
+            span = hi - lo
+            if value <= lo + 1e-3 * (abs(lo) if lo > 0 else span) or \
+                    value >= hi - 1e-3 * (abs(hi) if lo > 0 else span):
+                at_bounds.append({"name": name, "value": value,
+                                  "bound": "low" if value <= lo + (hi - lo) / 2 else "high"})
+        stages = self._stage_statuses(info)
+        converged = all(st["status"] in ("converged", "plateau") for st in stages.values())
+        return {"converged": converged, "stages": stages, "at_bounds": at_bounds,
+                "iterations": int(sum(st["iterations"] for st in stages.values()))}
+
+    @property
+    def fit_report(self) -> dict[str, Any]:
+        """How the last fit ended, JSON-ready: ``converged`` (every optimiser stage of the kept
+        run stopped on a convergence test, not on its iteration cap), ``stages`` ({stage:
+        {status, iterations}}), ``iterations`` (their sum), ``at_bounds`` (hyperparameters
+        within 0.1 % of a bound: [{name, value, bound}]; a lengthscale at its upper bound is an
+        input the model has switched off, benign), and for VHGPR ``lambda_residual_max`` /
+        ``lambda_residual_rms`` (|λ_i − λ_i*| of the fixed point, METHOD §2; large along the
+        directions K_g cannot see, where λ is not identified), ``lambda_mean_shift`` (‖K_g
+        (λ − λ*)‖ / ‖K_g β‖: how far the fixed point would move the noise posterior mean μ),
+        ``noise_collapsed`` (k_g's outputscale on its lower bound: the noise no longer varies)
+        and ``noise_sd_ratio`` (90th over 10th percentile of the predicted noise sd at the
+        training inputs; 1 means homoscedastic)."""
+        return dict(self.fit_info_.get("report") or {})
+
+    def fit_warnings(self) -> list[str]:
+        """Plain-language warnings about the last fit (empty when it converged cleanly)."""
+        rep = self.fit_report
+        out = []
+        if rep and not rep.get("converged", True):
+            stages = ", ".join(f"{k} {v['status']} after {v['iterations']} iterations"
+                               for k, v in rep.get("stages", {}).items())
+            out.append(f"the fit did not converge ({stages}); raise the iteration caps in "
+                       "NumericalSettings or check the data")
+        if rep.get("noise_collapsed"):
+            out.append("the noise GP collapsed (its outputscale is on its lower bound): the "
+                       "model is effectively homoscedastic")
+        return out
 
     def _freeze(self) -> None:
         for module in self._modules().values():
@@ -541,6 +614,14 @@ def _kernel_boxes(
     ]
 
 
+def _kernel_bounded(prefix: str, hypers: dict[str, Any], ls_bounds: tuple[float, float],
+                    os_bounds: tuple[float, float]) -> list[tuple[str, float, tuple[float, float]]]:
+    out = [(f"{prefix}.lengthscale[{i}]", float(v), ls_bounds)
+           for i, v in enumerate(hypers["lengthscales"])]
+    out.append((f"{prefix}.outputscale", float(hypers["outputscale"]), os_bounds))
+    return out
+
+
 def _clamped(value: torch.Tensor, bounds: tuple[float, float]) -> torch.Tensor:
     return value.clamp(bounds[0] * (1 + 1e-9), bounds[1] * (1 - 1e-9))
 
@@ -607,7 +688,8 @@ class HomoscedasticGP(_GPModel):
             self._initialise(xn, scale)
             try:
                 res = _minimise(self._boxes(), lambda: -self._mll(xn, yn),
-                                self.settings.homoscedastic_maxiter, self.settings)
+                                self.settings.homoscedastic_maxiter, self.settings,
+                                n_points=xn.shape[0])
             except ModelFitError as exc:
                 runs.append({"attempt": attempt, "error": str(exc)})
                 continue
@@ -655,6 +737,17 @@ class HomoscedasticGP(_GPModel):
     def hyperparameters(self) -> dict[str, Any]:
         return {"f": _kernel_hypers(self.gp.covar_module),
                 "noise_variance": float(self.likelihood.noise.detach().reshape(()))}
+
+    def _bounded_values(self) -> list[tuple[str, float, tuple[float, float]]]:
+        s = self.settings
+        h = self.hyperparameters()
+        return [*_kernel_bounded("f", h["f"], s.lengthscale_bounds, s.outputscale_bounds),
+                ("noise_variance", h["noise_variance"], s.noise_variance_bounds)]
+
+    def _stage_statuses(self, info: dict[str, Any]) -> dict[str, dict[str, Any]]:
+        runs = [r for r in info.get("runs", []) if "loss" in r]
+        best = min(runs, key=lambda r: r["loss"])
+        return {"mll": {"status": best["status"], "iterations": best["iterations"]}}
 
 
 # --------------------------------------------------------------------------- VHGPR
@@ -745,7 +838,7 @@ class VHGPR(_GPModel):
         homo._build_modules(xn.shape[1], xn.shape[0])
         homo._initialise(xn)
         homo_res = _minimise(homo._boxes(), lambda: -homo._mll(xn, yn),
-                             s.homoscedastic_maxiter, s)
+                             s.homoscedastic_maxiter, s, n_points=xn.shape[0])
         self.likelihood.set_train_inputs(xn)
         gen = torch.Generator().manual_seed(self.seed)
         d = xn.shape[1]
@@ -765,9 +858,11 @@ class VHGPR(_GPModel):
                 )
             self._initialise_from(homo, xn, yn, scale, scale_g)
             try:
-                stage1 = _minimise(self._boxes(True), loss, s.lambda_maxiter, s)
+                stage1 = _minimise(self._boxes(True), loss, s.lambda_maxiter, s,
+                                   n_points=xn.shape[0])
                 stage2 = _minimise(self._boxes(False), loss,
-                                   s.joint_maxiter if attempt == 0 else s.restart_maxiter, s)
+                                   s.joint_maxiter if attempt == 0 else s.restart_maxiter, s,
+                                   n_points=xn.shape[0])
             except ModelFitError as exc:
                 runs.append({"attempt": attempt, "error": str(exc)})
                 continue
@@ -835,6 +930,41 @@ class VHGPR(_GPModel):
             "g": _kernel_hypers(self.likelihood.noise_kernel),
             "mu0": float(self.likelihood.mu0.detach()),
         }
+
+    def _bounded_values(self) -> list[tuple[str, float, tuple[float, float]]]:
+        s = self.settings
+        h = self.hyperparameters()
+        return [*_kernel_bounded("f", h["f"], s.lengthscale_bounds, s.outputscale_bounds),
+                *_kernel_bounded("g", h["g"], s.lengthscale_bounds, s.noise_outputscale_bounds),
+                ("mu0", h["mu0"], s.mu0_bounds)]
+
+    def _stage_statuses(self, info: dict[str, Any]) -> dict[str, dict[str, Any]]:
+        runs = [r for r in info.get("runs", []) if "joint_stage" in r]
+        best = max(runs, key=lambda r: r["bound_normalised"])
+        return {name: {"status": best[key]["status"], "iterations": best[key]["iterations"]}
+                for name, key in (("lambda", "lambda_stage"), ("joint", "joint_stage"))}
+
+    def _convergence_report(self, info: dict[str, Any]) -> dict[str, Any]:
+        rep = super()._convergence_report(info)
+        res = self.fixed_point_residual()
+        rep["lambda_residual_max"] = float(np.abs(res).max())
+        rep["lambda_residual_rms"] = float(np.sqrt(np.mean(res**2)))
+        # K_g is numerically singular along smooth directions, where λ does not move F and is
+        # not identified; what the residual does to the posterior mean μ = K_g β + μ0 is
+        xn = self._xn
+        with torch.no_grad():
+            k_g = dense_kernel(self.likelihood.noise_kernel, xn, xn)
+            r = torch.from_numpy(res)
+            rep["lambda_mean_shift"] = float((k_g @ r).norm()
+                                             / (k_g @ self._beta).norm().clamp_min(1e-300))
+        rep["noise_collapsed"] = any(b["name"] == "g.outputscale" and b["bound"] == "low"
+                                     for b in rep["at_bounds"])
+        with torch.no_grad():
+            lat = self._latent_normalised(self._xn)
+        sd = torch.exp(0.5 * (lat.mu + 0.5 * lat.s2)).numpy()
+        lo, hi = np.percentile(sd, [10, 90])
+        rep["noise_sd_ratio"] = float(hi / lo) if lo > 0 else math.inf
+        return rep
 
     def fixed_point_residual(self) -> np.ndarray:
         """λ_i − [½ − ½ R_ii((K_f + R)^{-1}_ii − α_i²)] (N,): zero at a stationary point in Λ."""

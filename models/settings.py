@@ -37,6 +37,12 @@ class NumericalSettings:
         joint_maxiter: L-BFGS-B iterations of VHGPR's second stage (everything jointly).
         restart_maxiter: joint iterations for each extra random restart.
         ftol, gtol: L-BFGS-B relative-reduction and projected-gradient tolerances.
+        plateau_iterations, plateau_tol: a fit stage also stops (status ``"plateau"``) when its
+            loss fell by less than ``plateau_tol`` nats per training point over the last
+            ``plateau_iterations`` iterations. VHGPR's bound has long, nearly flat valleys in Λ
+            where L-BFGS-B's own tests never fire: at N = 250 (fill data), going from 150 to
+            2000 joint iterations moved the bound by 0.2 nats (8e-4 per point) and the held-out
+            NLPD by 5e-4, so the cap, not convergence, used to end every fit.
         lengthscale_bounds: bounds of every ARD lengthscale (both kernels).
         outputscale_bounds: bounds of the signal variance σ0² of k_f.
         noise_outputscale_bounds: bounds of the signal variance of k_g (log-noise units²).
@@ -67,12 +73,14 @@ class NumericalSettings:
     jitter: float = 1e-8
     max_jitter: float = 1e-3
     quadrature_nodes: int = 32
-    homoscedastic_maxiter: int = 100
-    lambda_maxiter: int = 30
-    joint_maxiter: int = 150
-    restart_maxiter: int = 100
+    homoscedastic_maxiter: int = 500
+    lambda_maxiter: int = 200
+    joint_maxiter: int = 1000
+    restart_maxiter: int = 500
     ftol: float = 1e-10
     gtol: float = 1e-6
+    plateau_iterations: int = 25
+    plateau_tol: float = 3e-5
     lengthscale_bounds: tuple[float, float] = (1e-2, 1e2)
     outputscale_bounds: tuple[float, float] = (1e-4, 1e2)
     noise_outputscale_bounds: tuple[float, float] = (1e-4, 1e2)
@@ -88,7 +96,8 @@ class NumericalSettings:
     mc_samples: int = 200_000
 
     def __post_init__(self) -> None:
-        positive = ("jitter", "max_jitter", "ftol", "gtol", "restart_log_spread", "min_variance",
+        positive = ("jitter", "max_jitter", "ftol", "gtol", "plateau_tol", "restart_log_spread",
+                    "min_variance",
                     "log_noise_clip", "noise_init_min_outputscale",
                     "noise_init_residual_floor")
         for name in positive:
@@ -99,7 +108,8 @@ class NumericalSettings:
         if self.max_jitter < self.jitter:
             raise InputError("max_jitter must be >= jitter", field="max_jitter")
         counts = ("quadrature_nodes", "homoscedastic_maxiter", "lambda_maxiter",
-                  "joint_maxiter", "restart_maxiter", "mc_samples", "single_thread_below")
+                  "plateau_iterations", "joint_maxiter", "restart_maxiter", "mc_samples",
+                  "single_thread_below")
         for name in counts:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:

@@ -120,7 +120,8 @@ def test_lambda_satisfies_fixed_point_at_trained_optimum() -> None:
     # directions, where λ does not influence F and is not identified, so comparing λ entrywise
     # would test noise. The gradient of F in λ is −(K_g + ½Σ∘Σ)(λ − λ_fixed).
     x, y = _heteroscedastic(60, 3)
-    model = VHGPR(settings=NumericalSettings(lambda_maxiter=1000, joint_maxiter=1000)).fit(x, y)
+    model = VHGPR(settings=NumericalSettings(lambda_maxiter=1000, joint_maxiter=1000,
+                                             plateau_tol=1e-12)).fit(x, y)
     residual = torch.from_numpy(model.fixed_point_residual())
     xn, _ = model._normalised_train()
     with torch.no_grad():
@@ -140,7 +141,7 @@ def test_lambda_fixed_point_entrywise_with_well_conditioned_noise_kernel() -> No
     hyp["lam"] = np.full(20, 0.5)
     mll, lik, _ = _mll(x, hyp, NumericalSettings())
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
-    settings = NumericalSettings(ftol=1e-15, gtol=1e-10)
+    settings = NumericalSettings(ftol=1e-15, gtol=1e-10, plateau_tol=1e-15)
     box = _box(lik.raw_log_lambda, -12.0, 6.0)
     _minimise([box], lambda: -mll(xt, yt), 2000, settings)
     lik.set_train_inputs(xt)
