@@ -255,8 +255,18 @@ class Decision:
     log: dict[str, Any]
 
 
+@dataclass(frozen=True)
+class ArmState:
+    """What the arm knows of itself during a drag: the penetration depth it was commanded and
+    the length it has dragged since penetrating (both metres, >= 0). A fill model trained with
+    ``fill_inputs="proprio"`` reads both."""
+
+    depth: float
+    dragged: float
+
+
 class Controller(Protocol):
-    """Decides scoop-or-drag from a depth map, and the scoop."""
+    """Decides scoop-or-drag from a depth map (and the arm's state), and the scoop."""
 
     name: str
     model_name: str | None
@@ -265,11 +275,20 @@ class Controller(Protocol):
     def begin_trial(self, plan: TrialPlan) -> None:
         """Called before each trial."""
 
-    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float, *,
+               arm: ArmState | None = None) -> Decision:
         """Scoop now or drag one step, from the depth map (H, W) (m)."""
 
-    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+    def scoop(self, depth_map: np.ndarray, target: float, *,
+              arm: ArmState | None = None) -> Decision:
         """The scoop to run now (no drag left)."""
+
+
+def _arm_fields(arm: ArmState | None) -> dict[str, float]:
+    """The service's request fields for the arm's state (none when it is not known)."""
+    if arm is None:
+        return {}
+    return {"penetration_depth": float(arm.depth), "dragged_length": float(arm.dragged)}
 
 
 class ServiceController:
@@ -289,18 +308,21 @@ class ServiceController:
     def begin_trial(self, plan: TrialPlan) -> None:
         return None
 
-    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float, *,
+               arm: ArmState | None = None) -> Decision:
         ans = self.client.decide_transition(depth_map=depth_map, target_fill=target,
                                             remaining_stroke=remaining_stroke,
-                                            samples=self.samples, deadline_s=self.deadline_s)
+                                            samples=self.samples, deadline_s=self.deadline_s,
+                                            **_arm_fields(arm))
         self.model_version = ans.model_version
         log = {"controller": self.name, "endpoint": "decide-transition", **ans.to_log(),
                "latency_s": self.client.last_latency_s}
         return Decision(ans.decision, ans.action, ans.drag_step, log)
 
-    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+    def scoop(self, depth_map: np.ndarray, target: float, *,
+              arm: ArmState | None = None) -> Decision:
         ans = self.client.optimise_scoop(depth_map=depth_map, target_fill=target,
-                                         deadline_s=self.deadline_s)
+                                         deadline_s=self.deadline_s, **_arm_fields(arm))
         self.model_version = ans.model_version
         log = {"controller": self.name, "endpoint": "optimise-scoop", "decision": "scoop",
                **ans.to_log(), "latency_s": self.client.last_latency_s}
@@ -378,7 +400,8 @@ class RandomController:
         self._u = rng.uniform(box[:, 0], box[:, 1])
         self._done = 0
 
-    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float, *,
+               arm: ArmState | None = None) -> Decision:
         if self._done < self._steps:
             self._done += 1
             return Decision("drag", self._u, self.rig.drag_step,
@@ -386,7 +409,8 @@ class RandomController:
                              "planned_steps": self._steps})
         return self.scoop(depth_map, target)
 
-    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+    def scoop(self, depth_map: np.ndarray, target: float, *,
+              arm: ArmState | None = None) -> Decision:
         return Decision("scoop", self._u.copy(), 0.0,
                         {"controller": self.name, "decision": "scoop",
                          "action": self._u.tolist(), "planned_steps": self._steps})
@@ -576,8 +600,9 @@ class DigLoop:
                 t0 = time.time()
                 while True:
                     try:
-                        dec = (controller.scoop(dm, plan.target) if spent else
-                               controller.decide(dm, plan.target, remaining))
+                        arm = ArmState(depth=plan.depth, dragged=dragged)
+                        dec = (controller.scoop(dm, plan.target, arm=arm) if spent else
+                               controller.decide(dm, plan.target, remaining, arm=arm))
                         break
                     except ServiceError as err:
                         self.robot.stop()

@@ -264,6 +264,16 @@ def _soil(depth_map: Any, soil_state: Any) -> dict[str, Any]:
     return {"soil_state": s.tolist()}
 
 
+def _arm(penetration_depth: float | None, dragged_length: float | None) -> dict[str, float]:
+    """The arm-state fields of a request (those given; each finite and >= 0, m)."""
+    out = {}
+    for name, value in (("penetration_depth", penetration_depth),
+                        ("dragged_length", dragged_length)):
+        if value is not None:
+            out[name] = _finite_arg(value, name, 0.0)
+    return out
+
+
 def _finite_arg(value: Any, field: str, lo: float | None = None) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer) \
             or not math.isfinite(float(value)) or (lo is not None and value < lo):
@@ -477,10 +487,14 @@ class ServiceClient:
         soil_state: Any = None,
         samples: int | None = None,
         deadline_s: float | None = None,
+        penetration_depth: float | None = None,
+        dragged_length: float | None = None,
     ) -> TransitionAnswer:
         """Scoop now or drag one more step, for a depth map (H, W) (m) or a soil state (n_s,);
-        ``target_fill`` a fraction, ``remaining_stroke`` (m)."""
+        ``target_fill`` a fraction, ``remaining_stroke`` (m); the arm's penetration depth and
+        dragged length (m) for a model that reads them (sent when given)."""
         body = _soil(depth_map, soil_state)
+        body.update(_arm(penetration_depth, dragged_length))
         body["target_fill"] = _finite_arg(target_fill, "target_fill")
         body["remaining_stroke"] = _finite_arg(remaining_stroke, "remaining_stroke", 0.0)
         if samples is not None:
@@ -498,9 +512,13 @@ class ServiceClient:
         depth_map: Any = None,
         soil_state: Any = None,
         deadline_s: float | None = None,
+        penetration_depth: float | None = None,
+        dragged_length: float | None = None,
     ) -> ScoopAnswer:
-        """The optimal scoop for a depth map (H, W) (m) or a soil state (n_s,)."""
+        """The optimal scoop for a depth map (H, W) (m) or a soil state (n_s,) (and the arm's
+        penetration depth and dragged length, m, when given)."""
         body = _soil(depth_map, soil_state)
+        body.update(_arm(penetration_depth, dragged_length))
         body["target_fill"] = _finite_arg(target_fill, "target_fill")
         return self._call("POST", "/v1/optimise-scoop", self._with_model(body),
                           idempotent=True, deadline_s=deadline_s, parse=_parse_scoop)

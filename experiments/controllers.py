@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bucketfill.client.loop import Controller, Decision, TrialPlan
+from bucketfill.client.loop import ArmState, Controller, Decision, TrialPlan
 from bucketfill.core.errors import InputError
 from bucketfill.models.bundleset import ControllerBundle
 from bucketfill.models.control import ScoopResult
@@ -24,6 +24,10 @@ def _scoop_log(r: ScoopResult) -> dict[str, Any]:
     return {"action": np.asarray(r.action, dtype=float).tolist(), "predicted_fill": r.mean,
             "predicted_var": r.var, "scoop_cost": r.cost, "status": r.status,
             "iterations": r.iterations}
+
+
+def _arm(arm: ArmState | None) -> dict[str, float]:
+    return {} if arm is None else {"depth": arm.depth, "dragged": arm.dragged}
 
 
 class BundleController:
@@ -53,10 +57,12 @@ class BundleController:
     def _state(self, depth_map: np.ndarray) -> np.ndarray:
         return self.bundle.encode(np.asarray(depth_map, dtype=float)[None])
 
-    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float, *,
+               arm: ArmState | None = None) -> Decision:
         t0 = time.perf_counter()
         s = self._state(depth_map)
-        d = self.bundle.decide_transition(s, target, remaining_stroke, k=self.samples)
+        d = self.bundle.decide_transition(s, target, remaining_stroke, k=self.samples,
+                                          **_arm(arm))
         log = {"controller": self.name, "decision": d.decision,
                "soil_state": s[0].tolist(), **_scoop_log(d.scoop),
                "drag_options": [{"length": o.length, "cost": o.cost, "stderr": o.stderr,
@@ -65,10 +71,11 @@ class BundleController:
                "latency_s": time.perf_counter() - t0}
         return Decision(d.decision, np.asarray(d.scoop.action, dtype=float), d.drag_step, log)
 
-    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+    def scoop(self, depth_map: np.ndarray, target: float, *,
+              arm: ArmState | None = None) -> Decision:
         t0 = time.perf_counter()
         s = self._state(depth_map)
-        r = self.bundle.optimise_scoop(s, target)[0]
+        r = self.bundle.optimise_scoop(s, target, **_arm(arm))[0]
         log = {"controller": self.name, "decision": "scoop", "soil_state": s[0].tolist(),
                **_scoop_log(r), "model_version": self.model_version,
                "latency_s": time.perf_counter() - t0}
@@ -102,8 +109,10 @@ class RecordingController:
         self.trials[-1].append(dict(d.log))
         return d
 
-    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float) -> Decision:
-        return self._keep(self.inner.decide(depth_map, target, remaining_stroke))
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float, *,
+               arm: ArmState | None = None) -> Decision:
+        return self._keep(self.inner.decide(depth_map, target, remaining_stroke, arm=arm))
 
-    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
-        return self._keep(self.inner.scoop(depth_map, target))
+    def scoop(self, depth_map: np.ndarray, target: float, *,
+              arm: ArmState | None = None) -> Decision:
+        return self._keep(self.inner.scoop(depth_map, target, arm=arm))

@@ -100,7 +100,8 @@ def run_cost_trace(out: str | Path, settings: CostTraceSettings, *,
             dm = observe(world, spec)
             state = bundle.encode(dm[None])
             remaining = max(0.0, params.stroke - dragged)
-            dec = bundle.decide_transition(state, s.target, remaining, k=s.samples)
+            dec = bundle.decide_transition(state, s.target, remaining, k=s.samples,
+                                           depth=s.depth, dragged=dragged)
             u = np.clip(dec.scoop.action, params.scoop_box_array[:, 0],
                         params.scoop_box_array[:, 1])
             fills = replay_costs(world, u, s.target, s.replays, s.seed * 1000 + i)

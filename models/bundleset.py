@@ -34,7 +34,8 @@ import torch
 
 from bucketfill.core.errors import BundleError, InputError
 from bucketfill.models import control
-from bucketfill.models.bundle import read_bundle, write_bundle
+from bucketfill.models.bundle import read_bundle, seal_manifest, write_bundle
+from bucketfill.models.bundlecheck import check_controller_manifest, part_digests
 from bucketfill.models.control import ControlSettings, ScoopResult, TransitionDecision
 from bucketfill.models.encoder import PCAEncoder
 from bucketfill.models.gp import VHGPR, HomoscedasticGP
@@ -43,6 +44,13 @@ from bucketfill.models.predictive import central_interval
 SCHEMA_VERSION = 1
 KIND = "controller-bundle"
 ACTION_NAMES = ["u1", "u2", "u3"]
+FILL_INPUTS = ("seed", "proprio")
+"""What the fill model reads besides the scoop action: ``"seed"`` the soil state s only
+(METHOD §1, x = [s, u]); ``"proprio"`` also what the arm knows of itself, the penetration depth
+and the length dragged so far (x = [s, depth, dragged, u], metres) — a departure from the seed:
+two PCA components alias states with different amounts of soil already in the bucket, and the
+arm knows both lengths exactly."""
+PROPRIO_NAMES = ["depth", "dragged"]
 _MODEL_CLASSES: dict[str, type[VHGPR] | type[HomoscedasticGP]] = {
     "vhgpr": VHGPR,
     "homoscedastic": HomoscedasticGP,
@@ -116,6 +124,8 @@ class ControllerBundle:
         self.action_names = list(ACTION_NAMES)
         self.metrics: dict[str, Any] = dict(manifest.get("metrics", {}))
         self.model_kind = str(manifest.get("model_kind", "vhgpr"))
+        self.fill_inputs = str(manifest.get("fill_inputs", "seed"))
+        self.proprio_names = list(PROPRIO_NAMES) if self.fill_inputs == "proprio" else []
 
     @property
     def n_soil(self) -> int:
@@ -125,6 +135,36 @@ class ControllerBundle:
 
     def check_soil(self, S: Any, name: str = "soil_state") -> np.ndarray:
         return _finite_array(name, S, (self.n_soil,))
+
+    @property
+    def needs_proprio(self) -> bool:
+        """Whether the fill model reads the arm's depth and dragged length (``"proprio"``)."""
+        return bool(self.proprio_names)
+
+    def fill_state(self, S: Any, depth: Any = None, dragged: Any = None) -> np.ndarray:
+        """The fill model's state rows (b, n_s [+ 2]): soil states ``S`` (b, n_s), and for a
+        ``"proprio"`` model the penetration depth and dragged length (scalars or (b,), m),
+        which it then requires. A ``"seed"`` model ignores them."""
+        S = self.check_soil(S)
+        if not self.needs_proprio:
+            return S
+        if depth is None or dragged is None:
+            raise InputError(
+                "this model reads the arm's state: give the penetration depth and the length "
+                "dragged so far (m)", field="penetration_depth" if depth is None
+                else "dragged_length")
+        cols = []
+        for name, value in (("penetration_depth", depth), ("dragged_length", dragged)):
+            try:
+                arr = np.broadcast_to(np.asarray(value, dtype=np.float64).reshape(-1),
+                                      (S.shape[0],))
+            except (TypeError, ValueError) as exc:
+                raise InputError(f"{name} must be one number or one per soil state: {exc}",
+                                 field=name) from exc
+            if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+                raise InputError(f"{name} must be finite and >= 0 (m)", field=name)
+            cols.append(arr)
+        return np.column_stack([S, *cols])
 
     def check_actions(self, U: Any, bounds: np.ndarray | None = None) -> np.ndarray:
         U = _finite_array("action", U, (3,))
@@ -162,8 +202,12 @@ class ControllerBundle:
         maps = _finite_array("depth_map", maps, self.depth_map_shape)
         return np.asarray(self.encoder.transform(maps), dtype=np.float64)
 
-    def predict_fill(self, S: Any, U: Any) -> FillPrediction:
-        S = self.check_soil(S)
+    def predict_fill(self, S: Any, U: Any, depth: Any = None, dragged: Any = None
+                     ) -> FillPrediction:
+        """Predictive moments of the fill of actions ``U`` (b, 3) from soil states ``S`` (b, n_s)
+        (and the arm's depth and dragged length for a ``"proprio"`` model, see
+        :meth:`fill_state`)."""
+        S = self.fill_state(S, depth, dragged)
         U = self.check_actions(U)
         if S.shape[0] != U.shape[0]:
             raise InputError(
@@ -199,8 +243,9 @@ class ControllerBundle:
             )
         return mean.numpy().copy(), var.numpy().copy()
 
-    def optimise_scoop(self, S: Any, y_d: float, bounds: Any | None = None) -> list[ScoopResult]:
-        S = self.check_soil(S)
+    def optimise_scoop(self, S: Any, y_d: float, bounds: Any | None = None, depth: Any = None,
+                       dragged: Any = None) -> list[ScoopResult]:
+        S = self.fill_state(S, depth, dragged)
         return control.optimise_scoop(
             self.fill_model, S, y_d, self.check_bounds(bounds), settings=self.settings
         )
@@ -212,10 +257,14 @@ class ControllerBundle:
         remaining_stroke: float,
         k: int | None = None,
         bounds: Any | None = None,
+        depth: float | None = None,
+        dragged: float | None = None,
     ) -> TransitionDecision:
         s = self.check_soil(s)
         if s.shape[0] != 1:
             raise InputError("decide_transition takes one soil state", field="soil_state")
+        proprio = self.fill_state(s, depth, dragged)[:, self.n_soil:] if self.needs_proprio \
+            else None
         return control.decide_transition(
             self.fill_model,
             self.soil_models,
@@ -226,6 +275,7 @@ class ControllerBundle:
             self.check_bounds(bounds),
             k=k,
             settings=self.settings,
+            proprio=proprio,
         )
 
     # -- disk ----------------------------------------------------------------------------------
@@ -251,6 +301,10 @@ class ControllerBundle:
                 f"{mpath}: schema version {manifest.get('schema_version')!r} is not "
                 f"{SCHEMA_VERSION}"
             )
+        try:
+            check_controller_manifest(root, manifest)
+        except BundleError as exc:
+            raise BundleError(f"{mpath}: {exc.message}", field=exc.field) from exc
         try:
             return cls._from_manifest(root, manifest, settings)
         except BundleError:
@@ -284,9 +338,15 @@ class ControllerBundle:
         shape = tuple(int(v) for v in manifest["depth_map_shape"])
         if encoder.map_shape is None or tuple(encoder.map_shape) != shape:
             raise BundleError(f"{root}: encoder map shape {encoder.map_shape} != manifest {shape}")
+        fill_inputs = manifest.get("fill_inputs", "seed")
+        if fill_inputs not in FILL_INPUTS:
+            raise BundleError(f"{root}: fill_inputs must be one of {FILL_INPUTS}, got "
+                              f"{fill_inputs!r}")
+        n_p = len(PROPRIO_NAMES) if fill_inputs == "proprio" else 0
         fill = model_cls.load(root / "fill")
-        if fill.n_inputs != n_s + 3:
-            raise BundleError(f"{root}: fill model has {fill.n_inputs} inputs, expected {n_s + 3}")
+        if fill.n_inputs != n_s + n_p + 3:
+            raise BundleError(f"{root}: fill model has {fill.n_inputs} inputs, expected "
+                              f"{n_s + n_p + 3} (fill_inputs {fill_inputs!r})")
         soil: list[VHGPR | HomoscedasticGP] = []
         for j in range(n_s):
             mdl = model_cls.load(root / f"soil_{j}")
@@ -354,6 +414,9 @@ def write_bundle_set(
             version=version,
             parts=["encoder", "fill"] + [f"soil_{j}" for j in range(len(soil_models))],
         )
+        full["parts_sha256"] = part_digests(tmp, full["parts"])
+        full = seal_manifest(full)
+        check_controller_manifest(tmp, full)  # what load checks, refused before it is written
         with open(tmp / "manifest.json", "w") as fh:
             json.dump(full, fh, indent=2, sort_keys=True)
             fh.flush()

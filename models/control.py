@@ -423,8 +423,15 @@ def decide_transition(
     bounds: Any,
     k: int | None = None,
     settings: ControlSettings | None = None,
+    proprio: Any = None,
 ) -> TransitionDecision:
     """Scoop now, or drag one step ``d`` (METHOD [3.28–3.30]).
+
+    ``proprio``: for a fill model over ``x = [s, depth, dragged, u]`` (the arm's penetration
+    depth and the length dragged so far, metres; ``fill_inputs="proprio"``), the current
+    ``[depth, dragged]``; ``None`` for the seed's ``x = [s, u]``. The look-ahead advances it
+    exactly: after dragging v the fill model sees ``[s*, depth, dragged + v]`` with ``s*`` drawn
+    from the soil models (which take ``ξ = [s′, v]`` either way).
 
     For every allowed drag length v, ``k`` soil states are drawn from a proposal ``q`` (a
     Gaussian moment-matched to the soil models' predictive distribution, its standard deviation
@@ -443,6 +450,12 @@ def decide_transition(
     s_now = _as_2d("soil_state", s, n_s)
     if s_now.shape[0] != 1:
         raise InputError("decide_transition takes one soil state", field="soil_state")
+    p_now = np.empty((1, 0))
+    if proprio is not None:
+        p_now = _as_2d("proprio", proprio, 2)
+        if p_now.shape[0] != 1 or np.any(p_now < 0):
+            raise InputError("proprio must be one [depth, dragged] pair of lengths >= 0 (m)",
+                             field="proprio")
     k = settings.samples if k is None else int(k)
     if not 1 <= k <= settings.max_samples:
         raise InputError(
@@ -479,9 +492,16 @@ def decide_transition(
             ).sum(0).reshape(n_v, k)
             log_w = log_p - log_q
         samples = flat.numpy()
+    # the arm's own state after each option: same depth, dragged + v (exact)
+    p_opt = np.repeat(p_now, n_v, axis=0)
+    if p_now.shape[1]:
+        p_opt[:, 1] += lengths
+    x_now = np.hstack([s_now, p_now])
+    x_opt = np.hstack([mean.numpy(), p_opt])
+    samples = np.hstack([samples, np.repeat(p_opt, k, axis=0)]) if n_v else samples
     # u_opt of the current state and of each option's predicted mean state, multi-started;
     # then every sample warm-started from its option's optimum (one start each)
-    heads = optimise_scoop(fill_model, np.vstack([s_now, mean.numpy()]) if n_v else s_now,
+    heads = optimise_scoop(fill_model, np.vstack([x_now, x_opt]) if n_v else x_now,
                            y_d, bounds, settings=settings)
     now = heads[0]
     costs = torch.empty((n_v, k), dtype=torch.float64)

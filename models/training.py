@@ -30,7 +30,12 @@ import numpy as np
 
 from bucketfill.core.errors import InputError
 from bucketfill.core.trials import TrialDataset
-from bucketfill.models.bundleset import ACTION_NAMES, write_bundle_set
+from bucketfill.models.bundleset import (
+    ACTION_NAMES,
+    FILL_INPUTS,
+    PROPRIO_NAMES,
+    write_bundle_set,
+)
 from bucketfill.models.encoder import PCAEncoder
 from bucketfill.models.gp import VHGPR, HomoscedasticGP
 from bucketfill.models.metrics import nlpd, nmse
@@ -44,6 +49,9 @@ class TrainConfig:
     """Share of the trials held out for evaluation."""
     n_components: int = 2
     model_kind: str = "vhgpr"
+    fill_inputs: str = "proprio"
+    """``"proprio"`` (x = [s, depth, dragged, u]) or the seed's ``"seed"`` (x = [s, u]); see
+    :data:`bucketfill.models.bundleset.FILL_INPUTS`."""
     seed: int = 0
     restarts: int = 0
     max_eval_points: int = 500
@@ -70,6 +78,17 @@ def _metrics(
     }
 
 
+def _fit_line(model: VHGPR | HomoscedasticGP) -> str:
+    """One line on how a fit ended: status, iterations, and for VHGPR the λ residual."""
+    rep = model.fit_report
+    text = f"{'converged' if rep.get('converged') else 'NOT converged'}, " \
+        f"{rep.get('iterations', 0)} iterations"
+    if "lambda_residual_max" in rep:
+        text += f", max |λ−λ*| {rep['lambda_residual_max']:.2g}, noise sd ratio " \
+            f"{rep['noise_sd_ratio']:.2f}"
+    return text
+
+
 def new_version() -> str:
     """A sortable version string: UTC time to the microsecond."""
     return datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
@@ -91,6 +110,9 @@ def train_bundle_set(
         raise InputError(
             f"model kind must be vhgpr or homoscedastic, got {cfg.model_kind!r}", field="model"
         )
+    if cfg.fill_inputs not in FILL_INPUTS:
+        raise InputError(f"fill inputs must be one of {FILL_INPUTS}, got {cfg.fill_inputs!r}",
+                         field="fill_inputs")
     if not 0.0 <= cfg.holdout < 1.0:
         raise InputError(f"holdout must be in [0, 1), got {cfg.holdout}", field="holdout")
     if cfg.fill_points < 2 or cfg.soil_points < 2:
@@ -120,13 +142,17 @@ def train_bundle_set(
         f"variance ({len(all_maps)} maps)"
     )
 
+    proprio_names = list(PROPRIO_NAMES) if cfg.fill_inputs == "proprio" else []
+
     def scoop_xy(recs: list[Any]) -> tuple[np.ndarray, np.ndarray]:
         if not recs:
-            return np.empty((0, cfg.n_components + 3)), np.empty(0)
+            return np.empty((0, cfg.n_components + len(proprio_names) + 3)), np.empty(0)
         S = encoder.transform(np.stack([r.maps[-1] for r in recs]))
+        P = np.array([[r.drag_depth, float(np.sum(r.drag_lengths))] for r in recs],
+                     dtype=np.float64)[:, :len(proprio_names)]
         U = np.stack([np.asarray(r.u, dtype=np.float64) for r in recs])
         y = np.array([r.fill_factor for r in recs], dtype=np.float64)
-        return np.hstack([S, U]), y
+        return np.hstack([S, P, U]), y
 
     def drag_xy(recs: list[Any]) -> tuple[np.ndarray, np.ndarray]:
         rows_x, rows_y = [], []
@@ -160,14 +186,17 @@ def train_bundle_set(
     soil_names = [f"pc{j + 1}" for j in range(cfg.n_components)]
 
     t = time.perf_counter()
-    fill = model_cls(seed=cfg.seed, restarts=cfg.restarts, input_names=soil_names + ACTION_NAMES)
+    fill = model_cls(seed=cfg.seed, restarts=cfg.restarts,
+                     input_names=soil_names + proprio_names + ACTION_NAMES)
     fill.fit(Xf_t, yf_t)
     m_fill = _metrics(fill, Xf_e, yf_e, yf_t)
-    m_fill.update(n_train=int(Xf_t.shape[0]), fit_seconds=time.perf_counter() - t)
+    m_fill.update(n_train=int(Xf_t.shape[0]), fit_seconds=time.perf_counter() - t,
+                  fit=fill.fit_report)
     say(
         f"fill model: n={Xf_t.shape[0]} NMSE={m_fill['nmse']:.3f} NLPD={m_fill['nlpd']:.3f} "
-        f"({m_fill['fit_seconds']:.1f} s)"
+        f"({m_fill['fit_seconds']:.1f} s; {_fit_line(fill)})"
     )
+    warnings = [f"fill model: {w}" for w in fill.fit_warnings()]
     soil_models: list[VHGPR | HomoscedasticGP] = []
     m_soil: list[dict[str, float]] = []
     for j in range(cfg.n_components):
@@ -177,11 +206,13 @@ def train_bundle_set(
         )
         mdl.fit(Xd_t, Yd_t[:, j])
         mj = _metrics(mdl, Xd_e, Yd_e[:, j] if Yd_e.size else np.empty(0), Yd_t[:, j])
-        mj.update(n_train=int(Xd_t.shape[0]), fit_seconds=time.perf_counter() - t)
+        mj.update(n_train=int(Xd_t.shape[0]), fit_seconds=time.perf_counter() - t,
+                  fit=mdl.fit_report)
         say(
             f"soil model {soil_names[j]}: n={Xd_t.shape[0]} NMSE={mj['nmse']:.3f} "
-            f"NLPD={mj['nlpd']:.3f} ({mj['fit_seconds']:.1f} s)"
+            f"NLPD={mj['nlpd']:.3f} ({mj['fit_seconds']:.1f} s; {_fit_line(mdl)})"
         )
+        warnings += [f"soil model {soil_names[j]}: {w}" for w in mdl.fit_warnings()]
         soil_models.append(mdl)
         m_soil.append(mj)
 
@@ -192,10 +223,14 @@ def train_bundle_set(
         "fill": m_fill,
         "soil": dict(zip(soil_names, m_soil, strict=True)),
         "train_seconds": time.perf_counter() - t0,
+        "warnings": warnings,
     }
+    for w in warnings:
+        say(f"WARNING: {w}")
     manifest = {
         "created_at": datetime.now(UTC).isoformat(),
         "model_kind": cfg.model_kind,
+        "fill_inputs": cfg.fill_inputs,
         "soil_names": soil_names,
         "action_names": ACTION_NAMES,
         "action_bounds": bounds.tolist(),
@@ -227,11 +262,18 @@ def train_bundle_set(
 
 def metrics_table(metrics: dict[str, Any]) -> str:
     rows = [("fill", metrics["fill"]), *metrics["soil"].items()]
-    lines = [f"{'model':<8} {'n_train':>8} {'n_test':>7} {'NMSE':>8} {'NLPD':>8}"]
+    lines = [f"{'model':<8} {'n_train':>8} {'n_test':>7} {'NMSE':>8} {'NLPD':>8} "
+             f"{'fit':>13} {'iter':>5} {'noise sd ratio':>14}"]
     for name, m in rows:
+        fit = m.get("fit") or {}
+        status = "converged" if fit.get("converged") else ("NOT converged" if fit else "-")
+        ratio = fit.get("noise_sd_ratio")
         lines.append(
-            f"{name:<8} {m['n_train']:>8d} {m['n_test']:>7d} {m['nmse']:>8.3f} {m['nlpd']:>8.3f}"
+            f"{name:<8} {m['n_train']:>8d} {m['n_test']:>7d} {m['nmse']:>8.3f} {m['nlpd']:>8.3f} "
+            f"{status:>13} {fit.get('iterations', 0):>5d} "
+            f"{'-' if ratio is None else f'{ratio:.2f}':>14}"
         )
+    lines += [f"WARNING: {w}" for w in metrics.get("warnings", [])]
     return "\n".join(lines)
 
 
@@ -264,6 +306,14 @@ def metrics_table(metrics: dict[str, Any]) -> str:
     show_default=True,
     type=click.Choice(["vhgpr", "homoscedastic"]),
 )
+@click.option(
+    "--fill-inputs",
+    default="proprio",
+    show_default=True,
+    type=click.Choice(list(FILL_INPUTS)),
+    help="What the fill model reads besides the scoop: 'seed' the soil state only (x = [s, u]); "
+    "'proprio' also the arm's penetration depth and dragged length (x = [s, depth, dragged, u]).",
+)
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--restarts", default=0, show_default=True, type=click.IntRange(min=0))
 def train(
@@ -275,6 +325,7 @@ def train(
     holdout: float,
     components: int,
     model_kind: str,
+    fill_inputs: str,
     seed: int,
     restarts: int,
 ) -> None:
@@ -285,6 +336,7 @@ def train(
         holdout=holdout,
         n_components=components,
         model_kind=model_kind,
+        fill_inputs=fill_inputs,
         seed=seed,
         restarts=restarts,
     )

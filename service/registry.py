@@ -105,7 +105,7 @@ def validate_bundle(bundle: ControllerBundle, name: str, version: str) -> None:
         raise BundleError(f"bad depth_map_shape {bundle.depth_map_shape}", field="depth_map_shape")
     s = np.zeros((1, n_s))
     u = bounds.mean(axis=1)[None, :]
-    pred = bundle.predict_fill(s, u)
+    pred = bundle.predict_fill(s, u, depth=0.0, dragged=0.0)  # a "seed" model ignores both
     values = np.concatenate([np.ravel(pred.mean), np.ravel(pred.var)])
     if values.shape != (2,) or not np.all(np.isfinite(values)) or float(pred.var[0]) < 0:
         raise BundleError("the fill model gives a non-finite prediction at the box centre")

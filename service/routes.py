@@ -24,6 +24,7 @@ from bucketfill.service.errors import ApiError
 from bucketfill.service.metrics import CONTENT_TYPE, ServiceMetrics
 from bucketfill.service.registry import LoadedModel, ModelRegistry
 from bucketfill.service.schemas import (
+    ArmInput,
     DecideTransitionRequest,
     DecideTransitionResponse,
     DragOptionOut,
@@ -169,6 +170,26 @@ def _soil_rows(model: LoadedModel, items: Sequence[SoilInput], prefix: str) -> n
     return S
 
 
+def _arm_rows(model: LoadedModel, items: Sequence[ArmInput], prefix: str,
+              indexed: bool = True) -> dict[str, np.ndarray]:
+    """The arm's depth and dragged length per item (keyword arguments of the bundle's calls),
+    for a model that reads them; empty for one that does not. A missing value is a 422 naming
+    the field."""
+    if not model.bundle.needs_proprio:
+        return {}
+    cols: dict[str, list[float]] = {"depth": [], "dragged": []}
+    for i, item in enumerate(items):
+        at = f"{prefix}[{i}]." if indexed else prefix
+        for key, field in (("depth", "penetration_depth"), ("dragged", "dragged_length")):
+            value = getattr(item, field)
+            if value is None:
+                raise InputError(
+                    f"model {model.name} reads the arm's state (fill inputs 'proprio'): give "
+                    f"{field} (m)", field=f"{at}{field}")
+            cols[key].append(float(value))
+    return {k: np.asarray(v, dtype=np.float64) for k, v in cols.items()}
+
+
 def _check_actions(model: LoadedModel, U: np.ndarray, prefix: str) -> None:
     bounds = np.asarray(model.bundle.action_bounds, dtype=np.float64)
     names = model.bundle.action_names
@@ -268,6 +289,7 @@ def _info(registry: ModelRegistry, model: LoadedModel, settings: ServiceSettings
         drag_step=float(b.drag_step),
         depth_map_shape=[int(b.depth_map_shape[0]), int(b.depth_map_shape[1])],
         model_kind=str(b.manifest.get("model_kind", "unknown")),
+        fill_inputs="proprio" if b.needs_proprio else "seed",
         metrics=_json_safe(b.metrics),
         created_at=str(created) if created is not None else None,
         loaded_at=model.loaded_at,
@@ -375,7 +397,7 @@ def predict(body: PredictRequest, request: Request, response: Response) -> Predi
         S = _soil_rows(model, body.fill, "fill.")
         U = np.asarray([q.action for q in body.fill], dtype=np.float64)
         _check_actions(model, U, "fill.")
-        p = model.bundle.predict_fill(S, U)
+        p = model.bundle.predict_fill(S, U, **_arm_rows(model, body.fill, "fill"))
         lower, upper = p.interval(body.interval)
         for i in range(len(body.fill)):
             mean = _finite(p.mean[i], "mean")
@@ -439,7 +461,8 @@ def optimise_scoop(
                 field="trajectory.n_points",
             )
     S = _soil_rows(model, [body], "")
-    result = model.bundle.optimise_scoop(S, body.target_fill, bounds=body.bounds)[0]
+    result = model.bundle.optimise_scoop(S, body.target_fill, bounds=body.bounds,
+                                         **_arm_rows(model, [body], "", indexed=False))[0]
     _count_optimiser(request, model, "optimise-scoop", result.status)
     scoop = _scoop_out(result)
     trajectory = None
@@ -504,8 +527,9 @@ def decide_transition(
             field="remaining_stroke",
         )
     S = _soil_rows(model, [body], "")
+    arm = {k: float(v[0]) for k, v in _arm_rows(model, [body], "", indexed=False).items()}
     d = model.bundle.decide_transition(
-        S[0], body.target_fill, body.remaining_stroke, k=body.samples, bounds=body.bounds
+        S[0], body.target_fill, body.remaining_stroke, k=body.samples, bounds=body.bounds, **arm
     )
     _count_optimiser(request, model, "decide-transition", d.scoop.status)
     _metrics(request).decisions.labels(model=model.name, outcome=d.decision).inc()

@@ -72,7 +72,23 @@ class SoilInput(_Strict):
         return self
 
 
-class FillQuery(SoilInput):
+Length = Annotated[float, Field(strict=True, ge=0.0, le=100.0, allow_inf_nan=False)]
+"""A length in metres, 0 to 100 (integers accepted)."""
+
+
+class ArmInput(_Strict):
+    """What the arm knows of itself (metres): needed by a model whose fill inputs are
+    ``"proprio"`` (``GET /v1/models/{name}``: ``fill_inputs``), ignored by a ``"seed"`` one."""
+
+    penetration_depth: Length | None = Field(
+        None, description="Commanded penetration depth of this drag (m)."
+    )
+    dragged_length: Length | None = Field(
+        None, description="Length dragged since penetrating (m)."
+    )
+
+
+class FillQuery(SoilInput, ArmInput):
     action: list[Finite] = Field(
         min_length=3, max_length=3, description="Scoop action [u1, u2, u3] (m), inside the box."
     )
@@ -171,7 +187,7 @@ class TrajectoryOut(BaseModel):
     theta: list[float] = Field(description="Bucket angle (rad).")
 
 
-class OptimiseScoopRequest(SoilInput):
+class OptimiseScoopRequest(SoilInput, ArmInput):
     model: ModelName | None = Field(None, description="Model name; default the first active.")
     target_fill: Annotated[float, Field(strict=True, gt=0.0, le=1.5, allow_inf_nan=False)] = (
         Field(description="Target fill factor y_d (fraction), in (0, 1.5].")
@@ -201,7 +217,7 @@ class OptimiseScoopResponse(ScoopOut):
 
 
 # --------------------------------------------------------------------------- decide
-class DecideTransitionRequest(SoilInput):
+class DecideTransitionRequest(SoilInput, ArmInput):
     model: ModelName | None = Field(None, description="Model name; default the first active.")
     target_fill: Annotated[float, Field(strict=True, gt=0.0, le=1.5, allow_inf_nan=False)] = (
         Field(description="Target fill factor y_d (fraction), in (0, 1.5].")
@@ -268,6 +284,10 @@ class ModelInfo(BaseModel):
     drag_step: float = Field(description="Drag step d (m).")
     depth_map_shape: list[int] = Field(description="[H, W] of the depth maps it encodes.")
     model_kind: str
+    fill_inputs: Literal["seed", "proprio"] = Field(
+        "seed", description="What the fill model reads besides the action: 'seed' the soil "
+        "state only; 'proprio' also penetration_depth and dragged_length, which requests to "
+        "predict, optimise-scoop and decide-transition must then carry.")
     metrics: dict[str, Any] = Field(description="Training metrics (NMSE, NLPD per model).")
     created_at: str | None = None
     loaded_at: str

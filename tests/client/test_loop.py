@@ -81,10 +81,11 @@ class AlwaysDrag:
     def begin_trial(self, plan: TrialPlan) -> None:
         return None
 
-    def decide(self, depth_map: np.ndarray, target: float, remaining: float) -> Decision:
+    def decide(self, depth_map: np.ndarray, target: float, remaining: float,
+               **_: object) -> Decision:
         return Decision("drag", self.action, self.step, {"controller": self.name})
 
-    def scoop(self, depth_map: np.ndarray, target: float) -> Decision:
+    def scoop(self, depth_map: np.ndarray, target: float, **_: object) -> Decision:
         self.scoops += 1
         return Decision("scoop", self.action, 0.0, {"controller": self.name})
 

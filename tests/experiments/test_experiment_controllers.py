@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bucketfill.cli import main
-from bucketfill.client.loop import TrialPlan
+from bucketfill.client.loop import ArmState, TrialPlan
 from bucketfill.core.errors import InputError
 from bucketfill.experiments.controllers import BundleController, RecordingController
 from bucketfill.experiments.cost_trace import replay_costs
@@ -18,6 +18,7 @@ from bucketfill.sim.collector import observe
 from bucketfill.sim.world import World
 
 pytestmark = pytest.mark.slow
+ARM = ArmState(depth=0.02, dragged=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,7 @@ def depth_map(bundles) -> np.ndarray:
 
 def test_bundle_controller_scoops_when_no_stroke_is_left(bundles, depth_map) -> None:
     ctrl = BundleController(bundles["vhgpr"], name="vhgpr", samples=8)
-    d = ctrl.decide(depth_map, 0.65, 0.0)
+    d = ctrl.decide(depth_map, 0.65, 0.0, arm=ARM)
     assert d.decision == "scoop"
     assert d.log["drag_options"] == []
     box = bundles["vhgpr"].action_bounds
@@ -46,7 +47,7 @@ def test_bundle_controller_scoops_when_no_stroke_is_left(bundles, depth_map) -> 
 
 def test_bundle_controller_weighs_every_drag_option_of_the_stroke(bundles, depth_map) -> None:
     ctrl = BundleController(bundles["homoscedastic"], name="homoscedastic", samples=8)
-    d = ctrl.decide(depth_map, 0.95, 0.09)
+    d = ctrl.decide(depth_map, 0.95, 0.09, arm=ARM)
     assert [o["length"] for o in d.log["drag_options"]] == pytest.approx([0.03, 0.06, 0.09])
     assert d.decision in ("scoop", "drag")
     assert d.drag_step == pytest.approx(bundles["homoscedastic"].drag_step)
@@ -54,8 +55,8 @@ def test_bundle_controller_weighs_every_drag_option_of_the_stroke(bundles, depth
 
 def test_bundle_controller_scoop_matches_the_bundle_optimiser(bundles, depth_map) -> None:
     b = bundles["vhgpr"]
-    d = BundleController(b).scoop(depth_map, 0.4)
-    ref = b.optimise_scoop(b.encode(depth_map[None]), 0.4)[0]
+    d = BundleController(b).scoop(depth_map, 0.4, arm=ARM)
+    ref = b.optimise_scoop(b.encode(depth_map[None]), 0.4, depth=0.02, dragged=0.0)[0]
     assert d.action == pytest.approx(ref.action)
     assert d.log["predicted_fill"] == pytest.approx(ref.mean)
 
@@ -69,8 +70,8 @@ def test_recording_controller_keeps_each_trials_decisions(bundles, depth_map) ->
     rec = RecordingController(BundleController(bundles["vhgpr"], samples=8))
     for _ in range(2):
         rec.begin_trial(TrialPlan(0.65, 0.02, 1))
-        rec.decide(depth_map, 0.65, 0.0)
-    rec.scoop(depth_map, 0.65)
+        rec.decide(depth_map, 0.65, 0.0, arm=ARM)
+    rec.scoop(depth_map, 0.65, arm=ARM)
     assert [len(t) for t in rec.trials] == [1, 2]
     assert rec.model_version == bundles["vhgpr"].version
 

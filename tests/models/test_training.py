@@ -10,6 +10,7 @@ from click.testing import CliRunner
 from bucketfill.cli import main as cli_main
 from bucketfill.core.errors import BundleError, InputError
 from bucketfill.core.trials import TrialDataset
+from bucketfill.models.bundle import seal_manifest
 from bucketfill.models.bundleset import ControllerBundle, find_bundle_sets
 from bucketfill.models.training import TrainConfig, train, train_bundle_set
 from bucketfill.sim.collector import collect
@@ -47,7 +48,8 @@ def test_bundle_carries_the_data_sets_action_box_drag_step_and_map_shape(bundle,
     assert bundle.drag_step == ds.drag_step
     assert bundle.depth_map_shape == ds.map_shape
     assert bundle.soil_names == ["pc1", "pc2"]
-    assert bundle.fill_model.n_inputs == 5
+    assert bundle.fill_inputs == "proprio" and bundle.proprio_names == ["depth", "dragged"]
+    assert bundle.fill_model.input_names == ["pc1", "pc2", "depth", "dragged", "u1", "u2", "u3"]
     assert all(m.n_inputs == 3 for m in bundle.soil_models)
 
 
@@ -78,10 +80,11 @@ def test_loaded_bundle_predicts_like_the_models_it_holds(bundle, bundle_path):
     again = ControllerBundle.load(bundle_path)
     S = np.array([[0.0, 0.0], [0.05, -0.02]])
     U = bundle.action_bounds.mean(axis=1)[None].repeat(2, 0)
-    a = bundle.predict_fill(S, U)
-    b = again.predict_fill(S, U)
+    P = np.array([[0.03, 0.0], [0.02, 0.06]])  # [depth, dragged] (m)
+    a = bundle.predict_fill(S, U, depth=P[:, 0], dragged=P[:, 1])
+    b = again.predict_fill(S, U, depth=P[:, 0], dragged=P[:, 1])
     np.testing.assert_array_equal(a.mean, b.mean)
-    mean, var = bundle.fill_model.predict(np.hstack([S, U]))
+    mean, var = bundle.fill_model.predict(np.hstack([S, P, U]))
     np.testing.assert_allclose(a.mean, mean)
     np.testing.assert_allclose(a.var, var)
     m, v = bundle.predict_soil(S, [0.03, 0.06])
@@ -89,7 +92,8 @@ def test_loaded_bundle_predicts_like_the_models_it_holds(bundle, bundle_path):
 
 
 def test_decisions_from_the_bundle_respect_its_bounds(bundle):
-    d = bundle.decide_transition(np.zeros(2), 0.65, 2 * bundle.drag_step, k=16)
+    d = bundle.decide_transition(np.zeros(2), 0.65, 2 * bundle.drag_step, k=16, depth=0.03,
+                                 dragged=0.0)
     assert d.decision in ("scoop", "drag")
     assert len(d.drag_options) == 2
     lo, hi = bundle.action_bounds[:, 0], bundle.action_bounds[:, 1]
@@ -99,14 +103,21 @@ def test_decisions_from_the_bundle_respect_its_bounds(bundle):
 @pytest.mark.parametrize(
     ("call", "field"),
     [
-        (lambda b: b.predict_fill([[0.0, 0.0]], [[10.0, 0.0, 0.0]]), "action"),
-        (lambda b: b.predict_fill([[0.0, np.nan]], [[0.0, 0.0, 0.0]]), "soil_state"),
-        (lambda b: b.predict_fill([[0.0, 0.0, 0.0]], [[0.0, 0.0, 0.0]]), "soil_state"),
+        (lambda b: b.predict_fill([[0.0, 0.0]], [[10.0, 0.0, 0.0]], 0.03, 0.0), "action"),
+        (lambda b: b.predict_fill([[0.0, np.nan]], [[0.0, 0.0, 0.0]], 0.03, 0.0), "soil_state"),
+        (lambda b: b.predict_fill([[0.0, 0.0, 0.0]], [[0.0, 0.0, 0.0]], 0.03, 0.0),
+         "soil_state"),
+        (lambda b: b.predict_fill([[0.0, 0.0]], [[0.0, 0.0, 0.0]]), "penetration_depth"),
+        (lambda b: b.predict_fill([[0.0, 0.0]], [[0.0, 0.0, 0.0]], 0.03), "dragged_length"),
+        (lambda b: b.predict_fill([[0.0, 0.0]], [[0.0, 0.0, 0.0]], 0.03, -0.1),
+         "dragged_length"),
+        (lambda b: b.decide_transition([0.0, 0.0], 0.65, 0.1, dragged=0.0), "penetration_depth"),
         (lambda b: b.encode(np.zeros((3, 3))), "depth_map"),
         (lambda b: b.predict_soil([[0.0, 0.0]], [-0.1]), "drag_length"),
-        (lambda b: b.optimise_scoop([[0.0, 0.0]], 0.65, bounds=[[0, 1], [0, 1], [0, 1]]),
-         "bounds"),
-        (lambda b: b.decide_transition([0.0, 0.0], 2.0, 0.1), "target_fill"),
+        (lambda b: b.optimise_scoop([[0.0, 0.0]], 0.65, bounds=[[0, 1], [0, 1], [0, 1]],
+                                    depth=0.03, dragged=0.0), "bounds"),
+        (lambda b: b.decide_transition([0.0, 0.0], 2.0, 0.1, depth=0.03, dragged=0.0),
+         "target_fill"),
     ],
 )
 def test_bad_inputs_are_refused_with_the_field_named(bundle, call, field):
@@ -144,7 +155,7 @@ def test_a_bundle_whose_manifest_disagrees_with_its_encoder_is_refused(bundle_pa
     dst = _copy(bundle_path, tmp_path)
     m = json.loads((dst / "manifest.json").read_text())
     m["soil_names"] = ["pc1", "pc2", "pc3"]
-    (dst / "manifest.json").write_text(json.dumps(m))
+    (dst / "manifest.json").write_text(json.dumps(seal_manifest(m)))  # a consistent writer's
     with pytest.raises(BundleError, match="components"):
         ControllerBundle.load(dst)
 
@@ -171,7 +182,8 @@ def test_train_command_prints_a_metrics_table_and_json(data_dir, tmp_path):
                                      "--model", "homoscedastic"])
     assert res.exit_code == 0, res.output
     lines = res.stdout.strip().splitlines()
-    assert lines[0].split() == ["model", "n_train", "n_test", "NMSE", "NLPD"]
+    assert lines[0].split() == ["model", "n_train", "n_test", "NMSE", "NLPD", "fit", "iter",
+                                "noise", "sd", "ratio"]
     assert [ln.split()[0] for ln in lines[1:4]] == ["fill", "pc1", "pc2"]
     payload = json.loads(lines[-1])
     loaded = ControllerBundle.load(payload["bundle"])
