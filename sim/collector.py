@@ -40,6 +40,24 @@ class CollectSettings:
     min_steps: int = 0
     max_steps: int | None = None
     spec: DepthMapSpec = field(default_factory=DepthMapSpec)
+    depth_bins: int = 5
+    """Stratification (0: none, depth and steps drawn independently): the depth range is cut
+    into ``depth_bins`` equal bins and every block of ``depth_bins × (number of step counts)``
+    consecutive trials visits each (depth bin, step count) cell once, in a seeded order, the
+    depth uniform within its bin. Early-drag states, the ones a controller scoops from at low
+    targets, are then as well covered as late ones in every data set, not only on average."""
+
+
+def _stratum(trial_id: int, seed: int, n_bins: int, n_steps: int) -> tuple[int, int]:
+    """(depth bin, step offset) of trial ``trial_id`` of a stratified collection seeded ``seed``:
+    block ``trial_id // cells`` is a seeded permutation of the ``cells = n_bins * n_steps``
+    cells."""
+    cells = n_bins * n_steps
+    block, pos = divmod(trial_id, cells)
+    order = np.random.default_rng(np.random.SeedSequence([seed, block, 0x57A7])).permutation(
+        cells)
+    cell = int(order[pos])
+    return cell // n_steps, cell % n_steps
 
 
 def manifest_for(params: WorldParams, spec: DepthMapSpec, seed: int | None) -> dict[str, object]:
@@ -62,8 +80,11 @@ def weigh(world: World, readings: int = 1) -> float:
 
 
 def run_trial(trial_id: int, seed: int, params: WorldParams,
-              settings: CollectSettings | None = None) -> TrialRecord:
-    """One random trial (see the module docstring) as a TrialRecord."""
+              settings: CollectSettings | None = None,
+              collection_seed: int | None = None) -> TrialRecord:
+    """One random trial (see the module docstring) as a TrialRecord. With
+    ``settings.depth_bins`` > 0 and ``collection_seed`` given, its depth bin and step count
+    come from the collection's stratification (:class:`CollectSettings`)."""
     s = settings or CollectSettings()
     act, wseed = np.random.SeedSequence(seed).spawn(2)
     rng = np.random.default_rng(act)
@@ -72,6 +93,11 @@ def run_trial(trial_id: int, seed: int, params: WorldParams,
     hi = n_max if s.max_steps is None else min(n_max, s.max_steps)
     steps = int(rng.integers(s.min_steps, hi + 1))
     depth = float(rng.uniform(*s.depth_range))
+    if s.depth_bins > 0 and collection_seed is not None:
+        b, offset = _stratum(trial_id, collection_seed, s.depth_bins, hi - s.min_steps + 1)
+        steps = s.min_steps + offset
+        lo, width = s.depth_range[0], (s.depth_range[1] - s.depth_range[0]) / s.depth_bins
+        depth = float(lo + width * (b + rng.uniform()))
     box = params.scoop_box_array
     u = rng.uniform(box[:, 0], box[:, 1])
     world.tare()
@@ -123,7 +149,7 @@ def collect(out: str | Path, trials: int, seed: int, params: WorldParams | None 
         bar = tqdm(total=trials, initial=trials - len(todo), unit="trial", desc="collect")
     try:
         for i in todo:
-            writer.append(run_trial(i, trial_seed(seed, i), p, s))
+            writer.append(run_trial(i, trial_seed(seed, i), p, s, collection_seed=seed))
             if bar is not None:
                 bar.update(1)
             if on_trial is not None:

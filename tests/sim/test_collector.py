@@ -73,3 +73,17 @@ def test_hetero_study_shows_input_dependent_variance():
     assert r.exit_code == 0, r.output
     line = next(x for x in r.output.splitlines() if "pairs differ" in x)
     assert int(line.split()[0]) >= 4
+
+
+def test_stratified_collection_visits_every_depth_bin_and_step_count_once_per_block(tmp_path):
+    from bucketfill.core.trials import TrialDataset
+    from bucketfill.sim.collector import CollectSettings, collect
+
+    settings = CollectSettings(depth_range=(0.01, 0.03), max_steps=2, depth_bins=2)
+    collect(tmp_path / "d", 12, seed=4, settings=settings, progress=False)
+    recs = sorted(TrialDataset(tmp_path / "d"), key=lambda r: r.trial_id)
+    cells = [(int(r.drag_depth >= 0.02), r.n_steps) for r in recs]
+    for block in (cells[:6], cells[6:]):
+        assert sorted(block) == [(b, k) for b in (0, 1) for k in (0, 1, 2)]
+    assert all(0.01 <= r.drag_depth <= 0.03 for r in recs)
+    assert cells[:6] != cells[6:]  # each block in its own seeded order
