@@ -77,9 +77,45 @@ def _episode_record(ctrl: str, ep: int, plan: Any, outcome: Any,
         "drags": outcome.drags, "decisions": outcome.decisions,
         "predicted_fill": last.get("predicted_fill"),
         "predicted_sd": math.sqrt(pvar) if pvar is not None and pvar >= 0 else None,
+        "interval_90": last.get("interval_90"),
         "action": last.get("action"), "decision_s": lat, "faults": list(outcome.faults),
         "elapsed_s": outcome.elapsed_s,
     }
+
+
+def prediction_scores(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """How the model's own prediction of the executed scoop compared with the fill it got, over
+    ``episodes`` (records of :func:`_episode_record`, fills as fractions): ``pred_bias`` (mean of
+    predicted − realised, points), ``pred_err_sd`` (their sd, n − 1, points), ``coverage_90``
+    (share of episodes whose fill lies in the logged central 90 % predictive interval; ``None``
+    when the model logs no interval, e.g. the deterministic heuristic), ``n_scored``."""
+    pairs = [(e["predicted_fill"], e["fill"], e.get("interval_90")) for e in episodes
+             if e.get("fill") is not None and e.get("predicted_fill") is not None]
+    err = np.array([100.0 * (p - y) for p, y, _ in pairs])
+    inside = [lo <= y <= hi for _, y, iv in pairs if iv is not None for lo, hi in [iv]]
+    return {
+        "pred_bias": float(err.mean()) if err.size else None,
+        "pred_err_sd": float(err.std(ddof=1)) if err.size > 1 else None,
+        "coverage_90": float(np.mean(inside)) if inside and len(inside) == len(pairs) else None,
+        "n_scored": int(err.size),
+    }
+
+
+def depth_bins(episodes: list[dict[str, Any]], depth_range: tuple[float, float],
+               n_bins: int = 5) -> list[dict[str, Any]]:
+    """Prediction bias (mean of predicted − realised, points) in ``n_bins`` equal-width bins of
+    the penetration depth over ``depth_range`` (m): [{depth_lo, depth_hi, n, bias}] (``bias``
+    ``None`` in an empty bin). The last bin includes its upper edge."""
+    edges = np.linspace(depth_range[0], depth_range[1], n_bins + 1)
+    out = []
+    for i in range(n_bins):
+        lo, hi = float(edges[i]), float(edges[i + 1])
+        errs = [100.0 * (e["predicted_fill"] - e["fill"]) for e in episodes
+                if e.get("fill") is not None and e.get("predicted_fill") is not None
+                and (lo <= e["depth"] < hi or (i == n_bins - 1 and e["depth"] == hi))]
+        out.append({"depth_lo": lo, "depth_hi": hi, "n": len(errs),
+                    "bias": float(np.mean(errs)) if errs else None})
+    return out
 
 
 def _reachability(data: Path | None, params: WorldParams,
@@ -135,7 +171,8 @@ def results_table(stats: dict[str, dict[str, dict[str, Any]]],
     """The printed table: per target and controller, n, mean, std, RMSE, share within ±10
     (percent / share) with 95 % bootstrap intervals, mean drags and seconds per decision."""
     header = ["target", "controller", "n", "mean [95% CI]", "std", "RMSE [95% CI]",
-              "within ±10 [95% CI]", "drags", "s/decision"]
+              "within ±10 [95% CI]", "pred bias", "pred err sd", "cov 90", "drags",
+              "s/decision"]
     rows = []
     keys = sorted({k for c in stats.values() for k in c}, key=float)
     for k in keys:
@@ -151,6 +188,10 @@ def results_table(stats: dict[str, dict[str, dict[str, Any]]],
                 f"{fmt(st['rmse'])} [{fmt(st['ci']['rmse'][0])}, {fmt(st['ci']['rmse'][1])}]",
                 f"{fmt(st['within_10'], 2)} [{fmt(st['ci']['within_10'][0], 2)}, "
                 f"{fmt(st['ci']['within_10'][1], 2)}]",
+                *(fmt(v, nd) if v is not None else "-" for v, nd in (
+                    (st.get("prediction", {}).get("pred_bias"), 1),
+                    (st.get("prediction", {}).get("pred_err_sd"), 1),
+                    (st.get("prediction", {}).get("coverage_90"), 2))),
                 fmt(np.mean([e["drags"] for e in eps]) if eps else math.nan),
                 fmt(np.mean(lat) if lat else math.nan, 2),
             ])
@@ -329,8 +370,18 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
             fills = [e["fill"] for e in episodes if e["controller"] == ctrl_name
                      and e["target"] == t and e["fill"] is not None]
             stats[ctrl_name][target_key(t)] = summarise(fills, t, s.stats)
-    summary = {c: {k: {f: v[f] for f in ("n", "mean", "std", "rmse", "within_10")}
-                   for k, v in per.items()} for c, per in stats.items()}
+    summary: dict[str, Any] = {
+        c: {k: {f: v[f] for f in ("n", "mean", "std", "rmse", "within_10")}
+            for k, v in per.items()} for c, per in stats.items()}
+    for ctrl_name in s.controllers:
+        for t in s.targets:
+            eps = [e for e in episodes if e["controller"] == ctrl_name and e["target"] == t]
+            scores = prediction_scores(eps)
+            summary[ctrl_name][target_key(t)].update(
+                {k: scores[k] for k in ("pred_bias", "pred_err_sd", "coverage_90")})
+            stats[ctrl_name][target_key(t)]["prediction"] = scores
+    summary["bins"] = {c: depth_bins([e for e in episodes if e["controller"] == c],
+                                     s.depth_range) for c in s.controllers}
     paired: dict[str, dict[str, Any]] = {}
     if "vhgpr" in s.controllers:
         for other in s.controllers:
@@ -398,6 +449,19 @@ share of episodes within 10 points of the target; intervals are 95 % bootstrap p
 intervals over episodes ({s.stats.resamples} resamples).""")
     report.section("Results")
     report.text("```\n" + results_table(stats, episodes) + "\n```")
+    report.text("`pred bias`: mean of (predicted − realised) fill of the executed scoop, points; "
+                "`pred err sd`: its standard deviation; `cov 90`: share of episodes whose fill "
+                "lies in the model's central 90 % predictive interval.")
+    bins = {c: depth_bins([e for e in episodes if e["controller"] == c], s.depth_range)
+            for c in s.controllers}
+    rows = [[c] + [f"{fmt(b['bias'], 1) if b['bias'] is not None else '-'} (n {b['n']})"
+                   for b in per] for c, per in bins.items()]
+    edges = next(iter(bins.values()))
+    report.section("Prediction bias by penetration depth",
+                   "Mean predicted − realised fill (points) of the executed scoops, all targets, "
+                   "in five equal-width depth bins.")
+    report.table(["controller"] + [f"{1000 * b['depth_lo']:.0f}–{1000 * b['depth_hi']:.0f} mm"
+                                   for b in edges], rows)
     if paired:
         rows = []
         for other, per in paired.items():

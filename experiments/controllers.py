@@ -30,6 +30,19 @@ def _arm(arm: ArmState | None) -> dict[str, float]:
     return {} if arm is None else {"depth": arm.depth, "dragged": arm.dragged}
 
 
+INTERVAL = 0.9
+"""Probability of the central predictive interval logged with each scoop."""
+
+
+def _interval(bundle: ControllerBundle, s: np.ndarray, action: Any,
+              arm: ArmState | None) -> list[float]:
+    """The fill model's exact central ``INTERVAL`` predictive interval [lower, upper] of the
+    scoop ``action`` from state ``s`` (1, n_s)."""
+    pred = bundle.predict_fill(s, np.asarray(action, dtype=float)[None], **_arm(arm))
+    lo, hi = pred.interval(INTERVAL)
+    return [float(lo[0]), float(hi[0])]
+
+
 class BundleController:
     """A :class:`~bucketfill.client.loop.Controller` over a loaded bundle set, in process.
 
@@ -69,6 +82,8 @@ class BundleController:
                                  "ess": o.ess} for o in d.drag_options],
                "model_version": self.model_version,
                "latency_s": time.perf_counter() - t0}
+        if d.decision == "scoop":
+            log["interval_90"] = _interval(self.bundle, s, d.scoop.action, arm)
         return Decision(d.decision, np.asarray(d.scoop.action, dtype=float), d.drag_step, log)
 
     def scoop(self, depth_map: np.ndarray, target: float, *,
@@ -78,7 +93,8 @@ class BundleController:
         r = self.bundle.optimise_scoop(s, target, **_arm(arm))[0]
         log = {"controller": self.name, "decision": "scoop", "soil_state": s[0].tolist(),
                **_scoop_log(r), "model_version": self.model_version,
-               "latency_s": time.perf_counter() - t0}
+               "latency_s": time.perf_counter() - t0,
+               "interval_90": _interval(self.bundle, s, r.action, arm)}
         return Decision("scoop", np.asarray(r.action, dtype=float), 0.0, log)
 
 

@@ -102,5 +102,5 @@ def test_closed_loop_command_is_reproducible_from_its_seed(suite_out, tmp_path, 
     a = json.loads((tmp_path / "a" / "closed_loop.json").read_text())
     b = json.loads((tmp_path / "b" / "closed_loop.json").read_text())
     assert a == b
-    assert set(a) == {"vhgpr", "heuristic"} and set(a["vhgpr"]) == {"65"}
+    assert set(a) == {"vhgpr", "heuristic", "bins"} and set(a["vhgpr"]) == {"65"}
     assert not (tmp_path / "a" / "trials").exists()  # used the given data, collected nothing

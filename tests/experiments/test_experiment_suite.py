@@ -39,18 +39,27 @@ def test_all_writes_every_report_folder(suite_out) -> None:
 
 def test_closed_loop_json_has_the_documented_schema(suite_out) -> None:
     summary = _json(suite_out / "closed-loop" / "closed_loop.json")
-    assert set(summary) == set(CONTROLLERS)
-    for per in summary.values():
+    bins = summary.pop("bins")
+    assert set(summary) == set(CONTROLLERS) == set(bins)
+    for ctrl, per in summary.items():
         assert set(per) == set(TARGETS)
         for st in per.values():
-            assert set(st) == {"n", "mean", "std", "rmse", "within_10"}
+            assert set(st) == {"n", "mean", "std", "rmse", "within_10", "pred_bias",
+                               "pred_err_sd", "coverage_90"}
             assert st["n"] == EPISODES
-            assert all(math.isfinite(st[k]) for k in ("mean", "std", "rmse"))
+            assert all(math.isfinite(st[k]) for k in ("mean", "std", "rmse", "pred_bias"))
             assert 0.0 <= st["within_10"] <= 1.0
+            if ctrl == "heuristic":
+                assert st["coverage_90"] is None  # deterministic: no interval
+            else:
+                assert 0.0 <= st["coverage_90"] <= 1.0
+        assert len(bins[ctrl]) == 5
+        assert sum(b["n"] for b in bins[ctrl]) == EPISODES * len(TARGETS)
 
 
 def test_closed_loop_rmse_is_consistent_with_mean_and_std(suite_out) -> None:
     summary = _json(suite_out / "closed-loop" / "closed_loop.json")
+    summary.pop("bins")
     for per in summary.values():
         for key, st in per.items():
             n = st["n"]
@@ -76,6 +85,7 @@ def test_closed_loop_statistics_come_from_the_logged_fills(suite_out) -> None:
     assert len(logged) == len(fills) == len(CONTROLLERS) * len(TARGETS) * EPISODES
     assert sorted(logged) == pytest.approx(sorted(fills))
     summary = _json(cl / "closed_loop.json")
+    summary.pop("bins")
     for ctrl, per in summary.items():
         for key, st in per.items():
             y = [100 * e["fill"] for e in details["episodes"]
