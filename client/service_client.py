@@ -123,12 +123,17 @@ class TransitionAnswer:
     drag_step: float
     drag_costs: list[tuple[float, float | None]]
     model_version: str
+    predicted_fill: float | None = None
+    """The model's mean and variance of the fill of the best scoop now (when the service
+    sends them)."""
+    predicted_var: float | None = None
 
     def to_log(self) -> dict[str, Any]:
         """JSON-ready record of the decision and its costs (for the trial log)."""
         return {"decision": self.decision, "action": self.action.tolist(),
                 "scoop_cost": self.scoop_cost, "drag_step": self.drag_step,
                 "drag_costs": [[v, c] for v, c in self.drag_costs],
+                "predicted_fill": self.predicted_fill, "predicted_var": self.predicted_var,
                 "model_version": self.model_version}
 
 
@@ -581,7 +586,21 @@ def _parse_transition(data: Any) -> TransitionAnswer:
         drag_step=_num(data, "drag_step"),
         drag_costs=costs,
         model_version=_text(data, "model.version"),
+        predicted_fill=_optional_number(data, "scoop", "mean"),
+        predicted_var=_optional_number(data, "scoop", "variance"),
     )
+
+
+def _optional_number(data: Any, *keys: str) -> float | None:
+    """A finite number at ``data[k0][k1]...``, or None when absent or not a finite number."""
+    for k in keys:
+        if not isinstance(data, dict) or k not in data:
+            return None
+        data = data[k]
+    if isinstance(data, bool) or not isinstance(data, int | float) \
+            or not math.isfinite(float(data)):
+        return None
+    return float(data)
 
 
 def _parse_scoop(data: Any) -> ScoopAnswer:

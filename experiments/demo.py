@@ -21,6 +21,7 @@ Fill factors are fractions of the struck capacity (the table prints them so).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -49,7 +50,9 @@ class DemoSettings:
       points of the fill model and of each soil model (subsampled from the trials).
     - ``episodes``: closed-loop trials per target and controller.
     - ``targets``: target fill factors (fractions).
-    - ``depth``: penetration depth of every closed-loop trial (m).
+    - ``depth``: penetration depth of every closed-loop trial (m), or ``None`` (the default):
+      drawn uniformly per trial over the training collection's depth range, as the seed varies
+      it.
     - ``samples``: importance samples per drag option of a transition decision (None: the
       service's default).
     - ``seed``: seeds the training collection, the training and the closed-loop worlds.
@@ -61,7 +64,7 @@ class DemoSettings:
     soil_points: int = 500
     episodes: int = 10
     targets: tuple[float, ...] = (0.40, 0.65, 0.95)
-    depth: float = 0.03
+    depth: float | None = None
     samples: int | None = None
     seed: int = 0
     serve_timeout_s: float = 180.0
@@ -144,31 +147,48 @@ class DemoResult:
     statuses: dict[tuple[str, float], list[str]]
     timings: dict[str, float]
     model_version: str | None
+    predictions: dict[tuple[str, float], list[tuple[float, float | None]]] = \
+        dataclasses.field(default_factory=dict)
+    """Per (controller, target), for each trial the controller finished itself: the predicted
+    mean and variance (None when the model has none) of the fill of the scoop it ran."""
 
     def rows(self) -> list[dict[str, Any]]:
-        """Table rows: target, controller, n, mean, std, RMSE (fractions), trials not ok."""
+        """Table rows: target, controller, n (trials the controller finished itself), mean,
+        std, RMSE (fractions), the prediction's bias (mean predicted − realised, fraction) and
+        90 % coverage (normal approximation of the predictive distribution; None without a
+        variance), trials finished by the fallback and aborted trials (not in the statistics).
+        """
         out = []
         for (ctrl, target), ys in sorted(self.fills.items(), key=lambda kv: (kv[0][1], kv[0][0]
                                                                              != "vhgpr")):
             y = np.asarray(ys, dtype=float)
             st = self.statuses[(ctrl, target)]
+            preds = self.predictions.get((ctrl, target), [])
+            err = np.array([m - f for (m, _), f in zip(preds, ys, strict=False)])
+            cov = [abs(f - m) <= 1.6449 * math.sqrt(v) for (m, v), f in
+                   zip(preds, ys, strict=False) if v is not None]
             out.append({
                 "target": target, "controller": ctrl, "n": int(y.size),
                 "mean": float(y.mean()) if y.size else math.nan,
                 "std": float(y.std(ddof=1)) if y.size > 1 else math.nan,
                 "rmse": float(np.sqrt(np.mean((y - target) ** 2))) if y.size else math.nan,
-                "not_ok": sum(s != "ok" for s in st),
+                "bias": float(err.mean()) if err.size else math.nan,
+                "coverage_90": float(np.mean(cov)) if cov and len(cov) == len(preds) else None,
+                "fallback": sum(s == "degraded" for s in st),
+                "aborted": sum(s == "aborted" for s in st),
             })
         return out
 
     def table(self) -> str:
         """The achieved fill factors (fractions of struck capacity) as a text table."""
         head = (f"{'target':>6}  {'controller':<10} {'n':>3} {'mean fill':>9} {'std':>7} "
-                f"{'RMSE':>7} {'not ok':>6}")
+                f"{'RMSE':>7} {'pred bias':>9} {'cov 90':>6} {'fallback':>8} {'aborted':>7}")
         lines = [head, "-" * len(head)]
         for r in self.rows():
+            cov = "-" if r["coverage_90"] is None else f"{r['coverage_90']:.2f}"
             lines.append(f"{r['target']:6.2f}  {r['controller']:<10} {r['n']:3d} "
-                         f"{r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} {r['not_ok']:6d}")
+                         f"{r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} {r['bias']:+9.3f} "
+                         f"{cov:>6} {r['fallback']:8d} {r['aborted']:7d}")
         return "\n".join(lines)
 
 
@@ -188,8 +208,9 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
     )
     from bucketfill.client.service_client import ServiceClient, ServiceClientSettings
     from bucketfill.client.store import TrialStore
+    from bucketfill.experiments.controllers import RecordingController
     from bucketfill.models.training import TrainConfig, train_bundle_set
-    from bucketfill.sim.collector import collect
+    from bucketfill.sim.collector import CollectSettings, collect
 
     s = settings
     workdir.mkdir(parents=True, exist_ok=True)
@@ -221,6 +242,7 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
 
     fills: dict[tuple[str, float], list[float]] = {}
     statuses: dict[tuple[str, float], list[str]] = {}
+    predictions: dict[tuple[str, float], list[tuple[float, float | None]]] = {}
     version = None
     # authentication off for this private loopback service, whatever the environment says
     with serve(models, timeout_s=s.serve_timeout_s, log_path=workdir / "serve.log",
@@ -229,8 +251,10 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
         echo(f"[demo] service ready at {url} in {timings['serve_start']:.1f} s")
         client = ServiceClient(url, settings=ServiceClientSettings(deadline_s=120.0,
                                                                    read_timeout_s=60.0))
-        controllers = {"vhgpr": ServiceController(client, samples=s.samples),
-                       "heuristic": HeuristicController(rig)}
+        controllers = {"vhgpr": RecordingController(ServiceController(client,
+                                                                      samples=s.samples)),
+                       "heuristic": RecordingController(HeuristicController(rig))}
+        depth_range = CollectSettings().depth_range  # the training collection's
         with TrialStore(workdir / "demo-log.sqlite") as store, robot, camera:
             for name, ctrl in controllers.items():
                 t = time.perf_counter()
@@ -243,10 +267,15 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
                     # the same worlds and depths for both controllers: a paired comparison
                     plans = [TrialPlan(target, p.depth, p.seed) for p in
                              make_plans(rig, target, s.episodes, depth=s.depth,
-                                        seed=s.seed + 1000)]
+                                        depth_range=depth_range, seed=s.seed + 1000)]
+                    first = len(ctrl.trials)
                     outs = loop.run(plans, progress=progress, desc=f"{name} {target:.2f}")
-                    fills[(name, target)] = [o.fill_factor for o in outs
-                                             if o.fill_factor is not None]
+                    logs = ctrl.trials[first:]
+                    # trials the controller finished itself; fallback ones are counted apart
+                    own = [(o, lg[-1] if lg else {}) for o, lg in zip(outs, logs, strict=False)
+                           if o.status == "ok" and o.fill_factor is not None]
+                    fills[(name, target)] = [o.fill_factor for o, _ in own]
+                    predictions[(name, target)] = [_predicted(lg) for _, lg in own]
                     statuses[(name, target)] = [o.status for o in outs]
                 timings[f"run_{name}"] = time.perf_counter() - t
                 n = len(s.targets) * s.episodes
@@ -255,12 +284,23 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
             version = controllers["vhgpr"].model_version
         client.close()
     timings["total"] = time.perf_counter() - t_all
-    result = DemoResult(fills=fills, statuses=statuses, timings=timings, model_version=version)
+    result = DemoResult(fills=fills, statuses=statuses, timings=timings, model_version=version,
+                        predictions=predictions)
     (workdir / "demo-results.json").write_text(json.dumps({
         "settings": {k: getattr(s, k) for k in s.__dataclass_fields__},
         "rows": result.rows(), "timings_s": timings, "model_version": version,
         "fills": {f"{c}@{tg}": ys for (c, tg), ys in fills.items()}}, indent=1))
     return result
+
+
+def _predicted(log: dict[str, Any]) -> tuple[float, float | None]:
+    """(mean, variance) of the fill the scoop's decision predicted, from its log record
+    (decide-transition's ``predicted_fill``/``predicted_var`` or optimise-scoop's
+    ``mean``/``variance``; NaN mean when the log has none)."""
+    mean = log.get("predicted_fill", log.get("mean"))
+    var = log.get("predicted_var", log.get("variance"))
+    return (float(mean) if mean is not None else math.nan,
+            float(var) if var is not None and var >= 0 else None)
 
 
 def _targets(text: str) -> tuple[float, ...]:
@@ -281,8 +321,9 @@ def _targets(text: str) -> tuple[float, ...]:
               help="Closed-loop trials per target and controller.")
 @click.option("--targets", default="0.40,0.65,0.95", show_default=True,
               help="Target fill factors (fractions), comma-separated.")
-@click.option("--depth", type=float, default=DemoSettings.depth, show_default=True,
-              help="Penetration depth of the closed-loop trials (m).")
+@click.option("--depth", type=float, default=None,
+              help="Penetration depth of every closed-loop trial (m); default: drawn per trial "
+              "over the training collection's depth range (0.005-0.05 m).")
 @click.option("--samples", type=int, default=None,
               help="Importance samples per drag option (default: the service's).")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -290,7 +331,7 @@ def _targets(text: str) -> tuple[float, ...]:
               help="Keep everything here (default: a temporary folder, removed at the end).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def demo(train_trials: int, fill_points: int, soil_points: int, episodes: int, targets: str,
-         depth: float, samples: int | None, seed: int, workdir: str | None,
+         depth: float | None, samples: int | None, seed: int, workdir: str | None,
          progress: bool) -> None:
     """Collect, train, serve and run: achieved fill factors of VHGPR and the heuristic."""
     settings = DemoSettings(train_trials=train_trials, fill_points=fill_points,
