@@ -5,7 +5,9 @@ command line, with the simulated arm and camera) runs one closed-loop trial agai
 service, once as deployed by default (no ``--model``) and once with ``--model``: the readiness
 probe, the start-up access check (``GET /v1/models`` or ``GET /v1/models/{name}``), then
 ``decide-transition`` with each observed depth map and ``optimise-scoop`` once the stroke is
-spent, all sent by :class:`~bucketfill.client.loop.ServiceController` through
+spent, each with the arm's state (``penetration_depth``, ``dragged_length``, m: the bundle's
+fill model reads them, ``fill_inputs`` ``"proprio"``), all sent by
+:class:`~bucketfill.client.loop.ServiceController` through
 :class:`~bucketfill.client.service_client.ServiceClient`. ``ServiceClient.predict_fill`` (client
 API, not called in a trial) adds the predict request. Requests are matched by shape (a depth map
 of the bundle's H×W numbers, numbers where the loop's values vary); responses pin only the
@@ -52,11 +54,14 @@ class Examples:
     """Example values taken from the session's real bundle set.
 
     ``depth_map`` (H, W) (m): the encoder's reconstruction of a training soil state;
+    ``depth``, ``dragged`` (m): that training point's penetration depth and dragged length;
     ``action`` (3,) (m): the centre of the action bounds; ``drag_step`` (m); ``stroke`` (m): the
     remaining stroke of the example decision; ``version``: the bundle set's version.
     """
 
     depth_map: list[list[float]]
+    depth: float
+    dragged: float
     action: list[float]
     drag_step: float
     stroke: float
@@ -66,10 +71,15 @@ class Examples:
 def examples_of(bundle: ControllerBundle) -> Examples:
     """Example request and answer values the real service accepts for ``bundle``."""
     X = np.asarray(bundle.fill_model.train_X, dtype=float)
-    state = X[len(X) // 2, : bundle.n_soil]
+    row = X[len(X) // 2]
+    state = row[: bundle.n_soil]
     (dm,) = bundle.encoder.inverse_transform(state[None, :])
+    assert bundle.proprio_names == ["depth", "dragged"], bundle.fill_inputs
+    depth, dragged = row[bundle.n_soil:bundle.n_soil + 2]
     return Examples(
         depth_map=np.round(dm, 6).tolist(),
+        depth=round(float(depth), 6),
+        dragged=round(float(dragged), 6),
         action=[round(float(v), 6) for v in bundle.action_bounds.mean(axis=1)],
         drag_step=float(bundle.drag_step),
         stroke=2 * float(bundle.drag_step),
@@ -83,8 +93,16 @@ def depth_map_matcher(example: list[list[float]]) -> Any:
     return match.like([match.like(row, min=w, max=w) for row in example], min=h, max=h)
 
 
+def arm_matchers(ex: Examples) -> dict[str, Any]:
+    """The arm's state as the dig loop sends it: any numbers (the trial's penetration depth and
+    the length dragged so far vary), the example values those of a training point."""
+    return {"penetration_depth": match.number(ex.depth),
+            "dragged_length": match.number(ex.dragged)}
+
+
 def _soil_body(ex: Examples, model: str | None, **fields: Any) -> dict[str, Any]:
-    body: dict[str, Any] = {"depth_map": depth_map_matcher(ex.depth_map), **fields}
+    body: dict[str, Any] = {"depth_map": depth_map_matcher(ex.depth_map), **arm_matchers(ex),
+                            **fields}
     if model is not None:
         body["model"] = model
     return body
@@ -287,6 +305,29 @@ def test_edge_pact_sends_depth_maps_of_the_bundle_shape(
         soil = content["fill"][0] if "fill" in content else content
         assert "soil_state" not in soil
         assert np.asarray(soil["depth_map"]).shape == contract_bundle.depth_map_shape
+
+
+def test_edge_pact_sends_the_arm_state_with_every_fill_request(
+    consumer: tuple[Path, ConsumerRun], contract_bundle: ControllerBundle
+):
+    """The bundle's fill model reads the arm's state, so the service refuses (422) a fill,
+    scoop or decision request without ``penetration_depth`` and ``dragged_length``."""
+    path, _ = consumer
+    assert contract_bundle.fill_inputs == "proprio"
+    pact = json.loads(path.read_text())
+    lacking = []
+    for i in pact["interactions"]:
+        if i["request"]["method"] != "POST":
+            continue
+        content = i["request"]["body"]["content"]
+        for item in content.get("fill", [content]):
+            missing = [k for k in ("penetration_depth", "dragged_length") if k not in item]
+            if missing:
+                lacking.append((i["request"]["path"], missing))
+            else:
+                assert all(isinstance(item[k], int | float) and item[k] >= 0
+                           for k in ("penetration_depth", "dragged_length")), item
+    assert lacking == [], f"requests of the edge client without the arm's state: {lacking}"
 
 
 def test_real_service_honours_edge_pact(consumer: tuple[Path, ConsumerRun],

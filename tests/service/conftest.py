@@ -27,6 +27,18 @@ def bundle(bundle_root: Path) -> ControllerBundle:
     return ControllerBundle.load(bundle_root / NAME / VERSION)
 
 
+@pytest.fixture(scope="session")
+def seed_bundle_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A bundle root whose NAME/VERSION was trained with ``fill_inputs="seed"`` (the fill model
+    reads the soil state and the action only) on the same trials (do not modify it)."""
+    return build_bundle_root(tmp_path_factory.getbasetemp() / "service-bundle", "seed")
+
+
+@pytest.fixture(scope="session")
+def seed_bundle(seed_bundle_root: Path) -> ControllerBundle:
+    return ControllerBundle.load(seed_bundle_root / NAME / VERSION)
+
+
 @pytest.fixture()
 def model_dir(tmp_path: Path, bundle_root: Path) -> Path:
     """A private copy of the bundle root that a test may change."""
@@ -39,5 +51,13 @@ def model_dir(tmp_path: Path, bundle_root: Path) -> Path:
 def client(bundle_root: Path) -> Iterator[TestClient]:
     """A client of an app serving the session's bundle root (auth off)."""
     settings = ServiceSettings(model_dir=bundle_root, load_in_background=False)
+    with TestClient(create_app(settings)) as test_client:
+        yield test_client
+
+
+@pytest.fixture(scope="module")
+def seed_client(seed_bundle_root: Path) -> Iterator[TestClient]:
+    """A client of an app serving the ``"seed"`` bundle root (auth off)."""
+    settings = ServiceSettings(model_dir=seed_bundle_root, load_in_background=False)
     with TestClient(create_app(settings)) as test_client:
         yield test_client

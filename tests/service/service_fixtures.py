@@ -14,8 +14,11 @@ import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
+
 from bucketfill.experiments import demo
 from bucketfill.models.bundle import seal_manifest
+from bucketfill.models.bundleset import ControllerBundle
 
 NAME = "excavator"
 VERSION = "v0001"
@@ -31,9 +34,15 @@ def collect_trials(out: Path, n_trials: int, seed: int) -> None:
     collect(out, trials=n_trials, seed=seed, progress=False)
 
 
-def build_bundle_root(base: Path) -> Path:
-    """A bundle root with one trained set ``NAME/VERSION`` under ``base`` (built once)."""
-    root = base / "bundles"
+def build_bundle_root(base: Path, fill_inputs: str = "proprio") -> Path:
+    """A bundle root with one trained set ``NAME/VERSION`` under ``base`` (built once).
+
+    ``fill_inputs`` is what the fill model reads: ``"proprio"`` (what ``bucketfill train`` trains
+    by default: the soil state, the arm's penetration depth and dragged length, and the action),
+    under ``base / "bundles"``; or the seed's ``"seed"`` (soil state and action only), under
+    ``base / "bundles-seed"``. Both are trained on the same simulator trials ``base / "trials"``.
+    """
+    root = base / ("bundles" if fill_inputs == "proprio" else f"bundles-{fill_inputs}")
     if (root / NAME / VERSION / "manifest.json").is_file():
         return root
     from bucketfill.models.training import TrainConfig, train_bundle_set
@@ -46,9 +55,28 @@ def build_bundle_root(base: Path) -> Path:
         root,
         name=NAME,
         version=VERSION,
-        config=TrainConfig(fill_points=FILL_POINTS, soil_points=SOIL_POINTS, seed=0),
+        config=TrainConfig(fill_points=FILL_POINTS, soil_points=SOIL_POINTS, seed=0,
+                           fill_inputs=fill_inputs),
     )
     return root
+
+
+def arm_state(bundle: ControllerBundle) -> dict[str, float]:
+    """The request fields ``penetration_depth`` and ``dragged_length`` (m) of the fill model's
+    middle training point, the row whose soil state the tests send; empty for a model that does
+    not read them (``fill_inputs`` ``"seed"``)."""
+    if not bundle.needs_proprio:
+        return {}
+    X = np.asarray(bundle.fill_model.train_X, dtype=float)
+    depth, dragged = X[len(X) // 2, bundle.n_soil:bundle.n_soil + 2]
+    return {"penetration_depth": float(depth), "dragged_length": float(dragged)}
+
+
+def bundle_arm(fields: dict[str, float]) -> dict[str, float]:
+    """The same arm state as keyword arguments of the bundle's calls (``depth``, ``dragged``)."""
+    if not fields:
+        return {}
+    return {"depth": fields["penetration_depth"], "dragged": fields["dragged_length"]}
 
 
 def free_port() -> int:

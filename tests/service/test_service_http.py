@@ -1,7 +1,10 @@
 """HTTP tests of the model service with a real bundle set trained on simulator data.
 
 Each answer is compared with the same ControllerBundle call made directly: the service must
-add no math of its own, only validation and shaping.
+add no math of its own, only validation and shaping. The bundle's fill model reads the arm's
+state (``fill_inputs`` ``"proprio"``), so every fill, scoop and decision request carries
+``penetration_depth`` and ``dragged_length`` (those of the training point whose soil state it
+sends), and the bundle is called with the same ``depth`` and ``dragged``.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
+from service_fixtures import arm_state, bundle_arm
 
 from bucketfill.core.geometry import scoop_trajectory
 from bucketfill.models.bundleset import ControllerBundle
@@ -24,6 +28,11 @@ def _soil(bundle: ControllerBundle) -> list[float]:
 
 def _mid_action(bundle: ControllerBundle) -> list[float]:
     return np.asarray(bundle.action_bounds).mean(axis=1).tolist()
+
+
+def _arm(bundle: ControllerBundle) -> dict[str, float]:
+    """``penetration_depth`` and ``dragged_length`` of the training point of :func:`_soil`."""
+    return arm_state(bundle)
 
 
 def sample_value(client: TestClient, metric: str, /, **labels: str) -> float:
@@ -44,9 +53,9 @@ def _post(client: TestClient, path: str, body: dict[str, Any]) -> dict[str, Any]
 
 # --------------------------------------------------------------------------- predict
 def test_predict_fill_equals_bundle_prediction(client: TestClient, bundle: ControllerBundle):
-    s, u = _soil(bundle), _mid_action(bundle)
-    data = _post(client, "/v1/predict", {"fill": [{"soil_state": s, "action": u}]})
-    ref = bundle.predict_fill(np.array([s]), np.array([u]))
+    s, u, arm = _soil(bundle), _mid_action(bundle), _arm(bundle)
+    data = _post(client, "/v1/predict", {"fill": [{"soil_state": s, "action": u, **arm}]})
+    ref = bundle.predict_fill(np.array([s]), np.array([u]), **bundle_arm(arm))
     got = data["fill"][0]
     assert got["mean"] == pytest.approx(float(ref.mean[0]), rel=1e-12)
     assert got["variance"] == pytest.approx(float(ref.var[0]), rel=1e-12)
@@ -58,9 +67,12 @@ def test_predict_fill_equals_bundle_prediction(client: TestClient, bundle: Contr
 def test_predict_interval_is_central_at_requested_probability(
     client: TestClient, bundle: ControllerBundle
 ):
-    body = {"fill": [{"soil_state": _soil(bundle), "action": _mid_action(bundle)}], "interval": 0.8}
+    arm = _arm(bundle)
+    body = {"fill": [{"soil_state": _soil(bundle), "action": _mid_action(bundle), **arm}],
+            "interval": 0.8}
     got = _post(client, "/v1/predict", body)["fill"][0]
-    pred = bundle.predict_fill(np.array([_soil(bundle)]), np.array([_mid_action(bundle)]))
+    pred = bundle.predict_fill(np.array([_soil(bundle)]), np.array([_mid_action(bundle)]),
+                               **bundle_arm(arm))
     lower, upper = pred.interval(0.8)
     assert got["interval"]["probability"] == 0.8
     assert got["interval"]["method"] == "gauss-hermite-mixture"
@@ -84,29 +96,31 @@ def test_predict_soil_equals_bundle_prediction(client: TestClient, bundle: Contr
 def test_predict_batches_keep_their_order(client: TestClient, bundle: ControllerBundle):
     bounds = np.asarray(bundle.action_bounds)
     U = [bounds[:, 0].tolist(), bounds.mean(axis=1).tolist(), bounds[:, 1].tolist()]
-    s = _soil(bundle)
-    data = _post(client, "/v1/predict", {"fill": [{"soil_state": s, "action": u} for u in U]})
-    ref = bundle.predict_fill(np.array([s] * 3), np.array(U))
+    s, arm = _soil(bundle), _arm(bundle)
+    data = _post(client, "/v1/predict",
+                 {"fill": [{"soil_state": s, "action": u, **arm} for u in U]})
+    ref = bundle.predict_fill(np.array([s] * 3), np.array(U), **bundle_arm(arm))
     assert [f["mean"] for f in data["fill"]] == pytest.approx(ref.mean.tolist(), rel=1e-12)
 
 
 def test_predict_encodes_depth_map_with_bundle_pca(client: TestClient, bundle: ControllerBundle):
     h, w = bundle.depth_map_shape
     depth_map = np.linspace(-0.05, 0.05, h * w).reshape(h, w)
-    u = _mid_action(bundle)
+    u, arm = _mid_action(bundle), _arm(bundle)
     by_map = _post(
-        client, "/v1/predict", {"fill": [{"depth_map": depth_map.tolist(), "action": u}]}
+        client, "/v1/predict", {"fill": [{"depth_map": depth_map.tolist(), "action": u, **arm}]}
     )["fill"][0]
     s = bundle.encode(depth_map[None])[0].tolist()
-    by_state = _post(client, "/v1/predict", {"fill": [{"soil_state": s, "action": u}]})["fill"][0]
+    by_state = _post(client, "/v1/predict",
+                     {"fill": [{"soil_state": s, "action": u, **arm}]})["fill"][0]
     assert by_map["mean"] == pytest.approx(by_state["mean"], rel=1e-10)
 
 
 # --------------------------------------------------------------------------- optimise
 def test_optimise_scoop_equals_bundle_optimum(client: TestClient, bundle: ControllerBundle):
-    s = _soil(bundle)
-    data = _post(client, "/v1/optimise-scoop", {"soil_state": s, "target_fill": 0.6})
-    ref = bundle.optimise_scoop(np.array([s]), 0.6)[0]
+    s, arm = _soil(bundle), _arm(bundle)
+    data = _post(client, "/v1/optimise-scoop", {"soil_state": s, **arm, "target_fill": 0.6})
+    ref = bundle.optimise_scoop(np.array([s]), 0.6, **bundle_arm(arm))[0]
     # iterative optimiser: agreement to its resolution (see the decide-transition test)
     assert data["action"] == pytest.approx(ref.action.tolist(), abs=1e-5)
     assert data["cost"] == pytest.approx(ref.cost, rel=1e-5, abs=1e-9)
@@ -117,7 +131,8 @@ def test_optimise_scoop_equals_bundle_optimum(client: TestClient, bundle: Contro
 def test_optimise_scoop_stays_inside_tighter_bounds(client: TestClient, bundle: ControllerBundle):
     b = np.asarray(bundle.action_bounds, dtype=float)
     tight = np.column_stack([b[:, 0], b[:, 0] + 0.25 * (b[:, 1] - b[:, 0])])
-    body = {"soil_state": _soil(bundle), "target_fill": 0.9, "bounds": tight.tolist()}
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.9,
+            "bounds": tight.tolist()}
     action = np.array(_post(client, "/v1/optimise-scoop", body)["action"])
     assert np.all(action >= tight[:, 0] - 1e-9) and np.all(action <= tight[:, 1] + 1e-9)
 
@@ -127,6 +142,7 @@ def test_optimise_scoop_samples_the_trajectory_of_its_action(
 ):
     body = {
         "soil_state": _soil(bundle),
+        **_arm(bundle),
         "target_fill": 0.6,
         "trajectory": {"n_points": 7, "start": [0.1, 0.2], "theta_start": 0.1, "theta_end": 1.3},
     }
@@ -140,7 +156,8 @@ def test_optimise_scoop_samples_the_trajectory_of_its_action(
 def test_optimise_scoop_trajectory_defaults_to_model_scoop_angles(
     client: TestClient, bundle: ControllerBundle
 ):
-    body = {"soil_state": _soil(bundle), "target_fill": 0.6, "trajectory": {"n_points": 4}}
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.6,
+            "trajectory": {"n_points": 4}}
     data = _post(client, "/v1/optimise-scoop", body)
     theta_end = bundle.manifest["world"]["world"]["theta_end"]
     assert data["trajectory"]["theta"] == pytest.approx(np.linspace(0.0, theta_end, 4).tolist())
@@ -150,17 +167,19 @@ def test_optimise_scoop_trajectory_defaults_to_model_scoop_angles(
 def test_optimise_scoop_without_trajectory_request_has_none(
     client: TestClient, bundle: ControllerBundle
 ):
-    data = _post(client, "/v1/optimise-scoop", {"soil_state": _soil(bundle), "target_fill": 0.6})
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.6}
+    data = _post(client, "/v1/optimise-scoop", body)
     assert data["trajectory"] is None
 
 
 # --------------------------------------------------------------------------- decide
 def test_decide_transition_equals_bundle_decision(client: TestClient, bundle: ControllerBundle):
-    s = _soil(bundle)
+    s, arm = _soil(bundle), _arm(bundle)
     stroke = 3 * bundle.drag_step
-    body = {"soil_state": s, "target_fill": 0.7, "remaining_stroke": stroke, "samples": 16}
+    body = {"soil_state": s, **arm, "target_fill": 0.7, "remaining_stroke": stroke,
+            "samples": 16}
     data = _post(client, "/v1/decide-transition", body)
-    ref = bundle.decide_transition(np.array(s), 0.7, stroke, k=16)
+    ref = bundle.decide_transition(np.array(s), 0.7, stroke, k=16, **bundle_arm(arm))
     # the costs come out of an iterative optimiser whose path depends on rounding (thread
     # count, summation order), so they agree to the optimiser's resolution, not to the last bit
     opt = {"rel": 1e-5, "abs": 1e-9}
@@ -182,9 +201,10 @@ def test_decide_transition_equals_bundle_decision(client: TestClient, bundle: Co
 def test_decide_transition_names_drag_step_only_when_dragging(
     client: TestClient, bundle: ControllerBundle
 ):
-    s = _soil(bundle)
+    s, arm = _soil(bundle), _arm(bundle)
     for stroke in (0.0, 3 * bundle.drag_step):
-        body = {"soil_state": s, "target_fill": 0.7, "remaining_stroke": stroke, "samples": 8}
+        body = {"soil_state": s, **arm, "target_fill": 0.7, "remaining_stroke": stroke,
+                "samples": 8}
         data = _post(client, "/v1/decide-transition", body)
         if data["decision"] == "drag":
             assert data["drag"] == {"step": pytest.approx(bundle.drag_step)}
@@ -193,7 +213,8 @@ def test_decide_transition_names_drag_step_only_when_dragging(
 
 
 def test_decide_transition_without_stroke_left_scoops(client: TestClient, bundle: ControllerBundle):
-    body = {"soil_state": _soil(bundle), "target_fill": 0.7, "remaining_stroke": 0.0}
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.7,
+            "remaining_stroke": 0.0}
     data = _post(client, "/v1/decide-transition", body)
     assert (data["decision"], data["drag_options"]) == ("scoop", [])
 
@@ -207,6 +228,7 @@ def test_models_list_names_inputs_bounds_and_metrics(client: TestClient, bundle:
     assert info["soil_names"] == bundle.soil_names
     np.testing.assert_allclose(info["action_bounds"], np.asarray(bundle.action_bounds))
     assert info["depth_map_shape"] == list(bundle.depth_map_shape)
+    assert info["fill_inputs"] == "proprio"
     assert info["metrics"]["fill"]["nmse"] == pytest.approx(bundle.metrics["fill"]["nmse"])
     assert info["versions"] == [{"version": bundle.version, "status": "active", "error": None}]
 
@@ -215,6 +237,7 @@ def test_model_info_by_name(client: TestClient, bundle: ControllerBundle):
     response = client.get(f"/v1/models/{bundle.name}")
     assert response.status_code == 200
     assert response.json()["drag_step"] == pytest.approx(bundle.drag_step)
+    assert (response.json()["fill_inputs"], bundle.fill_inputs) == ("proprio", "proprio")
 
 
 def test_model_info_carries_the_request_limits_of_the_settings(client: TestClient,
@@ -234,7 +257,7 @@ def test_unknown_model_name_in_path_is_404(client: TestClient):
 
 
 def test_unknown_model_name_in_body_is_404(client: TestClient, bundle: ControllerBundle):
-    body = {"model": "other", "soil_state": _soil(bundle), "target_fill": 0.5}
+    body = {"model": "other", "soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.5}
     response = client.post("/v1/optimise-scoop", json=body)
     assert response.status_code == 404
     assert response.json()["error"] == {
@@ -245,7 +268,8 @@ def test_unknown_model_name_in_body_is_404(client: TestClient, bundle: Controlle
 
 
 def test_named_model_is_used(client: TestClient, bundle: ControllerBundle):
-    body = {"model": bundle.name, "soil_state": _soil(bundle), "target_fill": 0.5}
+    body = {"model": bundle.name, "soil_state": _soil(bundle), **_arm(bundle),
+            "target_fill": 0.5}
     data = _post(client, "/v1/optimise-scoop", body)
     assert data["model"] == {"name": bundle.name, "version": bundle.version}
 
@@ -254,8 +278,10 @@ def test_named_model_is_used(client: TestClient, bundle: ControllerBundle):
     ("path", "body"),
     [
         ("/v1/predict", {"soil": [{"soil_state": "S", "drag_length": 0.1}]}),
-        ("/v1/optimise-scoop", {"soil_state": "S", "target_fill": 0.5}),
-        ("/v1/decide-transition", {"soil_state": "S", "target_fill": 0.5, "remaining_stroke": 0}),
+        ("/v1/predict", {"fill": [{"soil_state": "S", "action": "U", "arm": "A"}]}),
+        ("/v1/optimise-scoop", {"soil_state": "S", "arm": "A", "target_fill": 0.5}),
+        ("/v1/decide-transition",
+         {"soil_state": "S", "arm": "A", "target_fill": 0.5, "remaining_stroke": 0}),
     ],
 )
 def test_every_model_answer_names_model_and_version(
@@ -264,8 +290,11 @@ def test_every_model_answer_names_model_and_version(
     def fill(value: Any) -> Any:
         if value == "S":
             return _soil(bundle)
-        if isinstance(value, dict):
-            return {k: fill(v) for k, v in value.items()}
+        if value == "U":
+            return _mid_action(bundle)
+        if isinstance(value, dict):  # "arm": "A" stands for the arm-state fields
+            out = {k: fill(v) for k, v in value.items() if k != "arm"}
+            return {**out, **_arm(bundle)} if value.get("arm") == "A" else out
         if isinstance(value, list):
             return [fill(v) for v in value]
         return value
@@ -280,7 +309,8 @@ def test_every_model_answer_names_model_and_version(
 def test_model_headers_are_on_validation_errors_after_model_is_known(
     client: TestClient, bundle: ControllerBundle
 ):
-    response = client.post("/v1/optimise-scoop", json={"soil_state": [0.0] * 9, "target_fill": 0.5})
+    body = {"soil_state": [0.0] * 9, **_arm(bundle), "target_fill": 0.5}
+    response = client.post("/v1/optimise-scoop", json=body)
     assert response.status_code == 422
     assert response.headers["X-Model-Version"] == bundle.version
 
@@ -296,7 +326,8 @@ def _error(client: TestClient, path: str, body: dict[str, Any]) -> dict[str, Any
 def test_soil_state_of_wrong_length_is_422(client: TestClient, bundle: ControllerBundle):
     n_s = len(bundle.soil_names)
     error = _error(
-        client, "/v1/optimise-scoop", {"soil_state": [0.0] * (n_s + 1), "target_fill": 0.5}
+        client, "/v1/optimise-scoop",
+        {"soil_state": [0.0] * (n_s + 1), **_arm(bundle), "target_fill": 0.5},
     )
     assert error["field"] == "soil_state"
     assert f"must have {n_s} entries" in error["message"]
@@ -304,7 +335,8 @@ def test_soil_state_of_wrong_length_is_422(client: TestClient, bundle: Controlle
 
 def test_depth_map_of_wrong_size_is_422(client: TestClient, bundle: ControllerBundle):
     h, w = bundle.depth_map_shape
-    body = {"fill": [{"depth_map": [[0.0] * (w + 1)] * h, "action": _mid_action(bundle)}]}
+    body = {"fill": [{"depth_map": [[0.0] * (w + 1)] * h, "action": _mid_action(bundle),
+                      **_arm(bundle)}]}
     error = _error(client, "/v1/predict", body)
     assert error["field"] == "fill.0.depth_map"
     assert f"must be {h}×{w}" in error["message"]
@@ -313,37 +345,40 @@ def test_depth_map_of_wrong_size_is_422(client: TestClient, bundle: ControllerBu
 def test_action_outside_model_bounds_is_422(client: TestClient, bundle: ControllerBundle):
     u = _mid_action(bundle)
     u[1] = float(np.asarray(bundle.action_bounds)[1, 1]) + 0.01
-    ok = {"soil_state": _soil(bundle), "action": _mid_action(bundle)}
-    bad = {"soil_state": _soil(bundle), "action": u}
+    ok = {"soil_state": _soil(bundle), "action": _mid_action(bundle), **_arm(bundle)}
+    bad = {"soil_state": _soil(bundle), "action": u, **_arm(bundle)}
     error = _error(client, "/v1/predict", {"fill": [ok, bad]})
     assert error["field"] == "fill.1.action.1"
     assert "outside" in error["message"]
 
 
 def test_action_of_two_components_is_422(client: TestClient, bundle: ControllerBundle):
-    body = {"fill": [{"soil_state": _soil(bundle), "action": [0.0, 0.0]}]}
+    body = {"fill": [{"soil_state": _soil(bundle), "action": [0.0, 0.0], **_arm(bundle)}]}
     assert _error(client, "/v1/predict", body)["field"] == "fill.0.action"
 
 
 def test_bounds_wider_than_model_are_422(client: TestClient, bundle: ControllerBundle):
     wide = (np.asarray(bundle.action_bounds) + np.array([-1.0, 1.0])).tolist()
-    body = {"soil_state": _soil(bundle), "target_fill": 0.5, "bounds": wide}
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.5, "bounds": wide}
     assert _error(client, "/v1/optimise-scoop", body)["field"] == "bounds"
 
 
 def test_too_many_samples_is_422(client: TestClient, bundle: ControllerBundle):
-    body = {"soil_state": _soil(bundle), "target_fill": 0.5, "remaining_stroke": 0.1}
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.5,
+            "remaining_stroke": 0.1}
     error = _error(client, "/v1/decide-transition", {**body, "samples": 10_000})
     assert error["field"] == "samples"
 
 
 def test_fractional_samples_is_422(client: TestClient, bundle: ControllerBundle):
-    body = {"soil_state": _soil(bundle), "target_fill": 0.5, "remaining_stroke": 0.1}
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.5,
+            "remaining_stroke": 0.1}
     assert _error(client, "/v1/decide-transition", {**body, "samples": 2.5})["field"] == "samples"
 
 
 def test_stroke_with_too_many_drag_options_is_422(client: TestClient, bundle: ControllerBundle):
-    body = {"soil_state": _soil(bundle), "target_fill": 0.5, "remaining_stroke": 1e300}
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.5,
+            "remaining_stroke": 1e300}
     assert _error(client, "/v1/decide-transition", body)["field"] == "remaining_stroke"
 
 
@@ -362,6 +397,7 @@ def test_negative_drag_length_is_422(client: TestClient, bundle: ControllerBundl
 def test_trajectory_over_point_limit_is_422(client: TestClient, bundle: ControllerBundle):
     body = {
         "soil_state": _soil(bundle),
+        **_arm(bundle),
         "target_fill": 0.5,
         "trajectory": {"n_points": 10**6, "theta_start": 0.0, "theta_end": 1.0},
     }
@@ -370,7 +406,8 @@ def test_trajectory_over_point_limit_is_422(client: TestClient, bundle: Controll
 
 # --------------------------------------------------------------------------- metrics / OpenAPI
 def test_metrics_count_decisions_by_outcome(client: TestClient, bundle: ControllerBundle):
-    body = {"soil_state": _soil(bundle), "target_fill": 0.7, "remaining_stroke": 0.0}
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.7,
+            "remaining_stroke": 0.0}
     name = "bucketfill_decisions_total"
     before = sample_value(client, name, model=bundle.name, outcome="scoop")
     _post(client, "/v1/decide-transition", body)
@@ -385,7 +422,8 @@ def test_metrics_report_active_model_info(client: TestClient, bundle: Controller
 def test_metrics_count_optimiser_results(client: TestClient, bundle: ControllerBundle):
     name = "bucketfill_optimiser_results_total"
     labels = {"model": bundle.name, "endpoint": "optimise-scoop"}
-    data = _post(client, "/v1/optimise-scoop", {"soil_state": _soil(bundle), "target_fill": 0.5})
+    body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.5}
+    data = _post(client, "/v1/optimise-scoop", body)
     assert sample_value(client, name, **labels, status=data["status"]) >= 1.0
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from service_fixtures import add_version, break_version
+from service_fixtures import add_version, arm_state, break_version
 
 from bucketfill.models.bundle import seal_manifest
 from bucketfill.models.bundleset import ControllerBundle
@@ -26,7 +26,8 @@ def _client(model_dir: Path, **settings: object) -> TestClient:
 def _predict(client: TestClient, bundle: ControllerBundle) -> dict:
     s = [0.0] * len(bundle.soil_names)
     u = np.asarray(bundle.action_bounds).mean(axis=1).tolist()
-    response = client.post("/v1/predict", json={"fill": [{"soil_state": s, "action": u}]})
+    item = {"soil_state": s, "action": u, **arm_state(bundle)}
+    response = client.post("/v1/predict", json={"fill": [item]})
     assert response.status_code == 200, response.text
     return response.json()
 
@@ -150,7 +151,8 @@ def test_auth_on_refuses_reload_without_token(model_dir: Path, bundle: Controlle
 
 def test_request_over_time_limit_gets_503_timeout(model_dir: Path, bundle: ControllerBundle):
     with _client(model_dir, request_timeout_s=1e-9) as client:
-        body = {"soil_state": [0.0] * len(bundle.soil_names), "target_fill": 0.5}
+        body = {"soil_state": [0.0] * len(bundle.soil_names), **arm_state(bundle),
+                "target_fill": 0.5}
         response = client.post("/v1/optimise-scoop", json=body)
         assert response.status_code == 503
         assert response.json()["error"]["code"] == "timeout"
