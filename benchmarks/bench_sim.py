@@ -17,8 +17,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from bucketfill.client.perception import depth_map
 from bucketfill.core.geometry import DepthMapSpec
+from bucketfill.core.perception import depth_map
 from bucketfill.core.trials import trial_seed
 from bucketfill.sim.collector import CollectSettings, run_trial
 from bucketfill.sim.params import WorldParams

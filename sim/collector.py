@@ -3,7 +3,7 @@
 A trial (as in the seed's data collection, uniform random actions): a fresh world, tare the
 wrist sensor with the empty bucket in the air, penetrate to a random depth, drag a random number
 of steps of ``drag_step`` (a depth map after penetration and after every step, through
-``client.perception``), scoop with a random action from the box, weigh with the F/T sensor.
+``core.perception``), scoop with a random action from the box, weigh with the F/T sensor.
 Trial ``i`` of a collection seeded ``S`` is fully determined by ``trial_seed(S, i)``.
 """
 
@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from bucketfill.client.perception import depth_map
 from bucketfill.core.errors import InputError
 from bucketfill.core.geometry import DepthMapSpec
+from bucketfill.core.perception import depth_map
 from bucketfill.core.trials import TrialRecord, TrialWriter, make_manifest, trial_seed
 from bucketfill.sim.params import WorldParams
 from bucketfill.sim.world import World

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from bucketfill.client.perception import depth_map
 from bucketfill.core.errors import InputError
 from bucketfill.core.geometry import BucketPose, DepthMapSpec
+from bucketfill.core.perception import depth_map
 from bucketfill.sim.world import World
 
 SPEC = DepthMapSpec()

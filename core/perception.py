@@ -6,7 +6,8 @@ and in front of the bucket); project orthographically onto its (x, y) grid keepi
 point per cell (the surface seen from above); fill the cells no point fell in with OpenCV
 inpainting (Navier-Stokes: OpenCV 5.1's Telea variant corrupts float images, checked). The
 value of a cell is the surface height relative to the bucket centre (m, up positive). Nothing
-here knows the simulator: the same code serves a RealSense cloud.
+here knows the simulator: the same code serves a RealSense cloud (the edge client) and the
+simulated camera (data collection in :mod:`bucketfill.sim`).
 """
 
 from __future__ import annotations
