@@ -85,7 +85,7 @@ class _Devices:
 
     def __init__(self, robot_name: str, camera_name: str, seed: int, robot_host: str | None,
                  replay: str | None) -> None:
-        from bucketfill.client.devices import make_camera, make_robot
+        from bucketfill.core.devices import make_camera, make_robot
 
         _backend("robot", robot_name, ROBOTS)
         _backend("camera", camera_name, CAMERAS)
@@ -94,13 +94,13 @@ class _Devices:
                              "world): use --robot sim --camera sim", field="camera")
         self.rig: Any = None
         if robot_name == "sim":
-            from bucketfill.client.backends.sim import SimRig
             from bucketfill.client.loop import RigSpec
 
-            self.rig = SimRig(seed=seed)
-            self.spec = RigSpec.from_world_params(self.rig.params)
-            self.robot = make_robot("sim", rig=self.rig)
+            # one simulated world for both: the sim robot builds it, the sim camera shares it
+            self.robot = make_robot("sim", seed=seed)
+            self.rig = self.robot.rig  # type: ignore[attr-defined]
             self.camera = make_camera("sim", rig=self.rig)
+            self.spec = RigSpec.from_world_params(self.rig.params)
         else:
             from bucketfill.client.loop import RigSpec
             from bucketfill.sim.params import WorldParams

@@ -46,9 +46,9 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from bucketfill.client.devices import Camera, Robot, check_pose
 from bucketfill.client.service_client import ServiceClient, ServiceUnavailable
 from bucketfill.client.store import TrialStore
+from bucketfill.core.devices import Camera, Robot, check_pose
 from bucketfill.core.errors import BucketfillError, InputError, ServiceError
 from bucketfill.core.geometry import BucketGeometry, BucketPose, DepthMapSpec, scoop_trajectory
 from bucketfill.core.perception import depth_map

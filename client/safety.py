@@ -1,6 +1,6 @@
 """Pure workspace clamps applied between planning and sending (no I/O, no SDK).
 
-A robot backend plans in the dig plane (:class:`~bucketfill.client.devices.BucketPose`), passes
+A robot backend plans in the dig plane (:class:`~bucketfill.core.devices.BucketPose`), passes
 every target through :func:`clamp_pose` / :func:`clamp_path`, and only then converts and sends.
 The clamp never moves a target *out* of the box; it reports which samples it changed so the caller
 can log them. :func:`check_speed` refuses (rather than silently retimes) a path whose samples are

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from bucketfill.client.backends.replay import record
-from bucketfill.client.backends.sim import SimDepthCamera, SimRig
+from bucketfill.sim.devices import SimDepthCamera, SimRig
 
 
 def start_pose(rig: SimRig) -> tuple[float, float, float]:

@@ -259,7 +259,6 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     bundle sets to use instead of training (then ``data`` defaults to their training data);
     ``trained``: already loaded bundle sets by kind (used by ``experiment all``).
     """
-    from bucketfill.client.backends.sim import SimDepthCamera, SimRig, SimRobot
     from bucketfill.client.loop import (
         Controller,
         DigLoop,
@@ -269,6 +268,7 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
         make_plans,
     )
     from bucketfill.client.store import TrialStore
+    from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
 
     s = settings
     out = Path(out)

@@ -196,7 +196,6 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
              echo: Any = print) -> DemoResult:
     """Collect, train, serve, run both controllers, and return the results (see the module
     docstring). ``echo`` receives the progress lines."""
-    from bucketfill.client.backends.sim import SimDepthCamera, SimRig, SimRobot
     from bucketfill.client.loop import (
         DigLoop,
         HeuristicController,
@@ -211,6 +210,7 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
     from bucketfill.experiments.controllers import RecordingController
     from bucketfill.models.training import TrainConfig, train_bundle_set
     from bucketfill.sim.collector import CollectSettings, collect
+    from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
 
     s = settings
     workdir.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from bucketfill.client.devices import (
+from bucketfill.core.devices import (
     Camera,
     CameraIntrinsics,
     Capture,

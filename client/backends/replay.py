@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from bucketfill.client.devices import (
+from bucketfill.core.devices import (
     Camera,
     CameraIntrinsics,
     Capture,

@@ -43,7 +43,8 @@ from typing import Any, Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bucketfill.client.devices import (
+from bucketfill.client.safety import Workspace, check_speed, clamp_path, clamp_pose
+from bucketfill.core.devices import (
     Robot,
     ScoopReport,
     check_distance,
@@ -51,7 +52,6 @@ from bucketfill.client.devices import (
     check_trajectory,
     register_robot,
 )
-from bucketfill.client.safety import Workspace, check_speed, clamp_path, clamp_pose
 from bucketfill.core.errors import DeviceError, InputError
 from bucketfill.core.geometry import BucketPose, ScoopTrajectory
 

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from bucketfill.client import devices
-from bucketfill.client.devices import (
+from bucketfill.core import devices
+from bucketfill.core.devices import (
     BucketPose,
     Camera,
     CameraIntrinsics,
@@ -46,7 +46,7 @@ def test_unknown_configuration_key_raises_input_error() -> None:
 def test_builtin_backends_are_registered_and_built_without_importing_sdks() -> None:
     code = (
         "import sys\n"
-        "from bucketfill.client.devices import available_cameras, available_robots, "
+        "from bucketfill.core.devices import available_cameras, available_robots, "
         "make_camera, make_robot\n"
         "assert {'realsense', 'replay'} <= set(available_cameras()), available_cameras()\n"
         "assert 'ur10e' in available_robots()\n"
@@ -125,3 +125,24 @@ def test_transform_points_applies_rotation_then_translation() -> None:
     t[:3, 3] = [1.0, 2.0, 3.0]
     out = transform_points(np.array([[1.0, 0.0, 0.0]]), t)
     np.testing.assert_allclose(out, [[1.0, 3.0, 3.0]])
+
+
+def test_backends_are_declared_as_entry_points_naming_their_modules() -> None:
+    assert devices.backend_modules() == {
+        "realsense": "bucketfill.client.backends.realsense",
+        "replay": "bucketfill.client.backends.replay",
+        "sim": "bucketfill.sim.devices",
+        "ur10e": "bucketfill.client.backends.ur10e",
+    }
+
+
+def test_building_a_backend_imports_only_its_own_module() -> None:
+    code = (
+        "import sys\n"
+        "from bucketfill.core.devices import make_robot\n"
+        "make_robot('ur10e', host='127.0.0.1')\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('bucketfill.client.backends.', "
+        "'bucketfill.sim'))))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "['bucketfill.client.backends.ur10e']"

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bucketfill.client.backends import sim as sim_backend
 from bucketfill.client.cli import main
 from bucketfill.client.store import TrialStore
 from bucketfill.core.trials import TrialDataset
+from bucketfill.sim import devices as sim_backend
 
 
 def _closed_port() -> int:

@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bucketfill.client.backends.sim import SimDepthCamera, SimRig, SimRobot
 from bucketfill.client.loop import (
     Decision,
     DigLoop,
@@ -33,6 +32,7 @@ from bucketfill.client.service_client import ServiceClient, ServiceClientSetting
 from bucketfill.client.store import TrialStore
 from bucketfill.core.errors import DeviceError, InputError
 from bucketfill.core.trials import TrialDataset
+from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
 
 
 class Rig:

@@ -15,7 +15,7 @@ import pytest
 
 from bucketfill.client.backends.realsense import RealSenseCamera, SoftwareSource
 from bucketfill.client.backends.replay import ReplayCamera, record, save_recording
-from bucketfill.client.devices import CameraIntrinsics, make_camera
+from bucketfill.core.devices import CameraIntrinsics, make_camera
 from bucketfill.core.errors import DeviceError, InputError
 
 Rig = tuple[RealSenseCamera, SoftwareSource]

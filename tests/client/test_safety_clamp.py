@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bucketfill.client.devices import BucketPose
 from bucketfill.client.safety import Workspace, check_speed, clamp_path, clamp_pose
+from bucketfill.core.devices import BucketPose
 from bucketfill.core.errors import InputError
 
 WS = Workspace(x_min=0.0, x_max=1.0, z_min=-0.2, z_max=0.5, theta_min=-0.5, theta_max=2.0)

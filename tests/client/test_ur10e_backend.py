@@ -20,9 +20,9 @@ from scipy.spatial.transform import Rotation
 from ur_emulator import EmulatorConfig, EmulatorHandle
 
 from bucketfill.client.backends.ur10e import DigPlaneFrame, UR10eRobot, UR10eSettings
-from bucketfill.client.devices import BucketPose, make_robot
 from bucketfill.client.safety import Workspace
 from bucketfill.client.store import TrialStore
+from bucketfill.core.devices import BucketPose, make_robot
 from bucketfill.core.errors import DeviceError, InputError
 from bucketfill.core.geometry import parabola_coefficients, scoop_trajectory
 

@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bucketfill.client.backends.sim import SimDepthCamera, SimRig, SimRobot
 from bucketfill.client.cli import main as edge_main
 from bucketfill.client.loop import (
     DigLoop,
@@ -34,6 +33,7 @@ from bucketfill.client.loop import (
 from bucketfill.client.service_client import ServiceClient, ServiceClientSettings
 from bucketfill.client.store import TrialStore
 from bucketfill.experiments.demo import serve
+from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
 
 pytestmark = pytest.mark.slow
 
@@ -227,7 +227,7 @@ def test_demo_runs_end_to_end_at_a_small_size(tmp_path: Path) -> None:
 def test_an_unreachable_ur10e_is_one_line_after_the_service_probe(
         service_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from bucketfill.client.backends.replay import save_recording
-    from bucketfill.client.devices import CameraIntrinsics
+    from bucketfill.core.devices import CameraIntrinsics
 
     rec = save_recording(tmp_path / "frames.npz", np.full((4, 6), 0.8, dtype=np.float32),
                          CameraIntrinsics(6, 4, 5.0, 5.0, 2.5, 1.5), np.eye(4))

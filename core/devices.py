@@ -1,10 +1,13 @@
-"""Device interfaces of the edge client and the registry of their backends.
+"""Device interfaces and the registry of their backends, shared by the edge client and the
+simulator.
 
 Layering as in LeRobot: an abstract device (``connect``/``disconnect``, context manager, features
-readable while disconnected), one module per backend under :mod:`bucketfill.client.backends`, and
-pure safety clamps (:mod:`bucketfill.client.safety`) between planning and sending. Hardware SDKs
-(``ur_rtde``, ``pyrealsense2``) are imported only inside their backend modules, lazily, so this
-module and everything that uses it run without them.
+readable while disconnected), one module per backend, and pure safety clamps
+(:mod:`bucketfill.client.safety`) between planning and sending. The real backends live in
+:mod:`bucketfill.client.backends`, the simulated ones with the simulator
+(:mod:`bucketfill.sim.devices`); nobody imports a backend module by hand: a backend is found by
+its name. Hardware SDKs (``ur_rtde``, ``pyrealsense2``) are imported only inside their backend
+modules, lazily, so this module and everything that uses it run without them.
 
 Frames and units (metres, radians, kilograms, seconds):
 
@@ -15,18 +18,23 @@ Frames and units (metres, radians, kilograms, seconds):
   bucket centre and its rotation, ``theta`` positive when the opening turns upward (the curl of
   a scoop).
 
-Backends register themselves by name with :func:`register_camera` / :func:`register_robot`;
-:func:`make_camera` / :func:`make_robot` build one from a name and keyword configuration.
+Backends register themselves by name with :func:`register_camera` / :func:`register_robot` when
+their module is imported; :func:`make_camera` / :func:`make_robot` build one from a name and
+keyword configuration. The modules that hold backends are declared as Python entry points of the
+group :data:`ENTRY_POINT_GROUP` (``[project.entry-points."bucketfill.backends"]`` in
+``pyproject.toml``; entry name = backend name, value = module); the registry imports the module of
+a name the first time that name is asked for, and all of them when the known names are listed.
 """
 
 from __future__ import annotations
 
-import importlib
+import functools
 import inspect
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from importlib import metadata
 from types import TracebackType
 from typing import Any, ClassVar, TypeVar
 
@@ -266,31 +274,56 @@ def check_distance(value: float, field: str) -> float:
 _CAMERAS: dict[str, type[Camera]] = {}
 _ROBOTS: dict[str, type[Robot]] = {}
 
-#: Backend modules imported on first use of the registry (they register themselves on import;
-#: importing one never imports a hardware SDK). A module not installed yet is skipped.
-BUILTIN_BACKENDS: tuple[str, ...] = (
-    "bucketfill.client.backends.ur10e",
-    "bucketfill.client.backends.realsense",
-    "bucketfill.client.backends.replay",
-    "bucketfill.client.backends.sim",
-)
-_loaded = False
+#: The entry-point group that names the backend modules (they register themselves on import;
+#: importing one never imports a hardware SDK).
+ENTRY_POINT_GROUP = "bucketfill.backends"
+_imported: set[str] = set()
+_all_loaded = False
 
 _C = TypeVar("_C", bound=type[Camera])
 _R = TypeVar("_R", bound=type[Robot])
 
 
-def _load_builtins() -> None:
-    global _loaded
-    if _loaded:
+@functools.cache
+def _entry_points() -> dict[str, metadata.EntryPoint]:
+    """Backend name -> its entry point, over every installed distribution's metadata (so that a
+    stale copy of a distribution's metadata earlier on the path, such as an old ``*.egg-info``
+    in a source tree, does not hide the installed one's); the first of a name wins."""
+    found: dict[str, metadata.EntryPoint] = {}
+    for dist in metadata.distributions():
+        for ep in dist.entry_points:
+            if ep.group == ENTRY_POINT_GROUP:
+                found.setdefault(ep.name, ep)
+    return found
+
+
+def backend_modules() -> dict[str, str]:
+    """Backend name -> the module that registers it, from the installed entry points."""
+    return {name: ep.value for name, ep in sorted(_entry_points().items())}
+
+
+def _import_backend(name: str) -> None:
+    """Import the module of backend ``name`` (once); a module that is not installed is skipped."""
+    if name in _imported:
         return
-    _loaded = True
-    for module in BUILTIN_BACKENDS:
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as err:
-            if err.name != module:
-                raise
+    _imported.add(name)
+    ep = _entry_points().get(name)
+    if ep is None:
+        return
+    try:
+        ep.load()
+    except ModuleNotFoundError as err:
+        if err.name != ep.value:
+            raise
+
+
+def _load_all() -> None:
+    global _all_loaded
+    if _all_loaded:
+        return
+    _all_loaded = True
+    for name in backend_modules():
+        _import_backend(name)
 
 
 def _register(table: dict[str, Any], base: type, kind: str, name: str, cls: Any) -> None:
@@ -324,20 +357,25 @@ def register_robot(name: str) -> Callable[[_R], _R]:
 
 def available_cameras() -> list[str]:
     """Names of the registered camera backends, sorted."""
-    _load_builtins()
+    _load_all()
     return sorted(_CAMERAS)
 
 
 def available_robots() -> list[str]:
     """Names of the registered robot backends, sorted."""
-    _load_builtins()
+    _load_all()
     return sorted(_ROBOTS)
 
 
 def _build(kind: str, table: dict[str, type[Any]], name: str, cfg: dict[str, Any]) -> Any:
+    if isinstance(name, str) and name not in table:
+        _import_backend(name)
     if not isinstance(name, str) or name not in table:
+        _load_all()
         known = ", ".join(sorted(table)) or "none"
-        raise InputError(f"unknown {kind} backend {name!r} (known: {known})", field=kind)
+        hint = "" if backend_modules() else (
+            f"; no {ENTRY_POINT_GROUP!r} entry points are installed: reinstall bucketfill")
+        raise InputError(f"unknown {kind} backend {name!r} (known: {known}){hint}", field=kind)
     cls = table[name]
     try:
         inspect.signature(cls).bind(**cfg)
@@ -351,7 +389,6 @@ def make_camera(name: str, **cfg: Any) -> Camera:
 
     Raises :class:`InputError` for an unknown name (listing the known ones) or bad configuration.
     """
-    _load_builtins()
     camera: Camera = _build("camera", _CAMERAS, name, cfg)
     return camera
 
@@ -361,6 +398,5 @@ def make_robot(name: str, **cfg: Any) -> Robot:
 
     Raises :class:`InputError` for an unknown name (listing the known ones) or bad configuration.
     """
-    _load_builtins()
     robot: Robot = _build("robot", _ROBOTS, name, cfg)
     return robot

@@ -1,5 +1,9 @@
 """The ``sim`` camera and robot backends: the simulated rig of :mod:`bucketfill.sim`.
 
+They implement the device interfaces of :mod:`bucketfill.core.devices` and register under the
+name ``sim`` (the entry point ``sim`` of the group ``bucketfill.backends`` names this module), so
+the edge client builds them by name (``make_robot("sim")``) and never imports the simulator.
+
 Both backends act on one :class:`SimRig`, which holds the current
 :class:`~bucketfill.sim.World` (soil bin, bucket, depth camera, wrist force sensor). Build the rig
 once and hand it to both, so the camera sees what the robot does::
@@ -12,7 +16,7 @@ A backend built without a rig makes a private one (``seed``, ``params``). :meth:
 starts a fresh world (a new trial: flat soil, the bucket at its start pose in the air); the
 backends follow it.
 
-Semantics on the simulated arm (the same contract as :class:`~bucketfill.client.devices.Robot`,
+Semantics on the simulated arm (the same contract as :class:`~bucketfill.core.devices.Robot`,
 with the world's rules):
 
 - :meth:`SimRobot.penetrate` lowers the bucket until its cutting edge is ``depth`` m below the soil
@@ -42,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from bucketfill.client.devices import (
+from bucketfill.core.devices import (
     Camera,
     CameraIntrinsics,
     Capture,

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from bucketfill.client.backends.replay import deproject
-from bucketfill.client.backends.sim import SimDepthCamera, SimRig, SimRobot
-from bucketfill.client.devices import make_camera, make_robot, transform_points
+from bucketfill.core.devices import make_camera, make_robot, transform_points
 from bucketfill.core.errors import DeviceError, InputError
 from bucketfill.core.geometry import BucketPose, scoop_trajectory
+from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
 
 
 @pytest.fixture()
