@@ -269,6 +269,10 @@ def _soil(depth_map: Any, soil_state: Any) -> dict[str, Any]:
     return {"soil_state": s.tolist()}
 
 
+MAX_ARM_LENGTH = 100.0
+"""The largest penetration depth or dragged length the service takes (m)."""
+
+
 def _arm(penetration_depth: float | None, dragged_length: float | None) -> dict[str, float]:
     """The arm-state fields of a request (those given; each finite and >= 0, m)."""
     out = {}
@@ -276,6 +280,9 @@ def _arm(penetration_depth: float | None, dragged_length: float | None) -> dict[
                         ("dragged_length", dragged_length)):
         if value is not None:
             out[name] = _finite_arg(value, name, 0.0)
+            if out[name] > MAX_ARM_LENGTH:
+                raise InputError(f"{name} must be at most {MAX_ARM_LENGTH:g} m, got {value!r}",
+                                 field=name)
     return out
 
 
@@ -535,8 +542,11 @@ class ServiceClient:
         depth_maps: Sequence[Any] | None = None,
         soil_states: Sequence[Any] | None = None,
         deadline_s: float | None = None,
+        penetration_depths: Sequence[float] | None = None,
+        dragged_lengths: Sequence[float] | None = None,
     ) -> list[FillAnswer]:
-        """Predicted fill (mean, variance) of each (soil, action (3,)) pair."""
+        """Predicted fill (mean, variance) of each (soil, action (3,)) pair; with the arm's
+        penetration depth and dragged length (m) of each pair for a model that reads them."""
         acts = np.asarray(actions, dtype=float)
         if acts.ndim != 2 or acts.shape[1] != 3 or len(acts) == 0 \
                 or not np.all(np.isfinite(acts)):
@@ -546,10 +556,19 @@ class ServiceClient:
         if (depth_maps is None) == (soil_states is None) or soils is None \
                 or len(soils) != len(acts):
             raise InputError("give depth_maps or soil_states, one per action", field="actions")
+        arms: list[tuple[float | None, float | None]] = [(None, None)] * len(acts)
+        if penetration_depths is not None or dragged_lengths is not None:
+            if penetration_depths is None or dragged_lengths is None \
+                    or len(penetration_depths) != len(acts) \
+                    or len(dragged_lengths) != len(acts):
+                raise InputError("give penetration_depths and dragged_lengths, one per action",
+                                 field="penetration_depths")
+            arms = list(zip(penetration_depths, dragged_lengths, strict=True))
         items = []
-        for soil, u in zip(soils, acts, strict=True):
+        for soil, u, (depth, dragged) in zip(soils, acts, arms, strict=True):
             item = _soil(soil if depth_maps is not None else None,
                          soil if soil_states is not None else None)
+            item.update(_arm(depth, dragged))
             item["action"] = u.tolist()
             items.append(item)
         n = len(items)

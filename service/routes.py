@@ -179,7 +179,7 @@ def _arm_rows(model: LoadedModel, items: Sequence[ArmInput], prefix: str,
         return {}
     cols: dict[str, list[float]] = {"depth": [], "dragged": []}
     for i, item in enumerate(items):
-        at = f"{prefix}[{i}]." if indexed else prefix
+        at = f"{prefix}.{i}." if indexed else prefix
         for key, field in (("depth", "penetration_depth"), ("dragged", "dragged_length")):
             value = getattr(item, field)
             if value is None:

@@ -185,7 +185,7 @@ def edge_pact(ex: Examples) -> Pact:
               _soil_body(ex, model, target_fill=target, remaining_stroke=stroke), decide)
         _post(pact, f"an optimal scoop request{of}", "/v1/optimise-scoop",
               _soil_body(ex, model, target_fill=target), scoop)
-    predict_body = {"fill": [{"depth_map": depth_map_matcher(ex.depth_map),
+    predict_body = {"fill": [{"depth_map": depth_map_matcher(ex.depth_map), **arm_matchers(ex),
                               "action": match.like(ex.action, min=3, max=3)}]}
     predict_answer = {"fill": match.each_like(
         {"mean": match.number(MEAN), "variance": match.number(VARIANCE)}, min=1, max=1)}
@@ -225,7 +225,9 @@ def run_consumer(ex: Examples, out_dir: Path, work: Path) -> tuple[Path, Consume
         for model, log in ((None, work / "default.sqlite"), (NAME, work / "named.sqlite")):
             codes[model], trials[model] = _edge_trial(url, log, model)
         with ServiceClient(url) as client:
-            (fill,) = client.predict_fill([ex.action], depth_maps=[np.array(ex.depth_map)])
+            (fill,) = client.predict_fill([ex.action], depth_maps=[np.array(ex.depth_map)],
+                                          penetration_depths=[ex.depth],
+                                          dragged_lengths=[ex.dragged])
     pact.write_file(out_dir, overwrite=True)
     (path,) = out_dir.glob("*.json")
     return path, ConsumerRun(codes, trials, (fill.mean, fill.variance))

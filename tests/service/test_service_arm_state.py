@@ -48,7 +48,7 @@ def _body(bundle: ControllerBundle, path: str, arm: dict[str, Any]) -> dict[str,
 
 def _where(path: str, field: str) -> str:
     """The ``field`` the service names when ``field`` of the request is missing."""
-    return f"fill[0].{field}" if path == "/v1/predict" else field
+    return f"fill.0.{field}" if path == "/v1/predict" else field
 
 
 def _post(client: TestClient, path: str, body: dict[str, Any]) -> dict[str, Any]:
@@ -106,7 +106,7 @@ def test_predict_names_the_item_that_lacks_the_arm_state(client: TestClient,
     ok = {"soil_state": _soil(bundle), "action": _mid_action(bundle), **arm_state(bundle)}
     bad = {k: v for k, v in ok.items() if k != "dragged_length"}
     error = _error(client, "/v1/predict", {"fill": [ok, ok, bad]})
-    assert error["field"] == "fill[2].dragged_length"
+    assert error["field"] == "fill.2.dragged_length"
 
 
 @pytest.mark.parametrize("path", ENDPOINTS)
