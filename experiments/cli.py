@@ -148,6 +148,43 @@ def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | N
     click.echo(f"report: {res.out / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
 
 
+@experiment.command("flywheel")
+@common_options
+@click.option("--rounds", type=int, default=3, show_default=True,
+              help="Rounds of collect-in-the-loop, export, retrain.")
+@click.option("--episodes", type=int, default=10, show_default=True,
+              help="Closed-loop episodes per target and round (they become training data).")
+@click.option("--initial-trials", type=int, default=150, show_default=True,
+              help="Random trials of model 0.")
+@click.option("--reference-trials", type=int, default=400, show_default=True,
+              help="Random trials of the reference model.")
+@click.option("--eval-episodes", type=int, default=10, show_default=True,
+              help="Evaluation episodes per target and model (the same worlds for all).")
+@click.option("--fill-points", type=int, default=250, show_default=True)
+@click.option("--soil-points", type=int, default=500, show_default=True)
+@click.option("--targets", default=",".join(f"{t:.2f}" for t in TARGETS), show_default=True,
+              help="Target fill factors (fractions), comma-separated.")
+@click.option("--samples", type=int, default=None,
+              help="Importance samples per drag option (default: the controller's).")
+def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, episodes: int,
+             initial_trials: int, reference_trials: int, eval_episodes: int, fill_points: int,
+             soil_points: int, targets: str, samples: int | None) -> None:
+    """The data flywheel: start from random trials, then collect with the model, retrain."""
+    from bucketfill.experiments.flywheel import FlywheelSettings, run_flywheel
+
+    _threads(threads)
+    s = FlywheelSettings(rounds=rounds, episodes=episodes, initial_trials=initial_trials,
+                         reference_trials=reference_trials, eval_episodes=eval_episodes,
+                         fill_points=fill_points, soil_points=soil_points,
+                         targets=_floats(targets, "targets"), samples=samples, seed=seed)
+    res = run_flywheel(_out(out), s, progress=progress, echo=_say)
+    for key, ev in res["evaluation"].items():
+        click.echo(f"{key:<10} {ev['n_trials']:4d} trials  " + "  ".join(
+            f"{k} %: RMSE {v['rmse']:.1f} bias {v['pred_bias']:+.1f} cov {v['coverage_90']}"
+            for k, v in ev["scores"].items()))
+    click.echo(f"report: {Path(out) / 'report.md'} ({res['seconds']:.0f} s)")
+
+
 @experiment.command("learning-curves")
 @common_options
 @data_options

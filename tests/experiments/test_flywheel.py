@@ -1,0 +1,73 @@
+"""The data flywheel: merged data sets and a tiny run read back."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bucketfill.cli import main
+from bucketfill.core.errors import InputError
+from bucketfill.core.trials import TrialDataset
+from bucketfill.experiments.flywheel import FlywheelSettings, merge_datasets, target_scores
+from bucketfill.sim.collector import collect
+
+
+def test_merge_numbers_every_trial_of_every_source_in_order(tmp_path):
+    collect(tmp_path / "a", 3, seed=1, progress=False)
+    collect(tmp_path / "b", 2, seed=2, progress=False)
+    n = merge_datasets([tmp_path / "a", tmp_path / "b"], tmp_path / "m")
+    merged = sorted(TrialDataset(tmp_path / "m"), key=lambda r: r.trial_id)
+    sources = [*TrialDataset(tmp_path / "a"), *TrialDataset(tmp_path / "b")]
+    assert n == 5 and [r.trial_id for r in merged] == [0, 1, 2, 3, 4]
+    assert sorted(r.fill_factor for r in merged) == sorted(r.fill_factor for r in sources)
+    np.testing.assert_array_equal(merged[3].maps, sorted(
+        TrialDataset(tmp_path / "b"), key=lambda r: r.trial_id)[0].maps)
+    with pytest.raises(InputError, match="exists"):
+        merge_datasets([tmp_path / "a"], tmp_path / "m")
+
+
+def test_merge_refuses_data_of_another_rig(tmp_path):
+    from bucketfill.sim.params import WorldParams
+
+    collect(tmp_path / "a", 1, seed=1, progress=False)
+    collect(tmp_path / "b", 1, seed=1, params=WorldParams(drag_step=0.02), progress=False)
+    with pytest.raises(InputError, match="another rig"):
+        merge_datasets([tmp_path / "a", tmp_path / "b"], tmp_path / "m")
+    assert not (tmp_path / "m").exists()
+
+
+def test_target_scores_in_points_per_target():
+    eps = [{"target": 0.4, "fill": 0.42, "predicted_fill": 0.40, "interval_90": [0.35, 0.45]},
+           {"target": 0.4, "fill": 0.38, "predicted_fill": 0.40, "interval_90": [0.39, 0.45]},
+           {"target": 0.65, "fill": None, "predicted_fill": 0.6, "interval_90": None}]
+    sc = target_scores(eps, (0.4, 0.65))
+    assert sc["40"]["rmse"] == pytest.approx(2.0) and sc["40"]["mean"] == pytest.approx(40.0)
+    assert sc["40"]["pred_bias"] == pytest.approx(0.0) and sc["40"]["coverage_90"] == 0.5
+    assert sc["65"]["n"] == 0 and sc["65"]["rmse"] is None
+
+
+def test_settings_refuse_zero_rounds():
+    with pytest.raises(InputError, match="rounds"):
+        FlywheelSettings(rounds=0)
+
+
+@pytest.mark.slow
+def test_a_tiny_flywheel_grows_its_data_by_the_exported_episodes(tmp_path):
+    out = tmp_path / "fw"
+    code = main(["experiment", "flywheel", "--out", str(out), "--rounds", "2", "--episodes", "1",
+                 "--initial-trials", "12", "--reference-trials", "12", "--eval-episodes", "1",
+                 "--fill-points", "20", "--soil-points", "30", "--samples", "8",
+                 "--targets", "0.4,0.65", "--no-progress"])
+    assert code == 0
+    res = json.loads((out / "flywheel.json").read_text())
+    assert [r["episodes"] for r in res["rounds"]] == [2, 2]  # 1 episode x 2 targets
+    ev = res["evaluation"]
+    assert set(ev) == {"round0", "round1", "round2", "reference"}
+    assert [ev[k]["n_trials"] for k in ("round0", "round1", "round2")] == [
+        12, 12 + res["rounds"][0]["exported"],
+        12 + res["rounds"][0]["exported"] + res["rounds"][1]["exported"]]
+    assert all(r["exported"] == 2 for r in res["rounds"])
+    assert len(TrialDataset(out / "round2" / "data")) == ev["round2"]["n_trials"]
+    for k in ev:
+        assert set(ev[k]["scores"]) == {"40", "65"}
+    assert (out / "flywheel.png").stat().st_size > 0 and (out / "report.md").is_file()
