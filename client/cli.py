@@ -15,6 +15,7 @@ not matching their digests, implausible values) after writing the others exits w
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -94,28 +95,21 @@ class _Devices:
                              "world): use --robot sim --camera sim", field="camera")
         self.rig: Any = None
         if robot_name == "sim":
-            from bucketfill.client.loop import RigSpec
-
-            # one simulated world for both: the sim robot builds it, the sim camera shares it
+            # one simulated world for both: the sim robot builds it, the sim camera shares it,
+            # and it describes its own rig (the simulator is found by name, never imported)
             self.robot = make_robot("sim", seed=seed)
             self.rig = self.robot.rig  # type: ignore[attr-defined]
             self.camera = make_camera("sim", rig=self.rig)
-            self.spec = RigSpec.from_world_params(self.rig.params)
+            self.spec = self.rig.rig_spec()
         else:
-            from bucketfill.client.loop import RigSpec
-            from bucketfill.sim.params import WorldParams
+            from bucketfill.core.rig import LAB_RIG, load_rig
 
             if not robot_host:
                 raise InputError("--robot ur10e needs --robot-host (the controller's address)",
                                  field="robot_host")
-            lab = RigSpec.from_world_params(WorldParams())
-            # the simulator is modelled on the lab rig: its bucket, box and stroke
-            self.spec = RigSpec(bucket=lab.bucket, density=lab.density, stroke=lab.stroke,
-                                drag_step=lab.drag_step, scoop_box=lab.scoop_box,
-                                theta_end=lab.theta_end, spec=lab.spec,
-                                depth_range=lab.depth_range,
-                                world={"rig": "ur10e", "host": robot_host,
-                                       "camera": camera_name})
+            lab = load_rig(LAB_RIG)
+            self.spec = dataclasses.replace(
+                lab, world={**lab.world, "host": robot_host, "camera": camera_name})
             self.robot = make_robot("ur10e", host=robot_host)
             if camera_name == "replay":
                 if not replay:

@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -50,99 +50,12 @@ from bucketfill.client.service_client import ServiceClient, ServiceUnavailable
 from bucketfill.client.store import TrialStore
 from bucketfill.core.devices import Camera, Robot, check_pose
 from bucketfill.core.errors import BucketfillError, InputError, ServiceError
-from bucketfill.core.geometry import BucketGeometry, BucketPose, DepthMapSpec, scoop_trajectory
+from bucketfill.core.geometry import BucketPose, scoop_trajectory
 from bucketfill.core.perception import depth_map
-from bucketfill.core.trials import make_manifest
+from bucketfill.core.rig import RigSpec
 
 Fallback = Literal["stop", "heuristic"]
 FALLBACKS: tuple[str, ...] = ("stop", "heuristic")
-
-
-# ---------------------------------------------------------------------------------------------
-# What the loop knows about the rig
-
-
-@dataclass(frozen=True)
-class RigSpec:
-    """The rig as the loop (and the trial data set) needs it.
-
-    - ``bucket``: the bucket geometry (struck capacity for the fill factor, the heuristic's
-      sweep); ``density``: bulk density of the soil (kg/m^3).
-    - ``stroke``: how far the bucket may drag after penetrating (m), L of METHOD [2.1];
-      ``drag_step``: the drag step d (m).
-    - ``scoop_box``: (3, 2) min/max of the scoop action u (m).
-    - ``theta_start``, ``theta_end``: bucket rotation at the start and end of a scoop (rad).
-    - ``spec``: the depth-map grid (must be the one the served models were trained on).
-    - ``depth_range``: allowed penetration depths (m).
-    - ``world``: a JSON description of the rig for the data-set manifest (world parameters of
-      the simulator, or notes on the lab rig).
-    """
-
-    bucket: BucketGeometry
-    density: float
-    stroke: float
-    drag_step: float
-    scoop_box: tuple[tuple[float, float], ...]
-    theta_end: float
-    spec: DepthMapSpec = field(default_factory=DepthMapSpec)
-    theta_start: float = 0.0
-    depth_range: tuple[float, float] = (0.005, 0.06)
-    world: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.bucket, BucketGeometry):
-            raise InputError("bucket must be a BucketGeometry", field="bucket")
-        if not isinstance(self.spec, DepthMapSpec):
-            raise InputError("spec must be a DepthMapSpec", field="spec")
-        for name in ("density", "stroke", "drag_step"):
-            v = getattr(self, name)
-            if not _is_number(v) or v <= 0:
-                raise InputError(f"{name} must be a finite number > 0, got {v!r}", field=name)
-        if self.drag_step > self.stroke:
-            raise InputError("drag_step must not exceed the stroke", field="drag_step")
-        box = np.asarray(self.scoop_box, dtype=float)
-        if box.shape != (3, 2) or not np.all(np.isfinite(box)) or np.any(box[:, 0] > box[:, 1]):
-            raise InputError("scoop_box must be (3, 2) finite [min, max] rows", field="scoop_box")
-        object.__setattr__(self, "scoop_box", tuple(tuple(float(v) for v in r) for r in box))
-        for name in ("theta_start", "theta_end"):
-            if not _is_number(getattr(self, name)):
-                raise InputError(f"{name} must be a finite number (rad)", field=name)
-        lo, hi = (float(v) for v in self.depth_range)
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
-            raise InputError("depth_range must be [min, max] with 0 <= min < max (m)",
-                             field="depth_range")
-        object.__setattr__(self, "depth_range", (lo, hi))
-
-    @property
-    def scoop_box_array(self) -> np.ndarray:
-        """The scoop-action box (3, 2) (m)."""
-        return np.asarray(self.scoop_box, dtype=float)
-
-    @property
-    def mass_per_fill(self) -> float:
-        """Soil mass (kg) of a fill factor of 1 (struck capacity times density)."""
-        return self.bucket.struck_capacity * self.density
-
-    @property
-    def max_drag_steps(self) -> int:
-        """How many drag steps of ``drag_step`` fit the stroke."""
-        return math.floor(self.stroke / self.drag_step + 1e-9)
-
-    @classmethod
-    def from_world_params(cls, params: Any, spec: DepthMapSpec | None = None) -> RigSpec:
-        """The rig of a simulated world (:class:`bucketfill.sim.WorldParams`)."""
-        return cls(bucket=params.bucket, density=float(params.density),
-                   stroke=float(params.stroke), drag_step=float(params.drag_step),
-                   scoop_box=tuple(tuple(r) for r in params.scoop_box_array.tolist()),
-                   theta_end=float(params.theta_end), spec=spec or DepthMapSpec(),
-                   depth_range=(float(params.depth_min), float(params.depth_max)),
-                   world=params.to_dict())
-
-    def manifest(self, seed: int | None) -> dict[str, Any]:
-        """The trial data-set manifest (:func:`bucketfill.core.trials.make_manifest`)."""
-        return make_manifest(world=self.world, scoop_box=self.scoop_box_array,
-                             drag_step=self.drag_step, depth_map=self.spec.to_dict(),
-                             bucket=self.bucket.to_dict(), seed=seed)
 
 
 def _is_number(v: Any) -> bool:

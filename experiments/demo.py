@@ -200,7 +200,6 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
         DigLoop,
         HeuristicController,
         LoopSettings,
-        RigSpec,
         ServiceController,
         TrialPlan,
         make_plans,
@@ -236,7 +235,7 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
     t = time.perf_counter()
     sim = SimRig(seed=s.seed)
     robot, camera = SimRobot(rig=sim), SimDepthCamera(rig=sim)
-    rig = RigSpec.from_world_params(sim.params)
+    rig = sim.rig_spec()
     def reset(plan: TrialPlan) -> None:
         sim.reset(plan.seed)
 

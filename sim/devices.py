@@ -60,6 +60,7 @@ from bucketfill.core.devices import (
 )
 from bucketfill.core.errors import DeviceError, InputError, WorldError
 from bucketfill.core.geometry import BucketGeometry, BucketPose, ScoopTrajectory
+from bucketfill.core.rig import RigSpec
 from bucketfill.sim.params import WorldParams
 from bucketfill.sim.world import World
 
@@ -134,6 +135,10 @@ class SimRig:
     def stroke(self) -> float:
         """The full drag stroke of the workspace (m)."""
         return float(self.params.stroke)
+
+    def rig_spec(self) -> RigSpec:
+        """The rig this world simulates (:meth:`WorldParams.rig_spec`, default depth-map grid)."""
+        return self.params.rig_spec()
 
 
 def _rig(rig: SimRig | None, seed: int, params: WorldParams | None) -> SimRig:

@@ -14,7 +14,14 @@ from typing import Any
 import numpy as np
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.geometry import BucketGeometry, clip_below, polygon_area, rotate_profile
+from bucketfill.core.geometry import (
+    BucketGeometry,
+    DepthMapSpec,
+    clip_below,
+    polygon_area,
+    rotate_profile,
+)
+from bucketfill.core.rig import RigSpec
 
 
 @dataclass(frozen=True)
@@ -211,6 +218,18 @@ class WorldParams:
         """The largest fill factor (fraction) a lifted bucket can hold (heap at its steepest)."""
         steepest = self.heap_deg + 2.5 * self.heap_sd_deg
         return self.heap_capacity_area(steepest) / self.bucket.struck_area
+
+    def rig_spec(self, spec: DepthMapSpec | None = None) -> RigSpec:
+        """The rig of this world (:class:`bucketfill.core.rig.RigSpec`): its bucket, soil
+        density, stroke, drag step, scoop box, final scoop rotation and penetration depths;
+        ``spec`` the depth-map grid (default :class:`DepthMapSpec`); the manifest's ``world``
+        is :meth:`to_dict`."""
+        return RigSpec(bucket=self.bucket, density=float(self.density),
+                       stroke=float(self.stroke), drag_step=float(self.drag_step),
+                       scoop_box=tuple(tuple(r) for r in self.scoop_box_array.tolist()),
+                       theta_end=float(self.theta_end), spec=spec or DepthMapSpec(),
+                       depth_range=(float(self.depth_min), float(self.depth_max)),
+                       world=self.to_dict())
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready parameters (for data-set manifests)."""

@@ -20,7 +20,6 @@ from bucketfill.client.loop import (
     HeuristicController,
     LoopSettings,
     RandomController,
-    RigSpec,
     ServiceController,
     TrialOutcome,
     TrialPlan,
@@ -44,7 +43,7 @@ class Rig:
         self.camera = SimDepthCamera(rig=self.sim)
         self.robot.connect()
         self.camera.connect()
-        self.spec = RigSpec.from_world_params(self.sim.params)
+        self.spec = self.sim.rig_spec()
         self.store = TrialStore(tmp / "log.sqlite")
 
     def loop(self, controller: Any, **kw: Any) -> DigLoop:

@@ -25,7 +25,6 @@ from bucketfill.client.cli import main as edge_main
 from bucketfill.client.loop import (
     DigLoop,
     LoopSettings,
-    RigSpec,
     ServiceController,
     TrialPlan,
     make_plans,
@@ -50,7 +49,7 @@ class SimBench:
         self.camera = SimDepthCamera(rig=self.sim)
         self.robot.connect()
         self.camera.connect()
-        self.spec = RigSpec.from_world_params(self.sim.params)
+        self.spec = self.sim.rig_spec()
         self.store = TrialStore(log)
 
     def reset(self, plan: TrialPlan) -> None:
