@@ -15,7 +15,7 @@ so a crash loses at most the step in flight.
 Who decides is a :class:`Controller`: :class:`ServiceController` asks the model service
 (``decide-transition`` with the depth map, which the service encodes; ``optimise-scoop`` when no
 drag is left), :class:`HeuristicController` runs the volume-swept heuristic of Singh & Simmons
-locally (:class:`bucketfill.models.heuristic.SweptVolumeHeuristic`), :class:`RandomController`
+locally (:class:`bucketfill.core.heuristic.SweptVolumeHeuristic`, numpy), :class:`RandomController`
 draws random trials for training data.
 
 Safety and faults:
