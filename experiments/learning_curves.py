@@ -29,6 +29,7 @@ from bucketfill.experiments.settings import LearningCurveSettings
 from bucketfill.models.encoder import PCAEncoder
 from bucketfill.models.gp import VHGPR, HomoscedasticGP
 from bucketfill.models.metrics import nlpd, nmse
+from bucketfill.models.training import TrainConfig, drag_xy, fill_xy
 
 Echo = Callable[[str], None]
 KINDS: dict[str, type[VHGPR] | type[HomoscedasticGP]] = {
@@ -40,28 +41,9 @@ def _quiet(_msg: str) -> None:
 
 
 def scoop_xy(recs: list[TrialRecord], enc: PCAEncoder) -> tuple[np.ndarray, np.ndarray]:
-    """Fill-model data: x = [s (of the last map), u] (n, n_s + 3), y (n,) (fraction)."""
-    if not recs:
-        return np.empty((0, enc.k + 3)), np.empty(0)
-    S = enc.transform(np.stack([r.maps[-1] for r in recs]))
-    U = np.stack([np.asarray(r.u, dtype=float) for r in recs])
-    return np.hstack([S, U]), np.array([r.fill_factor for r in recs], dtype=float)
-
-
-def drag_xy(recs: list[TrialRecord], enc: PCAEncoder) -> tuple[np.ndarray, np.ndarray]:
-    """Soil-model data from every step pair i < j of each trial: ξ = [s_i, v_ij] (m, n_s + 1),
-    s_j (m, n_s)."""
-    xs, ys = [], []
-    for r in recs:
-        S = enc.transform(r.maps)
-        cum = np.concatenate([[0.0], np.cumsum(np.asarray(r.drag_lengths, dtype=float))])
-        for i in range(len(S)):
-            for j in range(i + 1, len(S)):
-                xs.append(np.concatenate([S[i], [cum[j] - cum[i]]]))
-                ys.append(S[j])
-    if not xs:
-        return np.empty((0, enc.k + 1)), np.empty((0, enc.k))
-    return np.asarray(xs), np.asarray(ys)
+    """Fill-model data as ``bucketfill train`` builds it at its default fill inputs
+    (:func:`bucketfill.models.training.fill_xy`)."""
+    return fill_xy(recs, enc, TrainConfig.fill_inputs)
 
 
 def _fit_score(kind: str, seed: int, X: np.ndarray, y: np.ndarray, Xe: np.ndarray,

@@ -19,7 +19,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -29,7 +29,7 @@ import click
 import numpy as np
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.trials import TrialDataset
+from bucketfill.core.trials import TrialDataset, TrialRecord
 from bucketfill.models.bundleset import (
     ACTION_NAMES,
     FILL_INPUTS,
@@ -76,6 +76,37 @@ def _metrics(
         "nlpd": float(nlpd(lpd)),
         "n_test": int(X.shape[0]),
     }
+
+
+def fill_xy(recs: Sequence[TrialRecord], encoder: PCAEncoder, fill_inputs: str = "proprio"
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Fill-model data of trials: x = [s (of the last map), u] for ``fill_inputs`` "seed", or
+    [s, depth, dragged, u] for "proprio" (metres), (n, d); y the measured fill (n,)."""
+    n_p = len(PROPRIO_NAMES) if fill_inputs == "proprio" else 0
+    if not recs:
+        return np.empty((0, encoder.k + n_p + 3)), np.empty(0)
+    S = encoder.transform(np.stack([r.maps[-1] for r in recs]))
+    P = np.array([[r.drag_depth, float(np.sum(r.drag_lengths))] for r in recs],
+                 dtype=np.float64)[:, :n_p]
+    U = np.stack([np.asarray(r.u, dtype=np.float64) for r in recs])
+    y = np.array([r.fill_factor for r in recs], dtype=np.float64)
+    return np.hstack([S, P, U]), y
+
+
+def drag_xy(recs: Sequence[TrialRecord], encoder: PCAEncoder) -> tuple[np.ndarray, np.ndarray]:
+    """Soil-model data from every step pair i < j of each trial: ξ = [s_i, v_ij] (m, n_s + 1)
+    and s_j (m, n_s)."""
+    rows_x, rows_y = [], []
+    for r in recs:
+        S = encoder.transform(r.maps)
+        cum = np.concatenate([[0.0], np.cumsum(np.asarray(r.drag_lengths, dtype=np.float64))])
+        for i in range(len(S)):
+            for j in range(i + 1, len(S)):
+                rows_x.append(np.concatenate([S[i], [cum[j] - cum[i]]]))
+                rows_y.append(S[j])
+    if not rows_x:
+        return np.empty((0, encoder.k + 1)), np.empty((0, encoder.k))
+    return np.asarray(rows_x), np.asarray(rows_y)
 
 
 def _fit_line(model: VHGPR | HomoscedasticGP) -> str:
@@ -143,34 +174,10 @@ def train_bundle_set(
     )
 
     proprio_names = list(PROPRIO_NAMES) if cfg.fill_inputs == "proprio" else []
-
-    def scoop_xy(recs: list[Any]) -> tuple[np.ndarray, np.ndarray]:
-        if not recs:
-            return np.empty((0, cfg.n_components + len(proprio_names) + 3)), np.empty(0)
-        S = encoder.transform(np.stack([r.maps[-1] for r in recs]))
-        P = np.array([[r.drag_depth, float(np.sum(r.drag_lengths))] for r in recs],
-                     dtype=np.float64)[:, :len(proprio_names)]
-        U = np.stack([np.asarray(r.u, dtype=np.float64) for r in recs])
-        y = np.array([r.fill_factor for r in recs], dtype=np.float64)
-        return np.hstack([S, P, U]), y
-
-    def drag_xy(recs: list[Any]) -> tuple[np.ndarray, np.ndarray]:
-        rows_x, rows_y = [], []
-        for r in recs:
-            S = encoder.transform(r.maps)
-            cum = np.concatenate([[0.0], np.cumsum(np.asarray(r.drag_lengths, dtype=np.float64))])
-            for i in range(len(S)):
-                for j in range(i + 1, len(S)):
-                    rows_x.append(np.concatenate([S[i], [cum[j] - cum[i]]]))
-                    rows_y.append(S[j])
-        if not rows_x:
-            return np.empty((0, cfg.n_components + 1)), np.empty((0, cfg.n_components))
-        return np.asarray(rows_x), np.asarray(rows_y)
-
-    Xf, yf = scoop_xy(train_recs)
-    Xf_h, yf_h = scoop_xy(hold_recs)
-    Xd, Yd = drag_xy(train_recs)
-    Xd_h, Yd_h = drag_xy(hold_recs)
+    Xf, yf = fill_xy(train_recs, encoder, cfg.fill_inputs)
+    Xf_h, yf_h = fill_xy(hold_recs, encoder, cfg.fill_inputs)
+    Xd, Yd = drag_xy(train_recs, encoder)
+    Xd_h, Yd_h = drag_xy(hold_recs, encoder)
 
     def subsample(X: np.ndarray, Y: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         if X.shape[0] <= n:
