@@ -228,3 +228,47 @@ def test_bad_inputs_to_the_decision_are_refused(models, kwargs, field):
             k=args["k"],
         )
     assert err.value.field == field
+
+
+class _RecordingFill:
+    """A fill model over x = [s0, s1, depth, dragged, u1, u2, u3] that records every input row
+    the controller evaluates (fill = dragged + u2, deterministic)."""
+
+    def __init__(self) -> None:
+        rng = np.random.default_rng(0)
+        self.train_X = np.column_stack([rng.normal(size=(30, 2)), rng.uniform(0, 0.05, 30),
+                                        rng.uniform(0, 0.3, 30),
+                                        rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], (30, 3))])
+        self.train_y = self.train_X[:, 3] + self.train_X[:, 5]
+        self.rows: list[np.ndarray] = []
+
+    def latent(self, X: torch.Tensor):
+        self.rows.append(X.detach().numpy().copy())
+        a = X[:, 3] + X[:, 5]
+        zero = torch.zeros_like(a)
+        from bucketfill.models.gp import LatentMoments
+
+        return LatentMoments(a=a, c2=zero, mu=zero - 30.0, s2=zero)
+
+
+def test_the_look_ahead_advances_the_arm_state_exactly_by_each_drag_option(models):
+    _, soil = models
+    fill = _RecordingFill()
+    depth, dragged = 0.03, 0.05
+    d = decide_transition(fill, soil, np.array([0.5, 0.0]), 0.65, 3 * DRAG_STEP, DRAG_STEP,
+                          BOUNDS, k=8, proprio=[depth, dragged])
+    rows = np.vstack(fill.rows)
+    assert np.all(rows[:, 2] == depth)  # the depth never changes during a drag
+    seen = set(np.round(rows[:, 3], 12))
+    expected = {round(dragged + v, 12) for v in (0.0, DRAG_STEP, 2 * DRAG_STEP, 3 * DRAG_STEP)}
+    assert seen == expected  # now, and after each option exactly
+    assert len(d.drag_options) == 3
+    # the cost of "drag v then scoop" sees the longer drag: fill = dragged + v + u2
+    assert d.scoop.mean == pytest.approx(dragged + d.scoop.action[1])
+
+
+def test_proprio_must_be_one_pair_of_non_negative_lengths(models):
+    _, soil = models
+    with pytest.raises(InputError, match="proprio"):
+        decide_transition(_RecordingFill(), soil, np.array([0.5, 0.0]), 0.65, DRAG_STEP,
+                          DRAG_STEP, BOUNDS, k=4, proprio=[0.03, -0.1])

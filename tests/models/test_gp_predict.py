@@ -186,3 +186,34 @@ def test_vhgpr_ten_split_mcycle_nlpd_beats_homoscedastic_by_a_clear_margin() -> 
     assert np.mean(nlpd_vh) < np.mean(nlpd_homo) - 0.2
     assert 4.0 < np.mean(nlpd_vh) < 4.45
     assert np.mean(nmse_vh) < 0.3
+
+
+def test_fit_report_says_a_fit_stopped_by_its_cap_did_not_converge() -> None:
+    from bucketfill.models.settings import NumericalSettings
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-2, 2, (40, 1))
+    y = np.sin(2 * x[:, 0]) + (0.05 + 0.3 * (x[:, 0] > 0)) * rng.standard_normal(40)
+    capped = VHGPR(settings=NumericalSettings(joint_maxiter=2)).fit(x, y)
+    rep = capped.fit_report
+    assert rep["converged"] is False and rep["stages"]["joint"]["status"] == "max_iter"
+    assert rep["stages"]["joint"]["iterations"] == 2
+    assert any("did not converge" in w for w in capped.fit_warnings())
+    full = VHGPR().fit(x, y)
+    rep = full.fit_report
+    assert rep["converged"] is True and not full.fit_warnings()
+    assert rep["stages"]["joint"]["status"] in ("converged", "plateau")
+    assert rep["noise_collapsed"] is False and rep["noise_sd_ratio"] > 2.0  # 0.05 vs 0.35
+    assert rep["lambda_residual_max"] >= rep["lambda_residual_rms"] >= 0.0
+
+
+def test_fit_report_names_hyperparameters_on_their_bounds() -> None:
+    from bucketfill.models.settings import NumericalSettings
+
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-2, 2, (30, 2))
+    y = np.sin(2 * x[:, 0]) + 0.1 * rng.standard_normal(30)  # x1 is irrelevant
+    m = HomoscedasticGP(settings=NumericalSettings(lengthscale_bounds=(0.01, 3.0))).fit(x, y)
+    names = {b["name"]: b["bound"] for b in m.fit_report["at_bounds"]}
+    assert names.get("f.lengthscale[1]") == "high"
+    assert m.fit_report["stages"]["mll"]["status"] in ("converged", "plateau")

@@ -201,3 +201,23 @@ def test_train_on_a_folder_without_trials_fails_with_one_clear_line(tmp_path, ca
 def test_training_refuses_a_bad_configuration(data_dir, tmp_path):
     with pytest.raises(InputError):
         train_bundle_set(data_dir, tmp_path, config=TrainConfig(model_kind="forest"))
+
+
+def test_metrics_table_shows_each_fit_and_warns_about_one_that_did_not_converge():
+    from bucketfill.models.training import metrics_table
+
+    ok = {"converged": True, "iterations": 310, "noise_sd_ratio": 2.5}
+    bad = {"converged": False, "iterations": 1200, "noise_sd_ratio": 1.0}
+    row = {"n_train": 10, "n_test": 3, "nmse": 0.1, "nlpd": -1.0}
+    table = metrics_table({"fill": {**row, "fit": ok}, "soil": {"pc1": {**row, "fit": bad}},
+                           "warnings": ["soil model pc1: the fit did not converge"]})
+    lines = table.splitlines()
+    assert lines[1].split()[5:] == ["converged", "310", "2.50"]
+    assert lines[2].split()[5:] == ["NOT", "converged", "1200", "1.00"]
+    assert lines[-1] == "WARNING: soil model pc1: the fit did not converge"
+
+
+def test_bundle_metrics_carry_every_models_fit_report(bundle):
+    for m in (bundle.metrics["fill"], *bundle.metrics["soil"].values()):
+        assert isinstance(m["fit"]["converged"], bool) and m["fit"]["iterations"] > 0
+    assert isinstance(bundle.metrics["warnings"], list)
