@@ -63,6 +63,16 @@ class LatentMoments(NamedTuple):
     mu: torch.Tensor
     s2: torch.Tensor
 
+    @property
+    def noise_variance(self) -> torch.Tensor:
+        """E[exp(g)] = exp(mu + s2/2), the expected noise variance (y units²)."""
+        return torch.exp(self.mu + 0.5 * self.s2)
+
+    @property
+    def variance(self) -> torch.Tensor:
+        """The predictive variance V[y*] = c2 + exp(mu + s2/2) [3.14] (y units²)."""
+        return self.c2 + self.noise_variance
+
 
 def data_sha256(x: np.ndarray, y: np.ndarray) -> str:
     """sha256 of the float64 C-order bytes of X followed by those of y (the training-data hash)."""
@@ -476,7 +486,7 @@ class _GPModel:
         x = torch.from_numpy(_check_matrix(X, "X", self.n_inputs))
         with torch.no_grad():
             lat = self.latent(x)
-            var = lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2)
+            var = lat.variance
         return lat.a.numpy().copy(), var.numpy().copy()
 
     def log_predictive_density(self, X: Any, y: Any) -> np.ndarray:
@@ -961,7 +971,7 @@ class VHGPR(_GPModel):
                                      for b in rep["at_bounds"])
         with torch.no_grad():
             lat = self._latent_normalised(self._xn)
-        sd = torch.exp(0.5 * (lat.mu + 0.5 * lat.s2)).numpy()
+        sd = lat.noise_variance.sqrt().numpy()
         lo, hi = np.percentile(sd, [10, 90])
         rep["noise_sd_ratio"] = float(hi / lo) if lo > 0 else math.inf
         return rep

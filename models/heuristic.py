@@ -119,6 +119,11 @@ class _Moments:
     mu: torch.Tensor
     s2: torch.Tensor
 
+    @property
+    def variance(self) -> torch.Tensor:
+        """The predictive variance c2 + exp(mu + s2/2) (nil: the heuristic is deterministic)."""
+        return self.c2 + torch.exp(self.mu + 0.5 * self.s2)
+
 
 __all__ = [
     "DECISION_RULES",
