@@ -39,3 +39,7 @@ class DeviceError(BucketfillError, RuntimeError):
 
 class ServiceError(BucketfillError, RuntimeError):
     """The model service could not be reached or answered outside its contract."""
+
+
+class WorkCancelled(BucketfillError, RuntimeError):
+    """Work stopped before it finished because its caller asked it to (a passed deadline)."""

@@ -3,8 +3,10 @@
 Every error the service returns has the shape ``{"error": {"code", "message", "field"}}``:
 FastAPI's own validation errors (422), unknown routes (404), wrong methods (405), bucketfill
 errors raised by the models (:data:`STATUS_BY_ERROR`), the service's own refusals
-(:class:`ApiError`: 401/403/404/409/413/503) and, as a last resort that no input should reach,
-unexpected exceptions (500).
+(:class:`ApiError`: 401/403/404/409/413/503), numerical failures of the math libraries on
+extreme input (:data:`NUMERICAL_ERRORS`, 422 ``numerical_failure``) and, as a last resort that no
+input should reach, unexpected exceptions (500). The raw ASGI middlewares and the HTTP protocol
+(:mod:`bucketfill.service.edge`) write the same shape with :func:`error_bytes` (408/413/431/503).
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ import logging
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+import torch
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -26,6 +30,7 @@ from bucketfill.core.errors import (
     InputError,
     ModelFitError,
     ServiceError,
+    WorkCancelled,
     WorldError,
 )
 
@@ -33,6 +38,7 @@ logger = logging.getLogger("bucketfill.service")
 
 # bucketfill error family -> (HTTP status, error code); the first matching class wins.
 STATUS_BY_ERROR: tuple[tuple[type[BucketfillError], int, str], ...] = (
+    (WorkCancelled, 503, "timeout"),  # the request's deadline stopped the model work
     (InputError, 422, "invalid_input"),
     (ModelFitError, 422, "numerical_failure"),
     (BundleError, 409, "bundle_error"),
@@ -42,6 +48,15 @@ STATUS_BY_ERROR: tuple[tuple[type[BucketfillError], int, str], ...] = (
     (BucketfillError, 422, "invalid_input"),
 )
 
+# what the math libraries raise when an input, extreme but finite, breaks a computation (an
+# eigendecomposition of a non-finite Hessian, an overflow): 422 numerical_failure, never a 500
+NUMERICAL_ERRORS: tuple[type[Exception], ...] = (
+    torch.linalg.LinAlgError,
+    np.linalg.LinAlgError,
+    FloatingPointError,
+    OverflowError,
+)
+
 _CODE_BY_STATUS = {
     400: "bad_request",
     401: "unauthorized",
@@ -49,6 +64,7 @@ _CODE_BY_STATUS = {
     404: "not_found",
     405: "method_not_allowed",
     406: "not_acceptable",
+    408: "request_timeout",
     409: "conflict",
     413: "payload_too_large",
     415: "unsupported_media_type",
@@ -133,6 +149,19 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _bucketfill_error(request: Request, exc: BucketfillError) -> JSONResponse:
         status, code = status_for(exc)
         return _respond(request, status, code, exc.message, exc.field)
+
+    async def _numerical_error(request: Request, exc: Exception) -> JSONResponse:
+        logger.warning("numerical failure on %s %s: %r", request.method, request.url.path, exc)
+        return _respond(
+            request,
+            422,
+            "numerical_failure",
+            f"the model could not evaluate this input ({type(exc).__name__})",
+            None,
+        )
+
+    for cls in NUMERICAL_ERRORS:
+        app.add_exception_handler(cls, _numerical_error)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
