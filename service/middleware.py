@@ -1,4 +1,4 @@
-"""Raw ASGI middlewares: request ID, metrics, last-resort error shield, body limit, timeout.
+"""Raw ASGI middlewares: request ID, metrics, last-resort error shield, body limits, timeout.
 
 They are plain ASGI (no ``BaseHTTPMiddleware``) so that they see every response, including the
 ones the others make, and so that streaming (chunked) request bodies are counted as they arrive.
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import re
 import time
 import uuid
@@ -29,19 +30,21 @@ _VALID_REQUEST_ID = re.compile(r"^[A-Za-z0-9._:/+=@-]{1,128}$")
 
 
 async def _send_error(
-    send: Send, status: int, code: str, message: str, field: str | None = None
+    send: Send,
+    status: int,
+    code: str,
+    message: str,
+    field: str | None = None,
+    close: bool = False,
 ) -> None:
     body = error_bytes(code, message, field)
-    await send(
-        {
-            "type": "http.response.start",
-            "status": status,
-            "headers": [
-                (b"content-type", b"application/json"),
-                (b"content-length", str(len(body)).encode()),
-            ],
-        }
-    )
+    headers = [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body)).encode()),
+    ]
+    if close:  # the rest of the request was not read: the connection cannot carry another
+        headers.append((b"connection", b"close"))
+    await send({"type": "http.response.start", "status": status, "headers": headers})
     await send({"type": "http.response.body", "body": body})
 
 
@@ -162,16 +165,19 @@ class ShieldMiddleware:
 
 
 class BodySizeLimitMiddleware:
-    """Refuse request bodies over ``max_bytes`` with 413, whether sized or chunked.
+    """Refuse request bodies over ``max_bytes`` with 413, whether sized or chunked, and bodies
+    that do not arrive in full within ``read_timeout_s`` of the request head with 408.
 
     A declared ``Content-Length`` over the limit is refused before anything is read; otherwise
     the body is read (counting chunks as they come, so a chunked body is cut off at the limit,
-    never buffered beyond it) and replayed to the application.
+    never buffered beyond it) and replayed to the application. A 408 closes the connection
+    (``Connection: close``): its unread rest cannot carry another request.
     """
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int, read_timeout_s: float = math.inf) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self.read_timeout_s = read_timeout_s
 
     def _too_large(self) -> str:
         return f"request body is over the limit of {self.max_bytes} bytes"
@@ -191,17 +197,34 @@ class BodySizeLimitMiddleware:
                     return
         messages: list[Message] = []
         total = 0
-        while True:
-            message = await receive()
-            messages.append(message)
-            if message["type"] != "http.request":
-                break
-            total += len(message.get("body", b""))
-            if total > self.max_bytes:
-                await _send_error(send, 413, "payload_too_large", self._too_large())
-                return
-            if not message.get("more_body", False):
-                break
+        too_large = False
+        try:
+            async with asyncio.timeout(
+                self.read_timeout_s if math.isfinite(self.read_timeout_s) else None
+            ):
+                while True:
+                    message = await receive()
+                    messages.append(message)
+                    if message["type"] != "http.request":
+                        break
+                    total += len(message.get("body", b""))
+                    if total > self.max_bytes:
+                        too_large = True
+                        break
+                    if not message.get("more_body", False):
+                        break
+        except TimeoutError:
+            await _send_error(
+                send,
+                408,
+                "request_timeout",
+                f"the request body did not arrive within {self.read_timeout_s:g} s",
+                close=True,
+            )
+            return
+        if too_large:
+            await _send_error(send, 413, "payload_too_large", self._too_large())
+            return
         body = b"".join(m.get("body", b"") for m in messages if m["type"] == "http.request")
         replay: list[Message] = [{"type": "http.request", "body": body, "more_body": False}]
         replay += [m for m in messages if m["type"] != "http.request"]
@@ -217,9 +240,12 @@ class BodySizeLimitMiddleware:
 class TimeoutMiddleware:
     """Answer 503 ``timeout`` when a request runs longer than ``timeout_s`` seconds.
 
-    Model work runs in worker threads, which cannot be interrupted; the request's task is left
-    to finish in the background and its late response is dropped, so the client gets its answer
-    in time and the server keeps its threads accounted for.
+    The request's deadline (``time.monotonic()`` seconds) is put in ``scope["state"]
+    ["deadline"]``: admission stops waiting for a slot at it and the model work, which runs in
+    a worker thread and cannot be interrupted, checks it once per optimiser iteration and stops
+    (:func:`bucketfill.service.admission.stop_check`). The request's task is left to finish
+    that way in the background and its late response is dropped, so the client gets its
+    answer in time and the server keeps its threads accounted for.
     """
 
     def __init__(self, app: ASGIApp, timeout_s: float) -> None:
@@ -231,6 +257,7 @@ class TimeoutMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        scope.setdefault("state", {})["deadline"] = time.monotonic() + self.timeout_s
         state = {"started": False, "timed_out": False}
 
         async def guarded_send(message: Message) -> None:

@@ -67,6 +67,49 @@ class ServiceSettings(BaseSettings):
         "once, readiness once loaded); false = load before accepting connections.",
     )
     keep_alive_s: int = Field(5, ge=1, description="HTTP keep-alive timeout (uvicorn).")
+    model_concurrency: int = Field(
+        2,
+        ge=1,
+        le=1024,
+        description="Requests of one model (predict, optimise-scoop, decide-transition) running "
+        "its model work at once, per worker process; keep the sum over the models below "
+        "thread_pool_size so that light requests always find a thread.",
+    )
+    model_queue: int = Field(
+        8,
+        ge=0,
+        le=10_000,
+        description="Requests of one model waiting for a slot (per worker process); one more "
+        "is refused at once with 503 overloaded and Retry-After. A waiting request leaves "
+        "the queue at its deadline (request_timeout_s) with 503 timeout.",
+    )
+    retry_after_s: int = Field(
+        1, ge=0, le=3600, description="Retry-After (s) of a 503 overloaded answer."
+    )
+    max_header_bytes: int = Field(
+        32_768,
+        ge=1024,
+        description="Largest request head (request line and headers, bytes); larger gets 431 "
+        "and the connection is closed.",
+    )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        description="A connection must deliver a complete request head within this many "
+        "seconds of opening (or of a new request's first byte), else 408 and closed.",
+    )
+    body_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        description="A request body must arrive in full within this many seconds of its head, "
+        "else 408 and the connection is closed.",
+    )
+    max_connections: int = Field(
+        512,
+        ge=1,
+        description="Open HTTP connections per worker process; a request on a connection "
+        "beyond them gets 503 overloaded and the connection is closed.",
+    )
 
     @field_validator("auth_tokens", mode="before")
     @classmethod
