@@ -64,9 +64,12 @@ def serve(
 
     import uvicorn
 
+    from bucketfill.service.edge import EDGE_PROTOCOL
+
     uvicorn.run(
         APP_FACTORY,
         factory=True,
+        http=EDGE_PROTOCOL,  # head size and deadline, connection cap (service/edge.py)
         host=settings.host,
         port=settings.port,
         workers=settings.workers,
