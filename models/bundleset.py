@@ -216,7 +216,7 @@ class ControllerBundle:
             )
         with torch.no_grad():
             lat = self.fill_model.latent(torch.as_tensor(np.hstack([S, U])))
-            var = lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2)
+            var = lat.variance
         return FillPrediction(
             mean=lat.a.numpy().copy(),
             var=var.numpy().copy(),
@@ -244,10 +244,13 @@ class ControllerBundle:
         return mean.numpy().copy(), var.numpy().copy()
 
     def optimise_scoop(self, S: Any, y_d: float, bounds: Any | None = None, depth: Any = None,
-                       dragged: Any = None) -> list[ScoopResult]:
+                       dragged: Any = None, should_stop: control.StopCheck | None = None
+                       ) -> list[ScoopResult]:
+        """``should_stop``: see :func:`bucketfill.models.control.minimise_on_unit_box`."""
         S = self.fill_state(S, depth, dragged)
         return control.optimise_scoop(
-            self.fill_model, S, y_d, self.check_bounds(bounds), settings=self.settings
+            self.fill_model, S, y_d, self.check_bounds(bounds), settings=self.settings,
+            should_stop=should_stop,
         )
 
     def decide_transition(
@@ -259,7 +262,9 @@ class ControllerBundle:
         bounds: Any | None = None,
         depth: float | None = None,
         dragged: float | None = None,
+        should_stop: control.StopCheck | None = None,
     ) -> TransitionDecision:
+        """``should_stop``: see :func:`bucketfill.models.control.decide_transition`."""
         s = self.check_soil(s)
         if s.shape[0] != 1:
             raise InputError("decide_transition takes one soil state", field="soil_state")
@@ -276,6 +281,7 @@ class ControllerBundle:
             k=k,
             settings=self.settings,
             proprio=proprio,
+            should_stop=should_stop,
         )
 
     # -- disk ----------------------------------------------------------------------------------

@@ -28,9 +28,18 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 
-from bucketfill.core.errors import InputError
+from bucketfill.core.errors import InputError, WorkCancelled
 
 Status = Literal["converged", "max_iter", "failed"]
+
+StopCheck = Callable[[], bool]
+"""``should_stop()``: asked once per iteration of the batched loops; True stops the work with
+:class:`~bucketfill.core.errors.WorkCancelled` (e.g. the caller's deadline has passed)."""
+
+
+def _check_stop(should_stop: StopCheck | None) -> None:
+    if should_stop is not None and should_stop():
+        raise WorkCancelled("the work was stopped before it finished (its deadline passed)")
 
 
 class _Moments(Protocol):
@@ -38,6 +47,9 @@ class _Moments(Protocol):
     c2: torch.Tensor
     mu: torch.Tensor
     s2: torch.Tensor
+
+    @property
+    def variance(self) -> torch.Tensor: ...
 
 
 class FillModel(Protocol):
@@ -179,7 +191,7 @@ def scoop_cost(
     Returns torch tensors (b,), differentiable in ``U`` (and ``S``).
     """
     lat = model.latent(torch.cat([S, U], dim=-1))
-    var = lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2)
+    var = lat.variance
     cost = var + (lat.a - y_d) ** 2
     return cost, lat.a, var
 
@@ -201,6 +213,7 @@ def minimise_on_unit_box(
     fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     z0: torch.Tensor,
     settings: ControlSettings,
+    should_stop: StopCheck | None = None,
 ) -> BoxResult:
     """Minimise ``b`` independent smooth functions of ``p`` variables over ``[0, 1]^p``.
 
@@ -209,7 +222,9 @@ def minimise_on_unit_box(
     Newton step (Hessian eigenvalues replaced by their absolute values, floored; the Hessian by
     forward differences of autograd gradients unless ``settings.hessian == "autograd"``) on the free
     variables (those not held at a bound by the gradient), then the best of a few step sizes
-    in one batched evaluation. Problems stop independently.
+    in one batched evaluation. Problems stop independently. ``should_stop`` (optional) is asked
+    before each of an iteration's two batched evaluations; when it answers True the call raises
+    :class:`~bucketfill.core.errors.WorkCancelled`.
     """
     b, p = z0.shape
     z = z0.detach().clone().clamp(0.0, 1.0)
@@ -224,6 +239,7 @@ def minimise_on_unit_box(
         idx = all_idx[~done]
         if idx.numel() == 0:
             break
+        _check_stop(should_stop)
         r = idx.numel()
         zd = z[idx]
         if settings.hessian == "autograd":
@@ -271,6 +287,7 @@ def minimise_on_unit_box(
         norm = step.norm(dim=1, keepdim=True)
         step = step * torch.clamp(settings.max_step / norm.clamp_min(1e-300), max=1.0)
         cand = (zd[:, None, :] + alphas[None, :, None] * step[:, None, :]).clamp(0.0, 1.0)
+        _check_stop(should_stop)  # again before the line search, the other batched evaluation
         with torch.no_grad():
             fc = fn(cand.reshape(-1, p), idx.repeat_interleave(n_alpha)).reshape(-1, n_alpha)
         fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, math.inf))
@@ -323,10 +340,12 @@ def optimise_scoop(
     bounds: Any,
     settings: ControlSettings | None = None,
     starts: np.ndarray | None = None,
+    should_stop: StopCheck | None = None,
 ) -> list[ScoopResult]:
     """``u_opt`` for each soil state in ``S`` (b, n_s) within ``bounds`` (3, 2), batched.
 
     ``starts`` (b, m, 3) overrides the starts drawn from the training data (warm starts).
+    ``should_stop``: see :func:`minimise_on_unit_box`.
     """
     settings = settings or ControlSettings()
     y_d = check_target(y_d)
@@ -351,7 +370,8 @@ def optimise_scoop(
         return scoop_cost(model, S_rep[idx], U, y_d)[0]
 
     z0 = (torch.as_tensor(U0.reshape(-1, 3)) - lo) / span
-    res = minimise_on_unit_box(fn, z0, settings)
+    res = minimise_on_unit_box(fn, z0, settings, should_stop=should_stop)
+    _check_stop(should_stop)
     f = res.f.reshape(b, m)
     f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf))
     best = f.argmin(dim=1)
@@ -409,7 +429,7 @@ def soil_predictive(
     for mdl in soil_models:
         lat = mdl.latent(Xi)
         means.append(lat.a)
-        vars_.append(lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2))
+        vars_.append(lat.variance)
     return torch.stack(means, dim=-1), torch.stack(vars_, dim=-1)
 
 
@@ -424,6 +444,7 @@ def decide_transition(
     k: int | None = None,
     settings: ControlSettings | None = None,
     proprio: Any = None,
+    should_stop: StopCheck | None = None,
 ) -> TransitionDecision:
     """Scoop now, or drag one step ``d`` (METHOD [3.28–3.30]).
 
@@ -439,7 +460,8 @@ def decide_transition(
     soil models' Gauss–Hermite densities, and scored by their optimal scoop cost. The current
     state and each option's predicted mean state are optimised multi-started; then all samples
     of all v are optimised in one batched call, each warm-started from its option's optimum.
-    The draws are common across v.
+    The draws are common across v. ``should_stop`` is asked before each stage and every
+    optimiser iteration (see :func:`minimise_on_unit_box`).
     """
     settings = settings or ControlSettings()
     y_d = check_target(y_d)
@@ -463,6 +485,7 @@ def decide_transition(
         )
     lengths = drag_options(remaining_stroke, drag_step)
     n_v = lengths.size
+    _check_stop(should_stop)
     samples = np.empty((0, n_s))
     log_w = torch.empty(0, dtype=torch.float64)
     mean = torch.empty((0, n_s), dtype=torch.float64)
@@ -471,7 +494,7 @@ def decide_transition(
         with torch.no_grad():
             lats = [mdl.latent(Xi) for mdl in soil_models]  # one evaluation per option
             mean = torch.stack([lat.a for lat in lats], dim=-1)  # (n_v, n_s)
-            var = torch.stack([lat.c2 + torch.exp(lat.mu + 0.5 * lat.s2) for lat in lats], -1)
+            var = torch.stack([lat.variance for lat in lats], -1)
             sd_q = settings.proposal_widening * var.sqrt()
             gen = torch.Generator().manual_seed(settings.seed)
             eps = torch.randn((k, n_s), generator=gen, dtype=torch.float64)
@@ -502,14 +525,15 @@ def decide_transition(
     # u_opt of the current state and of each option's predicted mean state, multi-started;
     # then every sample warm-started from its option's optimum (one start each)
     heads = optimise_scoop(fill_model, np.vstack([x_now, x_opt]) if n_v else x_now,
-                           y_d, bounds, settings=settings)
+                           y_d, bounds, settings=settings, should_stop=should_stop)
     now = heads[0]
     costs = torch.empty((n_v, k), dtype=torch.float64)
     if n_v:
+        _check_stop(should_stop)
         warm = np.repeat(np.stack([h.action for h in heads[1:]]), k, axis=0)[:, None, :]
         sample_settings = replace(settings, max_iter=settings.sample_max_iter)
         results = optimise_scoop(fill_model, samples, y_d, bounds, settings=sample_settings,
-                                 starts=warm)
+                                 starts=warm, should_stop=should_stop)
         costs = torch.tensor([r.cost for r in results], dtype=torch.float64).reshape(n_v, k)
     options: list[DragOption] = []
     if n_v:
