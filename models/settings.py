@@ -42,7 +42,9 @@ class NumericalSettings:
             ``plateau_iterations`` iterations. VHGPR's bound has long, nearly flat valleys in Λ
             where L-BFGS-B's own tests never fire: at N = 250 (fill data), going from 150 to
             2000 joint iterations moved the bound by 0.2 nats (8e-4 per point) and the held-out
-            NLPD by 5e-4, so the cap, not convergence, used to end every fit.
+            NLPD by 5e-4, so the cap, not convergence, used to end every fit. 1e-4 against
+            3e-5: held-out NLPD -1.9564 against -1.9563 (fill, N = 250) and -1.3960 against
+            -1.3947 (soil pc2, N = 500) at 70 % of the fit time.
         lengthscale_bounds: bounds of every ARD lengthscale (both kernels).
         outputscale_bounds: bounds of the signal variance σ0² of k_f.
         noise_outputscale_bounds: bounds of the signal variance of k_g (log-noise units²).
@@ -80,7 +82,7 @@ class NumericalSettings:
     ftol: float = 1e-10
     gtol: float = 1e-6
     plateau_iterations: int = 25
-    plateau_tol: float = 3e-5
+    plateau_tol: float = 1e-4
     lengthscale_bounds: tuple[float, float] = (1e-2, 1e2)
     outputscale_bounds: tuple[float, float] = (1e-4, 1e2)
     noise_outputscale_bounds: tuple[float, float] = (1e-4, 1e2)

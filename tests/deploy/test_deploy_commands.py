@@ -185,6 +185,8 @@ def test_service_container_command_gives_a_valid_decide_transition(
     info = models.models[0]
     request = {"soil_state": [0.0] * len(info.soil_names), "target_fill": 0.65,
                "remaining_stroke": 0.2, "samples": 16}
+    if info.fill_inputs == "proprio":  # the image's bundle reads the arm's state
+        request.update(penetration_depth=0.03, dragged_length=0.0)
     r = httpx.post(f"{service.url}/v1/decide-transition", json=request,
                    headers=_auth(service.token), timeout=120)
     assert r.status_code == 200, r.text
