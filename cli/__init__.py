@@ -26,6 +26,29 @@ _COMMANDS: dict[str, str] = {
     "demo": "bucketfill.experiments.demo:demo",
 }
 
+#: Top-level modules that only the ``full`` extra installs (the models, the service, the
+#: experiments); the edge install (``bucketfill[edge]``) has none of them.
+FULL_ONLY = frozenset({
+    "torch", "gpytorch", "linear_operator", "safetensors", "threadpoolctl", "fastapi",
+    "starlette", "uvicorn", "pydantic", "pydantic_settings", "pydantic_core",
+    "prometheus_client", "matplotlib",
+})
+
+
+def full_install_missing(exc: ModuleNotFoundError, command: str | None) -> str | None:
+    """The one line to print when ``exc`` is a module of the ``full`` extra missing from an edge
+    install, else None (any other missing module is a real error)."""
+    top = (exc.name or "").split(".")[0]
+    if top not in FULL_ONLY:
+        return None
+    what = f"'bucketfill {command}'" if command else "this command"
+    return (f"{what} needs the full install (no module {top!r}): install the CPU torch first, "
+            "then pip install 'bucketfill[full]' (README, Set up)")
+
+
+def _command_name(argv: list[str]) -> str | None:
+    return next((a for a in argv if a in _COMMANDS), None)
+
 
 def _available(target: str) -> bool:
     try:
@@ -45,8 +68,10 @@ class _LazyGroup(click.Group):
         module_name, attr = target.split(":")
         try:
             module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:  # a part not built yet
-            raise click.ClickException(f"command {cmd_name!r} is not available: {exc}") from exc
+        except ModuleNotFoundError as exc:
+            line = full_install_missing(exc, cmd_name)
+            raise click.ClickException(
+                line or f"command {cmd_name!r} is not available: {exc}") from exc
         command = getattr(module, attr)
         assert isinstance(command, click.Command)
         return command
@@ -59,9 +84,17 @@ def cli() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the CLI, turning bucketfill errors into one clear line and exit 2."""
+    """Entry point: run the CLI, turning bucketfill errors into one clear line and exit 2 (a
+    command that needs the ``full`` extra on an edge install: one line naming it, exit 1)."""
+    args = sys.argv[1:] if argv is None else list(argv)
     try:
-        cli.main(args=argv, standalone_mode=False)
+        cli.main(args=args, standalone_mode=False)
+    except ModuleNotFoundError as exc:  # a command importing the full install's modules late
+        line = full_install_missing(exc, _command_name(args))
+        if line is None:
+            raise
+        click.echo(f"Error: {line}", err=True)
+        return 1
     except click.exceptions.Exit as exc:
         return int(exc.exit_code)
     except click.Abort:
