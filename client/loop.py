@@ -48,6 +48,7 @@ import numpy as np
 
 from bucketfill.client.service_client import ServiceClient, ServiceUnavailable
 from bucketfill.client.store import TrialStore
+from bucketfill.core.decision import decision_log, drag_option
 from bucketfill.core.devices import Camera, Robot, check_pose
 from bucketfill.core.errors import BucketfillError, InputError, ServiceError
 from bucketfill.core.geometry import BucketPose, scoop_trajectory
@@ -228,8 +229,12 @@ class ServiceController:
                                             samples=self.samples, deadline_s=self.deadline_s,
                                             **_arm_fields(arm))
         self.model_version = ans.model_version
-        log = {"controller": self.name, "endpoint": "decide-transition", **ans.to_log(),
-               "latency_s": self.client.last_latency_s}
+        log = decision_log(controller=self.name, decision=ans.decision, action=ans.action,
+                           predicted_fill=ans.predicted_fill, predicted_var=ans.predicted_var,
+                           scoop_cost=ans.scoop_cost,
+                           drag_options=[drag_option(v, c) for v, c in ans.drag_costs],
+                           model_version=ans.model_version, endpoint="decide-transition",
+                           drag_step=ans.drag_step, latency_s=self.client.last_latency_s)
         return Decision(ans.decision, ans.action, ans.drag_step, log)
 
     def scoop(self, depth_map: np.ndarray, target: float, *,
@@ -237,8 +242,11 @@ class ServiceController:
         ans = self.client.optimise_scoop(depth_map=depth_map, target_fill=target,
                                          deadline_s=self.deadline_s, **_arm_fields(arm))
         self.model_version = ans.model_version
-        log = {"controller": self.name, "endpoint": "optimise-scoop", "decision": "scoop",
-               **ans.to_log(), "latency_s": self.client.last_latency_s}
+        log = decision_log(controller=self.name, decision="scoop", action=ans.action,
+                           predicted_fill=ans.mean, predicted_var=ans.variance,
+                           scoop_cost=(ans.mean - target) ** 2 + ans.variance, status=ans.status,
+                           model_version=ans.model_version, endpoint="optimise-scoop",
+                           latency_s=self.client.last_latency_s)
         return Decision("scoop", ans.action, 0.0, log)
 
 
@@ -270,17 +278,17 @@ class HeuristicController:
         t0 = time.monotonic()
         d = self.heuristic.decide(depth_map, target, remaining_stroke, self.rig.drag_step,
                                   self.rig.scoop_box_array)
-        log = {"controller": self.name, **d.to_log(), "latency_s": time.monotonic() - t0}
+        log = d.to_log(self.name, latency_s=time.monotonic() - t0)
         return Decision(d.decision, np.asarray(d.scoop.action, dtype=float), self.rig.drag_step,
                         log)
 
     def scoop(self, depth_map: np.ndarray, target: float, **_: Any) -> Decision:
         t0 = time.monotonic()
         best = self.heuristic.optimise_scoop(depth_map, target, self.rig.scoop_box_array)[0]
-        log = {"controller": self.name, "decision": "scoop",
-               "action": np.asarray(best.action).tolist(), "predicted_fill": best.mean,
-               "scoop_cost": best.cost, "status": best.status,
-               "iterations": best.iterations, "latency_s": time.monotonic() - t0}
+        log = decision_log(controller=self.name, decision="scoop", action=best.action,
+                           predicted_fill=best.mean, predicted_var=None, scoop_cost=best.cost,
+                           status=best.status, iterations=best.iterations,
+                           latency_s=time.monotonic() - t0)
         return Decision("scoop", np.asarray(best.action, dtype=float), 0.0, log)
 
 
@@ -318,15 +326,17 @@ class RandomController:
         if self._done < self._steps:
             self._done += 1
             return Decision("drag", self._u, self.rig.drag_step,
-                            {"controller": self.name, "decision": "drag",
-                             "planned_steps": self._steps})
+                            decision_log(controller=self.name, decision="drag", action=self._u,
+                                         predicted_fill=None, predicted_var=None,
+                                         scoop_cost=None, planned_steps=self._steps))
         return self.scoop(depth_map, target)
 
     def scoop(self, depth_map: np.ndarray, target: float, *,
               arm: ArmState | None = None) -> Decision:
         return Decision("scoop", self._u.copy(), 0.0,
-                        {"controller": self.name, "decision": "scoop",
-                         "action": self._u.tolist(), "planned_steps": self._steps})
+                        decision_log(controller=self.name, decision="scoop", action=self._u,
+                                     predicted_fill=None, predicted_var=None, scoop_cost=None,
+                                     planned_steps=self._steps))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -128,13 +128,6 @@ class TransitionAnswer:
     sends them)."""
     predicted_var: float | None = None
 
-    def to_log(self) -> dict[str, Any]:
-        """JSON-ready record of the decision and its costs (for the trial log)."""
-        return {"decision": self.decision, "action": self.action.tolist(),
-                "scoop_cost": self.scoop_cost, "drag_step": self.drag_step,
-                "drag_costs": [[v, c] for v, c in self.drag_costs],
-                "predicted_fill": self.predicted_fill, "predicted_var": self.predicted_var,
-                "model_version": self.model_version}
 
 
 @dataclass(frozen=True)
@@ -148,10 +141,6 @@ class ScoopAnswer:
     status: str
     model_version: str
 
-    def to_log(self) -> dict[str, Any]:
-        """JSON-ready record of the answer (for the trial log)."""
-        return {"action": self.action.tolist(), "mean": self.mean, "variance": self.variance,
-                "status": self.status, "model_version": self.model_version}
 
 
 @dataclass(frozen=True)

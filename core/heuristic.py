@@ -60,6 +60,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from bucketfill.core.decision import decision_log, drag_option
 from bucketfill.core.errors import InputError
 from bucketfill.core.geometry import BucketGeometry, DepthMapSpec, scoop_trajectory
 
@@ -166,16 +167,17 @@ class HeuristicDecision:
     drag_options: list[HeuristicDragOption] = field(default_factory=list)
     rule: str = "transition"
 
-    def to_log(self) -> dict[str, Any]:
-        """JSON-ready record with the GP controllers' keys where they apply."""
-        return {"decision": self.decision, "rule": self.rule,
-                "action": np.asarray(self.scoop.action, dtype=float).tolist(),
-                "predicted_fill": self.scoop.mean, "scoop_cost": self.scoop_cost,
-                "status": self.scoop.status, "iterations": self.scoop.iterations,
-                "drag_step": self.drag_step,
-                "drag_options": [{"length": o.length, "cost": o.cost,
-                                  "predicted_fill": o.predicted_fill}
-                                 for o in self.drag_options]}
+    def to_log(self, controller: str = "heuristic", **extra: Any) -> dict[str, Any]:
+        """The decision record of every controller (:func:`bucketfill.core.decision.
+        decision_log`; deterministic: no variance), plus ``rule``, ``drag_step``, the predicted
+        fill after each drag option (``drag_predicted_fill``) and ``extra``."""
+        return decision_log(
+            controller=controller, decision=self.decision, action=self.scoop.action,
+            predicted_fill=self.scoop.mean, predicted_var=None, scoop_cost=self.scoop_cost,
+            status=self.scoop.status, iterations=self.scoop.iterations,
+            drag_options=[drag_option(o.length, o.cost) for o in self.drag_options],
+            rule=self.rule, drag_step=self.drag_step,
+            drag_predicted_fill=[o.predicted_fill for o in self.drag_options], **extra)
 
 
 def _finite(v: Any) -> bool:

@@ -15,15 +15,15 @@ from typing import Any
 import numpy as np
 
 from bucketfill.client.loop import ArmState, Controller, Decision, TrialPlan
+from bucketfill.core.decision import decision_log, drag_option
 from bucketfill.core.errors import InputError
 from bucketfill.models.bundleset import ControllerBundle
 from bucketfill.models.control import ScoopResult
 
 
 def _scoop_log(r: ScoopResult) -> dict[str, Any]:
-    return {"action": np.asarray(r.action, dtype=float).tolist(), "predicted_fill": r.mean,
-            "predicted_var": r.var, "scoop_cost": r.cost, "status": r.status,
-            "iterations": r.iterations}
+    return {"action": r.action, "predicted_fill": r.mean, "predicted_var": r.var,
+            "scoop_cost": r.cost, "status": r.status, "iterations": r.iterations}
 
 
 def _arm(arm: ArmState | None) -> dict[str, float]:
@@ -76,12 +76,11 @@ class BundleController:
         s = self._state(depth_map)
         d = self.bundle.decide_transition(s, target, remaining_stroke, k=self.samples,
                                           **_arm(arm))
-        log = {"controller": self.name, "decision": d.decision,
-               "soil_state": s[0].tolist(), **_scoop_log(d.scoop),
-               "drag_options": [{"length": o.length, "cost": o.cost, "stderr": o.stderr,
-                                 "ess": o.ess} for o in d.drag_options],
-               "model_version": self.model_version,
-               "latency_s": time.perf_counter() - t0}
+        log = decision_log(controller=self.name, decision=d.decision, **_scoop_log(d.scoop),
+                           drag_options=[drag_option(o.length, o.cost, o.stderr, o.ess)
+                                         for o in d.drag_options],
+                           model_version=self.model_version, soil_state=s[0].tolist(),
+                           latency_s=time.perf_counter() - t0)
         if d.decision == "scoop":
             log["interval_90"] = _interval(self.bundle, s, d.scoop.action, arm)
         return Decision(d.decision, np.asarray(d.scoop.action, dtype=float), d.drag_step, log)
@@ -91,10 +90,10 @@ class BundleController:
         t0 = time.perf_counter()
         s = self._state(depth_map)
         r = self.bundle.optimise_scoop(s, target, **_arm(arm))[0]
-        log = {"controller": self.name, "decision": "scoop", "soil_state": s[0].tolist(),
-               **_scoop_log(r), "model_version": self.model_version,
-               "latency_s": time.perf_counter() - t0,
-               "interval_90": _interval(self.bundle, s, r.action, arm)}
+        log = decision_log(controller=self.name, decision="scoop", **_scoop_log(r),
+                           model_version=self.model_version, soil_state=s[0].tolist(),
+                           latency_s=time.perf_counter() - t0,
+                           interval_90=_interval(self.bundle, s, r.action, arm))
         return Decision("scoop", np.asarray(r.action, dtype=float), 0.0, log)
 
 

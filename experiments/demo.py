@@ -293,11 +293,10 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
 
 
 def _predicted(log: dict[str, Any]) -> tuple[float, float | None]:
-    """(mean, variance) of the fill the scoop's decision predicted, from its log record
-    (decide-transition's ``predicted_fill``/``predicted_var`` or optimise-scoop's
-    ``mean``/``variance``; NaN mean when the log has none)."""
-    mean = log.get("predicted_fill", log.get("mean"))
-    var = log.get("predicted_var", log.get("variance"))
+    """(mean, variance) of the fill the scoop's decision predicted, from its decision record
+    (:mod:`bucketfill.core.decision`; NaN mean when the controller predicted none)."""
+    mean = log.get("predicted_fill")
+    var = log.get("predicted_var")
     return (float(mean) if mean is not None else math.nan,
             float(var) if var is not None and var >= 0 else None)
 

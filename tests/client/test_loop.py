@@ -293,3 +293,15 @@ def test_summary_rows_compute_mean_std_and_rmse_to_target() -> None:
     assert r40["rmse"] == pytest.approx(0.1)
     assert (r65["trials"], r65["aborted"], r65["rmse"]) == (2, 1, pytest.approx(0.0))
     assert "0.400" in summary_table([o(1, 0.4, 0.3)])
+
+
+def test_every_controller_logs_the_one_decision_record(rig: Rig) -> None:
+    from bucketfill.core.decision import KEYS
+
+    for ctrl in (HeuristicController(rig.spec), RandomController(rig.spec, max_steps=1)):
+        out = rig.loop(ctrl).run_trial(TrialPlan(0.5, 0.03, seed=2))
+        logs = [s.decision for s in rig.store.steps(out.trial_id) if s.kind == "decide"]
+        assert logs and all(set(KEYS) <= set(log) for log in logs)
+        assert all(log["controller"] == ctrl.name for log in logs)
+        assert all(log["decision"] in ("scoop", "drag") and len(log["action"]) == 3
+                   for log in logs)

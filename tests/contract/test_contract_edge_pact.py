@@ -36,6 +36,7 @@ from service_fixtures import NAME, served
 from bucketfill.client.cli import main as edge_main
 from bucketfill.client.service_client import ServiceClient
 from bucketfill.client.store import TrialStore
+from bucketfill.core.decision import KEYS
 from bucketfill.models.bundleset import ControllerBundle
 
 pytestmark = pytest.mark.slow
@@ -266,7 +267,9 @@ def test_edge_trial_drags_on_the_answers_then_asks_for_the_scoop(
         assert [d["decision"] for d in decisions[:-1]] == ["drag"] * (len(decisions) - 1)
         assert decisions[-1]["action"] == pytest.approx(examples.action)
         assert {d["model_version"] for d in decisions} == {examples.version}
-        assert decisions[0]["drag_costs"] == [[examples.drag_step, DRAG_COST]]
+        assert [(o["length"], o["cost"]) for o in decisions[0]["drag_options"]] == [
+            (examples.drag_step, DRAG_COST)]
+        assert all(set(KEYS) <= set(d) for d in decisions)  # the one decision record
 
 
 def test_edge_client_reads_the_predicted_fill(consumer: tuple[Path, ConsumerRun]):
