@@ -11,18 +11,53 @@ routes against the model the request names. Both give 422 in the one error shape
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    model_validator,
+)
+
+from bucketfill.core.trials import PLAUSIBLE_HEIGHT_M
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 """A finite JSON number (integers accepted; NaN, ±Infinity, strings and booleans refused)."""
+
+
+def _integral(value: Any) -> Any:
+    """A JSON number with no fractional part is an integer (JSON Schema's ``integer``: 7.0 is
+    one); anything else is left for the strict check to refuse."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+def count(minimum: int) -> Any:
+    """A JSON integer of at least ``minimum`` (7 or 7.0; 7.5, strings and booleans refused)."""
+    return Annotated[int, Field(strict=True, ge=minimum), BeforeValidator(_integral)]
+
+Height = Annotated[
+    float, Field(strict=True, allow_inf_nan=False, ge=-PLAUSIBLE_HEIGHT_M, le=PLAUSIBLE_HEIGHT_M)
+]
+"""A depth-map cell (m above or below the bucket centre), within the plausible height of any
+rig (``core.trials.PLAUSIBLE_HEIGHT_M``)."""
+
+Coordinate = Annotated[float, Field(strict=True, ge=-100.0, le=100.0, allow_inf_nan=False)]
+"""A position (m), -100 to 100."""
+
+Angle = Annotated[float, Field(strict=True, ge=-math.tau, le=math.tau, allow_inf_nan=False)]
+"""A bucket rotation (rad), within one turn either way."""
 
 ModelName = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")]
 
 MAX_SOIL_DIM = 64
 MAX_MAP_SIDE = 512
-MapRow = Annotated[list[Finite], Field(min_length=1, max_length=MAX_MAP_SIDE)]
+MapRow = Annotated[list[Height], Field(min_length=1, max_length=MAX_MAP_SIDE)]
 
 
 class _Strict(BaseModel):
@@ -48,8 +83,24 @@ class ModelRef(BaseModel):
     version: str = Field(description="Its version (the active one).")
 
 
+def _one_soil_form(schema: dict[str, Any]) -> None:
+    """The OpenAPI form of :meth:`SoilInput._exactly_one`: exactly one of the two fields is
+    given (present and not ``null``); the other is absent or ``null``."""
+    forms = []
+    for given, other in (("soil_state", "depth_map"), ("depth_map", "soil_state")):
+        forms.append({
+            "title": f"soil as {given}",
+            "required": [given],
+            "properties": {given: {"type": "array"}, other: {"type": "null"}},
+        })
+    schema["oneOf"] = forms
+
+
 class SoilInput(_Strict):
-    """Soil as encoder coordinates (``soil_state``, n_s) or as a depth map (H×W, metres)."""
+    """Soil as encoder coordinates (``soil_state``, n_s) or as a depth map (H×W, metres):
+    exactly one of the two (the document says so with a ``oneOf`` of the two forms)."""
+
+    model_config = ConfigDict(json_schema_extra=_one_soil_form)
 
     soil_state: list[Finite] | None = Field(
         None,
@@ -95,17 +146,35 @@ class FillQuery(SoilInput, ArmInput):
 
 
 class SoilQuery(SoilInput):
-    drag_length: Finite = Field(ge=0, description="Drag length v (m).")
+    drag_length: Length = Field(description="Drag length v (m), 0 to 100.")
+
+
+def _ends_in_order(rows: list[list[float]]) -> list[list[float]]:
+    return [sorted(row) for row in rows]
 
 
 BoundsRows = Annotated[
     list[Annotated[list[Finite], Field(min_length=2, max_length=2)]],
     Field(min_length=3, max_length=3),
+    AfterValidator(_ends_in_order),
 ]
+"""An action box, one row per action: the two ends of its interval (m), in either order (a
+schema cannot compare two values, so the document cannot promise min <= max; the service takes
+the row as the interval between its two numbers)."""
 
 
 # --------------------------------------------------------------------------- predict
+def _some_items(schema: dict[str, Any]) -> None:
+    """The OpenAPI form of :meth:`PredictRequest._something`: fill or soil has an item."""
+    schema["anyOf"] = [
+        {"title": f"{field} items", "required": [field], "properties": {field: {"minItems": 1}}}
+        for field in ("fill", "soil")
+    ]
+
+
 class PredictRequest(_Strict):
+    model_config = ConfigDict(json_schema_extra=_some_items)
+
     model: ModelName | None = Field(None, description="Model name; default the first active.")
     fill: list[FillQuery] = Field(
         default_factory=list, max_length=4096, description="(soil, scoop action) pairs."
@@ -163,17 +232,18 @@ class PredictResponse(BaseModel):
 
 # --------------------------------------------------------------------------- optimise
 class TrajectoryRequest(_Strict):
-    n_points: int = Field(strict=True, ge=2, description="Samples along the scoop (≥ 2).")
-    start: list[Finite] = Field(
+    n_points: count(2) = Field(  # type: ignore[valid-type]
+        description="Samples along the scoop (≥ 2).")
+    start: list[Coordinate] = Field(
         default_factory=lambda: [0.0, 0.0],
         min_length=2,
         max_length=2,
         description="Bucket centre (x, z) at the start of the scoop (m).",
     )
-    theta_start: Finite | None = Field(
+    theta_start: Angle | None = Field(
         None, description="Bucket rotation at the start (rad); default 0 (the world's origin)."
     )
-    theta_end: Finite | None = Field(
+    theta_end: Angle | None = Field(
         None,
         description="Bucket rotation at the end (rad); default the theta_end the model's world "
         "description records.",
@@ -225,8 +295,8 @@ class DecideTransitionRequest(SoilInput, ArmInput):
     remaining_stroke: Annotated[float, Field(strict=True, ge=0.0, allow_inf_nan=False)] = Field(
         description="Drag stroke left in the workspace L (m)."
     )
-    samples: int | None = Field(
-        None, strict=True, ge=1, description="Importance samples per drag option k."
+    samples: count(1) | None = Field(  # type: ignore[valid-type]
+        None, description="Importance samples per drag option k."
     )
     bounds: BoundsRows | None = Field(
         None, description="Tighter action box [[min, max]] × 3 (m), inside the model's."
