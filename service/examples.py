@@ -15,6 +15,7 @@ import numpy as np
 
 from bucketfill.service.registry import LoadedModel
 from bucketfill.service.routes import world_angle
+from bucketfill.service.settings import ServiceSettings
 
 
 def training_point(model: LoadedModel) -> tuple[list[float], list[float], dict[str, float]]:
@@ -41,11 +42,21 @@ def training_point(model: LoadedModel) -> tuple[list[float], list[float], dict[s
     return ([round(float(v), 6) for v in row[:n_s]], [round(float(v), 6) for v in action], arm)
 
 
-def request_examples(model: LoadedModel) -> dict[tuple[str, str], dict[str, Any]]:
-    """(method, path) -> example request body for each endpoint that takes one."""
+def _limit(settings: ServiceSettings | None, name: str) -> int:
+    """A request limit of ``settings`` (its default when None)."""
+    if settings is None:
+        return int(ServiceSettings.model_fields[name].default)
+    return int(getattr(settings, name))
+
+
+def request_examples(model: LoadedModel, settings: ServiceSettings | None = None
+                     ) -> dict[tuple[str, str], dict[str, Any]]:
+    """(method, path) -> example request body for each endpoint that takes one, inside the
+    service's request limits ``settings`` (the default limits when None)."""
     soil, action, arm = training_point(model)
     step = float(model.bundle.drag_step)
-    trajectory: dict[str, Any] = {"n_points": 5, "start": [0.0, 0.0]}
+    trajectory: dict[str, Any] = {"n_points": min(5, _limit(settings, "max_trajectory_points")),
+                                  "start": [0.0, 0.0]}
     if world_angle(model, "theta_end") is None:
         trajectory["theta_end"] = 0.75
     return {
@@ -64,17 +75,18 @@ def request_examples(model: LoadedModel) -> dict[tuple[str, str], dict[str, Any]
             "soil_state": soil,
             **arm,
             "target_fill": 0.65,
-            "remaining_stroke": 2 * step,
-            "samples": 16,
+            "remaining_stroke": min(2, _limit(settings, "max_drag_options")) * step,
+            "samples": min(16, _limit(settings, "max_samples")),
         },
     }
 
 
-def add_examples(schema: dict[str, Any], model: LoadedModel | None) -> dict[str, Any]:
+def add_examples(schema: dict[str, Any], model: LoadedModel | None,
+                 settings: ServiceSettings | None = None) -> dict[str, Any]:
     """Put the request examples of ``model`` into an OpenAPI document (in place; returned)."""
     if model is None:
         return schema
-    for (method, path), body in request_examples(model).items():
+    for (method, path), body in request_examples(model, settings).items():
         operation = schema.get("paths", {}).get(path, {}).get(method)
         if not operation or "requestBody" not in operation:
             continue
