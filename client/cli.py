@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from bucketfill.core.errors import BucketfillError, InputError
 
@@ -142,8 +143,9 @@ class _Devices:
 def _fits_the_model(facts: Any, spec: Any, samples: int | None) -> None:
     """Refuse, before anything moves, the settings that the model service would refuse in the
     middle of a trial: ``--samples`` over its limit, a rig stroke allowing more drag options than
-    it takes, depth maps of another shape than the model's (``facts``: the service client's
-    ``ModelFacts``, ``spec``: the rig's ``RigSpec``)."""
+    it takes, depth maps of another shape than the model's; and a rig that is not the model's:
+    another drag step, or a model whose scoop box reaches outside the rig's (``facts``: the
+    service client's ``ModelFacts``, ``spec``: the rig's ``RigSpec``)."""
     if samples is not None and samples > facts.max_samples:
         raise InputError(f"--samples {samples} is over the service's limit of "
                          f"{facts.max_samples} importance samples", field="samples")
@@ -156,6 +158,15 @@ def _fits_the_model(facts: Any, spec: Any, samples: int | None) -> None:
         rows, cols = facts.depth_map_shape
         raise InputError(f"the rig's depth maps are {spec.spec.rows}×{spec.spec.cols} cells, "
                          f"model {facts.name} takes {rows}×{cols}", field="depth_map")
+    if abs(spec.drag_step - facts.drag_step) > 1e-9:
+        raise InputError(f"the rig drags in steps of {spec.drag_step:g} m, model {facts.name} "
+                         f"was trained on steps of {facts.drag_step:g} m", field="drag_step")
+    if facts.action_bounds is not None:
+        model_box, rig_box = np.asarray(facts.action_bounds), spec.scoop_box_array
+        if np.any(model_box[:, 0] < rig_box[:, 0] - 1e-9) or \
+                np.any(model_box[:, 1] > rig_box[:, 1] + 1e-9):
+            raise InputError(f"model {facts.name}'s scoop actions {model_box.tolist()} m reach "
+                             f"outside the rig's box {rig_box.tolist()} m", field="scoop_box")
 
 
 def _tracer(enabled: bool) -> Callable[[int, int, str], None] | None:

@@ -155,6 +155,8 @@ class ModelFacts:
     depth_map_shape: tuple[int, int]
     max_samples: int
     max_drag_options: int
+    action_bounds: tuple[tuple[float, float], ...] | None = None
+    """The model's scoop-action box [[min, max]] × 3 (m), when the service reports it."""
 
 
 @dataclass(frozen=True)
@@ -646,10 +648,19 @@ def _parse_facts(data: Any, *, named: bool) -> ModelFacts:
     if not step > 0:
         raise ServiceContractError(f"the service's 'drag_step' is not > 0: {step!r}",
                                    field="drag_step")
+    box = info.get("action_bounds") if isinstance(info, dict) else None
+    bounds = None
+    if box is not None:
+        arr = np.asarray(box, dtype=float) if isinstance(box, list) else np.empty(0)
+        if arr.shape != (3, 2) or not np.all(np.isfinite(arr)) or np.any(arr[:, 0] > arr[:, 1]):
+            raise ServiceContractError(f"the service's 'action_bounds' is not [[min, max]] × 3: "
+                                       f"{box!r}", field="action_bounds")
+        bounds = tuple((float(lo), float(hi)) for lo, hi in arr)
     return ModelFacts(name=_text(info, "name"), drag_step=step,
                       depth_map_shape=(int(shape[0]), int(shape[1])),
                       max_samples=_count(info, "limits.max_samples", 1),
-                      max_drag_options=_count(info, "limits.max_drag_options", 0))
+                      max_drag_options=_count(info, "limits.max_drag_options", 0),
+                      action_bounds=bounds)
 
 
 def _parse_predict(data: Any, n: int) -> list[FillAnswer]:

@@ -424,3 +424,28 @@ def test_run_on_a_log_with_a_damaged_steps_page_stops_before_the_arm_moves(
     rc, err = _run_against(url, tmp_path, [], capsys)
     assert (rc, len(err)) == (2, 1) and "is damaged" in err[0]
     assert connects == []
+
+
+def test_a_model_of_another_drag_step_is_refused_before_anything_moves(
+        tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    url, info, _ = stub_service
+    info["drag_step"] = 0.02
+    rc, err = _run_against(url, tmp_path, [], capsys)
+    assert (rc, len(err)) == (2, 1)
+    assert err[0] == ("error (drag_step): the rig drags in steps of 0.03 m, model excavator was "
+                      "trained on steps of 0.02 m")
+    assert connects == [] and not (tmp_path / "log.sqlite").exists()
+
+
+def test_a_model_whose_scoop_box_reaches_outside_the_rigs_is_refused_before_anything_moves(
+        tmp_path: Path, connects: list[str],
+        stub_service: tuple[str, dict[str, object], list[str]],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    url, info, _ = stub_service
+    info["action_bounds"] = [[0.0, 0.03], [0.0, 0.2], [0.0, 0.06]]
+    rc, err = _run_against(url, tmp_path, [], capsys)
+    assert (rc, len(err)) == (2, 1)
+    assert err[0].startswith("error (scoop_box): model excavator's scoop actions ")
+    assert connects == [] and not (tmp_path / "log.sqlite").exists()

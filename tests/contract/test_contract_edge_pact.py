@@ -57,7 +57,8 @@ class Examples:
     ``depth_map`` (H, W) (m): the encoder's reconstruction of a training soil state;
     ``depth``, ``dragged`` (m): that training point's penetration depth and dragged length;
     ``action`` (3,) (m): the centre of the action bounds; ``drag_step`` (m); ``stroke`` (m): the
-    remaining stroke of the example decision; ``version``: the bundle set's version.
+    remaining stroke of the example decision; ``version``: the bundle set's version;
+    ``bounds`` (3, 2) (m): the action bounds.
     """
 
     depth_map: list[list[float]]
@@ -67,6 +68,7 @@ class Examples:
     drag_step: float
     stroke: float
     version: str
+    bounds: list[list[float]]
 
 
 def examples_of(bundle: ControllerBundle) -> Examples:
@@ -85,6 +87,7 @@ def examples_of(bundle: ControllerBundle) -> Examples:
         drag_step=float(bundle.drag_step),
         stroke=2 * float(bundle.drag_step),
         version=bundle.version,
+        bounds=np.asarray(bundle.action_bounds, dtype=float).tolist(),
     )
 
 
@@ -155,6 +158,7 @@ def _model_facts(ex: Examples, shape: tuple[int, int]) -> dict[str, Any]:
         "drag_step": match.number(ex.drag_step),
         "depth_map_shape": [match.integer(shape[0]), match.integer(shape[1])],
         "limits": {"max_samples": match.integer(256), "max_drag_options": match.integer(64)},
+        "action_bounds": [[match.number(lo), match.number(hi)] for lo, hi in ex.bounds],
     }
 
 
