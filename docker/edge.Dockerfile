@@ -1,6 +1,8 @@
 # syntax=docker/dockerfile:1
-# The bucketfill edge client (`bucketfill-edge`) with the hardware extras: ur_rtde for the UR10e
-# (`robot`) and pyrealsense2 for the RealSense camera (`camera`; needs Debian's libusb-1.0-0).
+# The bucketfill edge client (`bucketfill-edge`): the edge install (`edge`: no torch, gpytorch,
+# fastapi, uvicorn or matplotlib; the local heuristic fallback is numpy) with the hardware
+# extras: ur_rtde for the UR10e (`robot`) and pyrealsense2 for the RealSense camera (`camera`;
+# needs Debian's libusb-1.0-0).
 # Build from the repository root:
 #   docker build -f docker/edge.Dockerfile -t bucketfill-edge .
 # The image also carries, for the compose `ursim` profile (URSim has no camera and no soil), one
@@ -10,8 +12,6 @@
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
 FROM ${PYTHON_IMAGE}
-ARG TORCH_VERSION=2.13.0
-ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
@@ -20,9 +20,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libusb-1.0-0=2:1.0.26-1 \
     && rm -rf /var/lib/apt/lists/*
-# CPU torch first (the project depends on torch; the default PyPI build is CUDA, several GB)
-RUN pip install --no-cache-dir "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX_URL}"
 WORKDIR /opt/bucketfill/src
+# every part's source (setuptools lists them all); only the edge's dependencies are installed
 COPY pyproject.toml README.md ./
 COPY core/ core/
 COPY models/ models/
@@ -31,8 +30,10 @@ COPY client/ client/
 COPY service/ service/
 COPY cli/ cli/
 COPY experiments/ experiments/
-RUN pip install --no-cache-dir "/opt/bucketfill/src[robot,camera]" \
-    && python -c "import rtde_control, rtde_receive, dashboard_client, pyrealsense2, bucketfill.client.cli"
+# the build fails unless the hardware SDKs import and no module of the `full` extra is there
+RUN pip install --no-cache-dir "/opt/bucketfill/src[edge,robot,camera]" \
+    && python -c "import rtde_control, rtde_receive, dashboard_client, pyrealsense2, bucketfill.client.cli" \
+    && python -c "import importlib.util as u, sys; sys.exit(any(u.find_spec(m) for m in ('torch', 'gpytorch', 'fastapi', 'uvicorn', 'matplotlib')))"
 COPY docker/edge-ursim-entrypoint.sh docker/record_sim_depth.py /opt/bucketfill/
 RUN mkdir -p /opt/bucketfill/replay \
     && python /opt/bucketfill/record_sim_depth.py /opt/bucketfill/replay/sim-soil.npz \

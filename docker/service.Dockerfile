@@ -4,7 +4,8 @@
 #   docker build -f docker/service.Dockerfile -t bucketfill-service .
 # Stages:
 #   base    - slim Python 3.11, CPU torch from the PyTorch CPU index (the default PyPI torch
-#             would pull a multi-GB CUDA build), then the project WITHOUT development extras;
+#             would pull a multi-GB CUDA build), then the project's full install (`full`:
+#             the models, the service) WITHOUT development extras;
 #   bundle  - runs scripts/build_image_bundle.sh: simulator trials, then `bucketfill train`
 #             (sizes via the BUNDLE_* build arguments);
 #   service - base + the trained bundle set in /opt/bucketfill/seed-models, a non-root user,
@@ -29,8 +30,8 @@ COPY client/ client/
 COPY service/ service/
 COPY cli/ cli/
 COPY experiments/ experiments/
-# the project itself, no dev extras; torch is already satisfied by the CPU build above
-RUN pip install --no-cache-dir . \
+# the project's full install, no dev extras; torch is already satisfied by the CPU build above
+RUN pip install --no-cache-dir "/opt/bucketfill/src[full]" \
     && python -c "import torch, bucketfill.service.app; print('torch', torch.__version__)"
 
 FROM base AS bundle

@@ -3,8 +3,10 @@
 #   - system packages the tests use: libusb-1.0-0 (pyrealsense2 loads it) and docker-compose
 #     (validates the compose file without a Docker engine);
 #   - a virtual environment in .venv with the pinned CPU torch FIRST (any other torch request
-#     would pull a multi-GB CUDA build), then the project with its development and hardware
-#     extras (ur-rtde, pyrealsense2: their backends are tested against emulators).
+#     would pull a multi-GB CUDA build), then the project with the full install (`full`: the
+#     models, the service, the experiments), its development and hardware extras (ur-rtde,
+#     pyrealsense2: their backends are tested against emulators). The edge client alone needs
+#     only `pip install ".[edge]"` (no torch; README, "Set up").
 # Safe to re-run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -26,5 +28,5 @@ PY=${PYTHON:-python3}
 [ -d .venv ] || "$PY" -m venv .venv
 . .venv/bin/activate
 python -m pip install --quiet torch==2.13.0
-python -m pip install --quiet -e ".[dev,robot,camera]"
+python -m pip install --quiet -e ".[full,dev,robot,camera]"
 echo "set-up done: . .venv/bin/activate"

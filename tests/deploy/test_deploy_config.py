@@ -236,14 +236,31 @@ def _base_image(dockerfile: Path) -> str:
 
 
 @pytest.mark.parametrize("dockerfile", [SERVICE_DOCKERFILE, EDGE_DOCKERFILE], ids=lambda p: p.name)
-def test_images_use_slim_python_311_and_cpu_torch(dockerfile: Path) -> None:
+def test_images_use_slim_python_311(dockerfile: Path) -> None:
     assert re.fullmatch(r"python:3\.11-slim(-\w+)?", _base_image(dockerfile))
-    runs = " ".join(rest for word, rest in dockerfile_instructions(dockerfile) if word == "RUN")
-    assert 'pip install --no-cache-dir "torch==${TORCH_VERSION}" --index-url' in runs
-    args = dict(rest.split("=", 1) for word, rest in dockerfile_instructions(dockerfile)
+
+
+def test_service_image_installs_the_cpu_torch_first() -> None:
+    runs = [rest for word, rest in dockerfile_instructions(SERVICE_DOCKERFILE) if word == "RUN"]
+    installs = [r for r in runs if "pip install" in r]
+    assert installs[0] == ('pip install --no-cache-dir "torch==${TORCH_VERSION}" --index-url '
+                           '"${TORCH_INDEX_URL}"')
+    args = dict(rest.split("=", 1) for word, rest in dockerfile_instructions(SERVICE_DOCKERFILE)
                 if word == "ARG" and rest.startswith("TORCH_"))
     assert args == {"TORCH_VERSION": "2.13.0",
                     "TORCH_INDEX_URL": "https://download.pytorch.org/whl/cpu"}
+
+
+def test_edge_image_installs_the_edge_extra_and_no_torch() -> None:
+    ins = dockerfile_instructions(EDGE_DOCKERFILE)
+    installs = [r for word, r in ins if word == "RUN" and "pip install" in r]
+    assert len(installs) == 1
+    assert installs[0].split("&&")[0].strip() == (
+        'pip install --no-cache-dir "/opt/bucketfill/src[edge,robot,camera]"')
+    assert not any(word == "ARG" and rest.startswith("TORCH_") for word, rest in ins)
+    # the build itself fails when a module of the full extra is installed
+    assert ("sys.exit(any(u.find_spec(m) for m in ('torch', 'gpytorch', 'fastapi', 'uvicorn', "
+            "'matplotlib')))") in installs[0]
 
 
 @pytest.mark.parametrize("dockerfile", [SERVICE_DOCKERFILE, EDGE_DOCKERFILE], ids=lambda p: p.name)
@@ -257,7 +274,7 @@ def test_images_run_as_a_non_root_user(dockerfile: Path) -> None:
 def test_service_image_installs_the_project_without_dev_extras() -> None:
     runs = [rest for word, rest in dockerfile_instructions(SERVICE_DOCKERFILE) if word == "RUN"]
     installs = [r for r in runs if "pip install" in r and "torch" not in r.split("&&")[0]]
-    assert any("pip install --no-cache-dir . " in r + " " for r in installs)
+    assert any('pip install --no-cache-dir "/opt/bucketfill/src[full]" ' in r for r in installs)
     assert not any("dev" in r for r in installs)
 
 
@@ -276,6 +293,6 @@ def test_service_image_declares_the_models_volume() -> None:
 def test_edge_image_has_the_hardware_extras_and_libusb() -> None:
     runs = " ".join(rest for word, rest in dockerfile_instructions(EDGE_DOCKERFILE)
                     if word == "RUN")
-    assert "[robot,camera]" in runs
+    assert "[edge,robot,camera]" in runs
     assert re.search(r"apt-get install -y --no-install-recommends libusb-1\.0-0=", runs)
     assert exec_form(EDGE_DOCKERFILE, "ENTRYPOINT") == ["bucketfill-edge"]
