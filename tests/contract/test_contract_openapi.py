@@ -1,89 +1,91 @@
-"""Schemathesis against the service's own OpenAPI document: every operation, positive and
-negative generated requests (at least 1000 in all), no 5xx, every response conforming to the
-status codes, content types and schemas the document declares."""
+"""Schemathesis against the running service and its own OpenAPI document, the way a user runs it
+(``schemathesis run URL/openapi.json --checks all``): every phase (examples, coverage, fuzzing,
+stateful), every check on, positive-data acceptance included (a request the document allows must
+not get a 4xx that says it is invalid), negative-data rejection (a request the document forbids
+must be refused), no 5xx, every response conforming to the document.
+
+Three runs: schemathesis's own seed (drawn per run; a failure message names it, rerun with
+``--seed``) and the fixed seeds 1 and 2. The service runs with small request limits so that the
+valid decide-transition requests the fuzzer generates stay quick; the document states the limits
+it runs with, so the checks are the same."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-import schemathesis
-from hypothesis import HealthCheck, given, settings
-from schemathesis.checks import not_a_server_error
-from schemathesis.generation.modes import GenerationMode
-from schemathesis.specs.openapi.checks import (
-    content_type_conformance,
-    negative_data_rejection,
-    response_schema_conformance,
-    status_code_conformance,
-)
-
-from bucketfill.service.app import create_app
-from bucketfill.service.settings import ServiceSettings
+from service_fixtures import served
 
 pytestmark = pytest.mark.slow
 
-# generated requests per operation and generation mode (11 operations; bodies get more)
-EXAMPLES = {"body": 180, "path": 40, "plain": 3}
-MIN_TOTAL = 1000
-
-CHECKS = [
-    not_a_server_error,
-    status_code_conformance,
-    content_type_conformance,
-    response_schema_conformance,
-]
-
-
-def _fuzz(operation: Any, mode: GenerationMode, n: int, seen_ok: set[str]) -> int:
-    """Send ``n`` generated requests to ``operation`` and check each answer; return the count."""
-    checks = [*CHECKS, negative_data_rejection] if mode.is_negative else CHECKS
-    calls = 0
-
-    @given(case=operation.as_strategy(generation_mode=mode))
-    @settings(
-        max_examples=n,
-        deadline=None,
-        database=None,
-        derandomize=True,
-        suppress_health_check=list(HealthCheck),
-    )
-    def run(case: schemathesis.Case) -> None:
-        nonlocal calls
-        response = case.call()
-        calls += 1
-        if response.status_code < 300:
-            seen_ok.add(operation.label)
-        case.validate_response(response, checks=checks)
-
-    run()
-    return calls
+LIMITS = {
+    "BUCKETFILL_MAX_SAMPLES": "8",
+    "BUCKETFILL_MAX_DRAG_OPTIONS": "4",
+    "BUCKETFILL_MAX_BATCH": "16",
+}
+# at most 40 generated requests per operation and phase (schemathesis's default is 100: this
+# keeps each run under a minute or so; the three runs give some 3700 requests)
+MAX_EXAMPLES = 40
+MIN_GENERATED = 1000
+MODEL_OPERATIONS = ("POST /v1/predict", "POST /v1/optimise-scoop", "POST /v1/decide-transition")
 
 
-def test_generated_requests_get_no_5xx_and_conforming_responses(contract_bundle_root: Path):
-    # cheap limits keep valid decide-transition requests fast; the checks are the same
-    app = create_app(
-        ServiceSettings(
-            model_dir=contract_bundle_root,
-            load_in_background=False,
-            max_samples=8,
-            max_drag_options=4,
-            max_batch=16,
-        )
-    )
-    app.state.registry.load_all()
-    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
-    total = 0
-    seen_ok: set[str] = set()
-    for result in schema.get_all_operations():
-        operation = result.ok()
-        has_body = bool(operation.body)
-        has_path = bool(operation.path_parameters)
-        n = EXAMPLES["body" if has_body else "path" if has_path else "plain"]
-        total += _fuzz(operation, GenerationMode.POSITIVE, n, seen_ok)
-        if has_body:  # (a free-form path string has no schema-violating values)
-            total += _fuzz(operation, GenerationMode.NEGATIVE, n, seen_ok)
-    assert total >= MIN_TOTAL, f"only {total} generated requests"
-    # the positive requests get past validation somewhere, not only errors
-    assert {"GET /healthz", "GET /metrics", "GET /v1/models"} <= seen_ok
+@pytest.fixture(scope="module")
+def service_url(contract_bundle_root: Path) -> Iterator[str]:
+    with served(contract_bundle_root, env=LIMITS) as (url, _proc):
+        yield url
+
+
+def _run(url: str, seed: int | None, out: Path) -> tuple[dict[str, Any], str]:
+    """``schemathesis run`` with every check; its JSON report and its console output."""
+    cmd = [sys.executable, "-m", "schemathesis.cli", "run", f"{url}/openapi.json",
+           "--checks", "all", "--max-examples", str(MAX_EXAMPLES), "--workers", "1",
+           "--no-color", "--report", "json",
+           "--report-json-path", str(out)]
+    if seed is not None:
+        cmd += ["--seed", str(seed)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    console = proc.stdout + proc.stderr
+    assert out.is_file(), console[-3000:]
+    return json.loads(out.read_text()), console
+
+
+def _findings(console: str) -> str:
+    """What schemathesis found, in short: each failure's operation, check, status and answer,
+    and the seed it ran with (the full requests are in its console output)."""
+    keep = []
+    lines = console.splitlines()
+    for line in lines:
+        text = line.strip()
+        if (text.startswith(("___", "- ST", "[", "Seed:")) or text.startswith("`{")
+                or "Test Case ID" in text):
+            keep.append(text[:400])
+    return "\n".join(keep)
+
+
+@pytest.mark.parametrize("seed", [None, 1, 2], ids=["schemathesis-seed", "seed-1", "seed-2"])
+def test_schemathesis_with_every_check_finds_nothing(service_url: str, tmp_path: Path,
+                                                     seed: int | None) -> None:
+    report, console = _run(service_url, seed, tmp_path / "report.json")
+    found = _findings(console)
+    assert report["exit_code"] == 0, found or console[-3000:]
+    assert report["failures"] == [], found
+    assert report["errors"] == [], console[-3000:]
+    assert report["complete"] and report["stop_reason"] == "completed"
+    assert seed is None or report["seed"] == seed
+    assert report["operations"]["tested"] == report["operations"]["selected"] == 11
+    assert all(p["status"] == "success" for p in report["phases"].values()), report["phases"]
+    assert report["test_cases"]["generated"] >= MIN_GENERATED
+    assert report["test_cases"]["with_failures"] == 0
+    # nothing of the document that schemathesis could not use (unresolvable references,
+    # regular expressions it cannot generate from, generated data it judged mostly invalid)
+    assert {k: v for k, v in report["warnings"].items() if v} == {}
+    # valid requests got through to the models, in every phase that generates them
+    for operation in MODEL_OPERATIONS:
+        rates = report["valid_rates"][operation]
+        assert rates["coverage"]["accepted"] > 0 and rates["fuzzing"]["accepted"] > 0, rates

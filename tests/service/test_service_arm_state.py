@@ -180,19 +180,24 @@ def test_decide_transition_reads_the_arm_state(client: TestClient, bundle: Contr
         [o.cost for o in ref.drag_options], **OPT)
 
 
-def test_openapi_lists_the_arm_fields_with_their_range(client: TestClient):
-    doc = client.get("/openapi.json").json()
-    schemas = doc["components"]["schemas"]
-    for name in ("FillQuery", "OptimiseScoopRequest", "DecideTransitionRequest"):
-        props = schemas[name]["properties"]
-        for field in ARM_FIELDS:
-            assert field in props, (name, field)
-            (number,) = [t for t in props[field]["anyOf"] if t.get("type") == "number"]
-            assert (number["minimum"], number["maximum"]) == (0.0, 100.0), (name, field)
-            assert props[field]["description"]
-            # optional in the schema: a "seed" model is served without them
-            assert field not in schemas[name].get("required", [])
-    assert schemas["ModelInfo"]["properties"]["fill_inputs"]["enum"] == ["seed", "proprio"]
+def test_openapi_lists_the_arm_fields_with_their_range(client: TestClient,
+                                                       seed_client: TestClient):
+    # the model served decides: required and not null for a 'proprio' model, optional (null
+    # allowed) for a 'seed' one, metres in [0, 100] either way
+    for test_client, required in ((client, True), (seed_client, False)):
+        schemas = test_client.get("/openapi.json").json()["components"]["schemas"]
+        for name in ("FillQuery", "OptimiseScoopRequest", "DecideTransitionRequest"):
+            form = schemas[f"{name}.excavator"]
+            props = form["properties"]
+            for field in ARM_FIELDS:
+                assert field in props, (name, field)
+                number = props[field] if required else next(
+                    t for t in props[field]["anyOf"] if t.get("type") == "number")
+                assert number["type"] == "number"
+                assert (number["minimum"], number["maximum"]) == (0.0, 100.0), (name, field)
+                assert props[field]["description"]
+                assert (field in form.get("required", [])) == required, (name, field)
+        assert schemas["ModelInfo"]["properties"]["fill_inputs"]["enum"] == ["seed", "proprio"]
 
 
 def test_openapi_examples_carry_the_arm_state_of_a_training_point(client: TestClient,
