@@ -49,7 +49,8 @@ def _run(url: str, seed: int | None, out: Path) -> tuple[dict[str, Any], str]:
            "--report-json-path", str(out)]
     if seed is not None:
         cmd += ["--seed", str(seed)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    # in the test's own folder: schemathesis keeps its example database under the working one
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=out.parent)
     console = proc.stdout + proc.stderr
     assert out.is_file(), console[-3000:]
     return json.loads(out.read_text()), console
