@@ -19,6 +19,7 @@ import torch
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from bucketfill.service.admission import Admission
 from bucketfill.service.errors import install_error_handlers
 from bucketfill.service.examples import add_examples
 from bucketfill.service.metrics import ServiceMetrics
@@ -29,6 +30,7 @@ from bucketfill.service.middleware import (
     ShieldMiddleware,
     TimeoutMiddleware,
 )
+from bucketfill.service.openapi import add_model_schemas
 from bucketfill.service.registry import ModelRegistry
 from bucketfill.service.routes import router
 from bucketfill.service.settings import ServiceSettings, load_settings
@@ -110,12 +112,19 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.registry = registry
+    app.state.admission = Admission(
+        settings.model_concurrency, settings.model_queue, settings.retry_after_s
+    )
     install_error_handlers(app)
     app.include_router(router)
 
     # innermost first: FastAPI <- timeout <- body limit <- shield <- metrics <- request ID
     app.add_middleware(TimeoutMiddleware, timeout_s=settings.request_timeout_s)
-    app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodySizeLimitMiddleware,
+        max_bytes=settings.max_body_bytes,
+        read_timeout_s=settings.body_timeout_s,
+    )
     app.add_middleware(ShieldMiddleware)
     app.add_middleware(
         MetricsMiddleware, metrics=metrics, templates=lambda: list(app.openapi()["paths"])
@@ -136,7 +145,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     def openapi() -> dict[str, Any]:
         active = registry.active_models()
         default = active[0] if active else None
-        key = f"{default.name}/{default.version}" if default else ""
+        key = ",".join(f"{m.name}/{m.version}" for m in active)
         with lock:
             if key in cache:
                 return dict(cache[key])
@@ -146,7 +155,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
             description=app.description,
             routes=app.routes,
         )
-        add_examples(schema, default)
+        add_model_schemas(schema, active, settings)
+        add_examples(schema, default, settings)
         if not settings.auth_enabled:  # document the service as it runs: no auth asked
             _drop_security(schema)
         with lock:

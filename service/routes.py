@@ -19,6 +19,9 @@ from fastapi import APIRouter, Depends, Request, Response
 
 from bucketfill.core.errors import InputError, ModelFitError
 from bucketfill.core.geometry import scoop_trajectory
+from bucketfill.core.trials import PLAUSIBLE_HEIGHT_M
+from bucketfill.models.control import drag_options
+from bucketfill.service.admission import admit, stop_check
 from bucketfill.service.auth import require_token
 from bucketfill.service.errors import ApiError
 from bucketfill.service.metrics import CONTENT_TYPE, ServiceMetrics
@@ -67,10 +70,16 @@ _AUTH_ERRORS: dict[int | str, dict[str, Any]] = {
 _MODEL_ERRORS: dict[int | str, dict[str, Any]] = {
     **_AUTH_ERRORS,
     404: _err("No active model of that name."),
+    408: _err("The request body did not arrive within the body deadline."),
     413: _err("The request body is over the limit."),
     422: _err("Invalid input (the field names which)."),
-    503: _err("Not ready (no model loaded) or the request timed out."),
+    503: _err(
+        "Not ready (no model loaded), the request timed out (`timeout`) or the model is at "
+        "its admission limit (`overloaded`, with `Retry-After`)."
+    ),
 }
+# the model endpoints hold a slot of their model's admission lane while they run
+_ADMITTED = [Depends(admit, scope="function")]
 
 router = APIRouter()
 v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_token)])
@@ -136,6 +145,19 @@ def _or_none(value: float) -> float | None:
     return float(value) if math.isfinite(value) else None
 
 
+def soil_range(model: LoadedModel) -> np.ndarray:
+    """The range (n_s, 2) (min, max) of each soil-state component over the depth maps whose
+    every cell lies within ±``PLAUSIBLE_HEIGHT_M`` of the bucket centre: component k of a map m
+    is (m - mean)·c_k, so it spans ∓PLAUSIBLE_HEIGHT_M·‖c_k‖₁ - mean·c_k. A soil state outside
+    it encodes no plausible soil (the OpenAPI document states the same range)."""
+    encoder = model.bundle.encoder
+    mean = np.asarray(encoder.mean_, dtype=np.float64)
+    comps = np.asarray(encoder.components_, dtype=np.float64)
+    reach = PLAUSIBLE_HEIGHT_M * np.abs(comps).sum(axis=1)
+    centre = -(comps @ mean)
+    return np.column_stack([centre - reach, centre + reach])
+
+
 def _soil_rows(model: LoadedModel, items: Sequence[SoilInput], prefix: str) -> np.ndarray:
     """Soil states (b, n_s) of the items, encoding the ones given as depth maps."""
     bundle = model.bundle
@@ -153,6 +175,16 @@ def _soil_rows(model: LoadedModel, items: Sequence[SoilInput], prefix: str) -> n
                     f"for model {model.name}, got {len(item.soil_state)}",
                     field=f"{at}soil_state",
                 )
+            box = soil_range(model)
+            for k, value in enumerate(item.soil_state):
+                lo, hi = box[k]
+                if not lo <= value <= hi:
+                    raise InputError(
+                        f"soil_state {bundle.soil_names[k]}={value:.6g} is outside [{lo:.6g}, "
+                        f"{hi:.6g}], the range of model {model.name}'s depth maps within "
+                        f"±{PLAUSIBLE_HEIGHT_M:g} m",
+                        field=f"{at}soil_state.{k}",
+                    )
             S[i] = item.soil_state
             continue
         depth_map = item.depth_map or []
@@ -228,6 +260,47 @@ def world_angle(model: LoadedModel, key: str) -> float | None:
             if isinstance(value, int | float) and not isinstance(value, bool):
                 return float(value)
     return None
+
+
+BOUNDS_TOLERANCE = 1e-9
+"""How far (m) a ``bounds`` value may lie outside the model's action box: the rounding slack of
+the bundle's own check (``ControllerBundle.check_bounds``)."""
+
+
+def _bounds_in_box(model: LoadedModel, bounds: list[list[float]] | None) -> Any:
+    """Tighter bounds clipped to the model's box where they stray past it by no more than the
+    rounding slack (so that no action outside the box, e.g. u2 = -1e-300, comes back); bounds
+    further out are passed on for the bundle to refuse."""
+    if bounds is None:
+        return None
+    b = np.asarray(bounds, dtype=np.float64)
+    box = np.asarray(model.bundle.action_bounds, dtype=np.float64)
+    if b.shape != box.shape or np.any(b < box[:, :1] - BOUNDS_TOLERANCE) or np.any(
+            b > box[:, 1:] + BOUNDS_TOLERANCE):
+        return bounds
+    return np.clip(b, box[:, :1], box[:, 1:])
+
+
+def max_remaining_stroke(model: LoadedModel, settings: ServiceSettings) -> float:
+    """The least stroke (m) for which a decision would weigh more than ``max_drag_options``
+    drag options of the model's drag step (``control.drag_options``, which counts with its own
+    rounding slack): ``remaining_stroke`` must be below it, the OpenAPI document's
+    ``exclusiveMaximum``. Found exactly, by bisection over the doubles (the count only grows
+    with the stroke)."""
+    step = float(model.bundle.drag_step)
+    limit = settings.max_drag_options
+
+    def bits(x: float) -> int:
+        return int(np.float64(x).view(np.int64))
+
+    lo, hi = bits(0.0), bits((limit + 2) * step)  # too_many(lo) is False, too_many(hi) True
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if drag_options(float(np.int64(mid).view(np.float64)), step).size > limit:
+            hi = mid
+        else:
+            lo = mid
+    return float(np.int64(hi).view(np.float64))
 
 
 # --------------------------------------------------------------------------- health
@@ -383,6 +456,7 @@ def reload_model(name: str, request: Request, response: Response) -> ReloadRespo
     tags=["control"],
     summary="Predict fill factors and soil states",
     responses=_MODEL_ERRORS,
+    dependencies=_ADMITTED,
 )
 def predict(body: PredictRequest, request: Request, response: Response) -> PredictResponse:
     """Fill-factor predictive moments of (soil, scoop action) pairs and soil-state predictions
@@ -446,6 +520,7 @@ def predict(body: PredictRequest, request: Request, response: Response) -> Predi
     tags=["control"],
     summary="The optimal scoop action for a soil state",
     responses=_MODEL_ERRORS,
+    dependencies=_ADMITTED,
 )
 def optimise_scoop(
     body: OptimiseScoopRequest, request: Request, response: Response
@@ -461,7 +536,9 @@ def optimise_scoop(
                 field="trajectory.n_points",
             )
     S = _soil_rows(model, [body], "")
-    result = model.bundle.optimise_scoop(S, body.target_fill, bounds=body.bounds,
+    result = model.bundle.optimise_scoop(S, body.target_fill,
+                                         bounds=_bounds_in_box(model, body.bounds),
+                                         should_stop=stop_check(request),
                                          **_arm_rows(model, [body], "", indexed=False))[0]
     _count_optimiser(request, model, "optimise-scoop", result.status)
     scoop = _scoop_out(result)
@@ -507,6 +584,7 @@ def optimise_scoop(
     tags=["control"],
     summary="Scoop now or drag one more step",
     responses=_MODEL_ERRORS,
+    dependencies=_ADMITTED,
 )
 def decide_transition(
     body: DecideTransitionRequest, request: Request, response: Response
@@ -519,8 +597,7 @@ def decide_transition(
             f"samples is {body.samples}; at most {settings.max_samples}", field="samples"
         )
     step = float(model.bundle.drag_step)
-    ratio = body.remaining_stroke / step
-    if not math.isfinite(ratio) or ratio >= settings.max_drag_options + 1:
+    if body.remaining_stroke >= max_remaining_stroke(model, settings):
         raise InputError(
             f"remaining_stroke {body.remaining_stroke:g} m allows more than "
             f"{settings.max_drag_options} drag steps of {step:g} m",
@@ -529,7 +606,9 @@ def decide_transition(
     S = _soil_rows(model, [body], "")
     arm = {k: float(v[0]) for k, v in _arm_rows(model, [body], "", indexed=False).items()}
     d = model.bundle.decide_transition(
-        S[0], body.target_fill, body.remaining_stroke, k=body.samples, bounds=body.bounds, **arm
+        S[0], body.target_fill, body.remaining_stroke, k=body.samples,
+        bounds=_bounds_in_box(model, body.bounds),
+        should_stop=stop_check(request), **arm
     )
     _count_optimiser(request, model, "decide-transition", d.scoop.status)
     _metrics(request).decisions.labels(model=model.name, outcome=d.decision).inc()
