@@ -679,11 +679,17 @@ def summary_table(outcomes: Sequence[TrialOutcome]) -> str:
     head = (f"{'target':>6} {'trials':>6} {'ok':>4} {'degr':>4} {'abort':>5} {'mean fill':>9} "
             f"{'std':>7} {'RMSE':>7} {'drags':>6} {'decis.':>6} {'faults':>6}")
     lines = [head, "-" * len(head)]
+
+    def num(v: float, width: int, digits: int) -> str:
+        """A number, or ``-`` where there is none (no fill; one fill has no spread)."""
+        return f"{'-':>{width}}" if not math.isfinite(v) else f"{v:{width}.{digits}f}"
+
     for r in summary_rows(outcomes):
         lines.append(
             f"{r['target']:6.3f} {r['trials']:6d} {r['ok']:4d} {r['degraded']:4d} "
-            f"{r['aborted']:5d} {r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} "
-            f"{r['drags']:6.1f} {r['decisions']:6.1f} {r['faults']:6d}")
+            f"{r['aborted']:5d} {num(r['mean'], 9, 3)} {num(r['std'], 7, 3)} "
+            f"{num(r['rmse'], 7, 3)} {num(r['drags'], 6, 1)} {num(r['decisions'], 6, 1)} "
+            f"{r['faults']:6d}")
     faults = [f"  trial {o.trial_id}: {f}" for o in outcomes for f in o.faults]
     if faults:
         lines += ["faults:", *faults]

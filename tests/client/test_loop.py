@@ -305,3 +305,13 @@ def test_every_controller_logs_the_one_decision_record(rig: Rig) -> None:
         assert all(log["controller"] == ctrl.name for log in logs)
         assert all(log["decision"] in ("scoop", "drag") and len(log["action"]) == 3
                    for log in logs)
+
+
+def test_summary_table_shows_a_dash_where_there_is_no_spread_or_no_fill() -> None:
+    def o(tid: int, fill: float | None, status: str = "ok") -> TrialOutcome:
+        return TrialOutcome(tid, 0.4, status, fill, 2, 3, "vhgpr", [], 1.0, 0.03)
+
+    one = summary_table([o(1, 0.3)]).splitlines()[2].split()
+    assert one[5:8] == ["0.300", "-", "0.100"] and "nan" not in " ".join(one)
+    none = summary_table([o(1, None, "aborted")]).splitlines()[2].split()
+    assert none[5:8] == ["-", "-", "-"]
