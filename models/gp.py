@@ -377,6 +377,10 @@ class _GPModel:
     def _stage_statuses(self, info: dict[str, Any]) -> dict[str, dict[str, Any]]:
         raise NotImplementedError
 
+    _final_stages: ClassVar[tuple[str, ...]] = ()
+    """The optimiser stages whose convergence makes the fit's: the last one (an earlier stage
+    only warm-starts it; VHGPR's Λ-only stage often ends on its cap, which is harmless)."""
+
     def _convergence_report(self, info: dict[str, Any]) -> dict[str, Any]:
         """How the fit ended (see :attr:`fit_report`)."""
         at_bounds = []
@@ -387,14 +391,15 @@ class _GPModel:
                 at_bounds.append({"name": name, "value": value,
                                   "bound": "low" if value <= lo + (hi - lo) / 2 else "high"})
         stages = self._stage_statuses(info)
-        converged = all(st["status"] in ("converged", "plateau") for st in stages.values())
+        converged = all(stages[name]["status"] in ("converged", "plateau")
+                        for name in self._final_stages)
         return {"converged": converged, "stages": stages, "at_bounds": at_bounds,
                 "iterations": int(sum(st["iterations"] for st in stages.values()))}
 
     @property
     def fit_report(self) -> dict[str, Any]:
-        """How the last fit ended, JSON-ready: ``converged`` (every optimiser stage of the kept
-        run stopped on a convergence test, not on its iteration cap), ``stages`` ({stage:
+        """How the last fit ended, JSON-ready: ``converged`` (the final optimiser stage of the
+        kept run stopped on a convergence test, not on its iteration cap), ``stages`` ({stage:
         {status, iterations}}), ``iterations`` (their sum), ``at_bounds`` (hyperparameters
         within 0.1 % of a bound: [{name, value, bound}]; a lengthscale at its upper bound is an
         input the model has switched off, benign), and for VHGPR ``lambda_residual_max`` /
@@ -754,6 +759,8 @@ class HomoscedasticGP(_GPModel):
         return [*_kernel_bounded("f", h["f"], s.lengthscale_bounds, s.outputscale_bounds),
                 ("noise_variance", h["noise_variance"], s.noise_variance_bounds)]
 
+    _final_stages: ClassVar[tuple[str, ...]] = ("mll",)
+
     def _stage_statuses(self, info: dict[str, Any]) -> dict[str, dict[str, Any]]:
         runs = [r for r in info.get("runs", []) if "loss" in r]
         best = min(runs, key=lambda r: r["loss"])
@@ -947,6 +954,8 @@ class VHGPR(_GPModel):
         return [*_kernel_bounded("f", h["f"], s.lengthscale_bounds, s.outputscale_bounds),
                 *_kernel_bounded("g", h["g"], s.lengthscale_bounds, s.noise_outputscale_bounds),
                 ("mu0", h["mu0"], s.mu0_bounds)]
+
+    _final_stages: ClassVar[tuple[str, ...]] = ("joint",)
 
     def _stage_statuses(self, info: dict[str, Any]) -> dict[str, dict[str, Any]]:
         runs = [r for r in info.get("runs", []) if "joint_stage" in r]
