@@ -277,6 +277,16 @@ class UR10eRobot(Robot):
             self._dash = dashboard_client.DashboardClient(self.host)
             self._dash.connect(timeout_ms=int(s.connect_timeout_s * 1000))
             self._recv = rtde_receive.RTDEReceiveInterface(self.host, frequency=s.rtde_frequency)
+            stopped = self._safety_stop()
+        except Exception as err:
+            self.disconnect()
+            raise DeviceError(f"ur10e {self.host}: connection failed: {err}") from None
+        if stopped:
+            # the control script cannot start while the arm is stopped; say why at once
+            self.disconnect()
+            raise DeviceError(f"ur10e {self.host}: the arm is in {stopped}; find its cause, "
+                              "release it on the teach pendant, then run again")
+        try:
             self._ctrl = rtde_control.RTDEControlInterface(
                 self.host,
                 frequency=s.rtde_frequency,
@@ -288,6 +298,15 @@ class UR10eRobot(Robot):
         if not self._ctrl.isProgramRunning():
             self.disconnect()
             raise DeviceError(f"ur10e {self.host}: the control script did not start")
+
+    def _safety_stop(self) -> str | None:
+        """``"a protective stop"`` or ``"an emergency stop"`` when the controller reports one
+        (through the receive interface), else None."""
+        if self._recv.isEmergencyStopped():
+            return "an emergency stop"
+        if self._recv.isProtectiveStopped():
+            return "a protective stop"
+        return None
 
     def disconnect(self) -> None:
         ctrl, recv, dash = self._ctrl, self._recv, self._dash

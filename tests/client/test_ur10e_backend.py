@@ -224,6 +224,21 @@ def test_recovery_unlocks_the_protective_stop_and_the_arm_moves_again(
     assert robot.bucket_pose().x == pytest.approx(before.x + 0.02, abs=1e-6)
 
 
+def test_connecting_to_a_protectively_stopped_arm_says_so_and_uploads_nothing(
+    emulator: EmulatorHandle
+) -> None:
+    # the control script cannot start while the arm is stopped: the library's own error would
+    # be "Failed to start control script" after its 5 s timeout
+    emulator.call("protective_stop")
+    robot = _robot(emulator.host)
+    with pytest.raises(DeviceError, match="in a protective stop; find its cause") as err:
+        robot.connect()
+    assert "\n" not in err.value.message
+    assert not robot.is_connected
+    snap = emulator.snapshot()
+    assert snap["scripts_received"] == 0 and snap["commands"] == []
+
+
 def _free_host() -> str:
     rnd = random.Random()
     return f"127.{rnd.randint(1, 254)}.{rnd.randint(0, 255)}.{rnd.randint(1, 254)}"
