@@ -19,8 +19,11 @@ motion ends; a clear (0) brings back ready. Implemented codes: moveL 3 (sync and
 6, forceModeStop 7, zeroFtSensor 8, servoStop 16, servoL 24, stopL 33, stopScript 255 (others are
 logged and acknowledged). The TCP pose follows the commands (linear moves at the commanded speed,
 servo targets at once); the wrist sensor reads the weight of the tool plus a configurable payload
-(``set_payload``), with seeded noise; a protective stop can be triggered after N servoL packets
-(``pstop_after_servo``) or on request, and unlocked from the dashboard after ``unlock_delay_s``.
+(``set_payload``), with seeded noise; with ``scoop_payloads`` each finished scoop (a servoStop
+ending a servoL stream) loads the next of those masses into the bucket and a zeroFtSensor (the
+tare, before which the rig empties the bucket) empties it; a protective stop can be triggered
+after N servoL packets (``pstop_after_servo``) or on request, and unlocked from the dashboard
+after ``unlock_delay_s``.
 
 It runs in its own process (``ur_rtde``'s pybind11 constructors hold the GIL while they connect,
 so a thread in the test process would deadlock) on a loopback address of its own; the test talks
@@ -123,6 +126,7 @@ class EmulatorConfig:
     payload: float = 0.0
     noise_n: float = 0.05
     pstop_after_servo: int | None = None
+    scoop_payloads: tuple[float, ...] | None = None
     unlock_delay_s: float = 0.5
     tick_hz: float = 500.0
     seed: int = 0
@@ -160,6 +164,8 @@ class Controller:
         self.force_mode: dict[str, Any] | None = None
         self.force_log: list[dict[str, Any]] = []
         self.payload = self.cfg.payload
+        self.scoops_loaded = 0
+        self._servo_seen = 0  # len(servo_log) at the last servoStop
         self.ft_zero = np.zeros(6)
         self.rng = np.random.default_rng(self.cfg.seed)
         self.raw = np.zeros(6)
@@ -224,6 +230,7 @@ class Controller:
         self.pstopped = True
         self.pstop_time = time.monotonic()
         self.pstop_count += 1
+        self._servo_seen = len(self.servo_log)  # an interrupted scoop loads nothing
         self.motion = None
         self.servoing = False
         self.speed = np.zeros(6)
@@ -334,8 +341,17 @@ class Controller:
             self.force_mode = None
             self.motion = None
         elif cmd == 8:  # zeroFtSensor
+            if self.cfg.scoop_payloads is not None:
+                self.payload = 0.0
+                self._update_sensor()
             self.ft_zero = self.raw.copy()
         elif cmd in (16, 33):  # servoStop / stopL: decelerate to rest (at once here)
+            if cmd == 16 and len(self.servo_log) > self._servo_seen:
+                self._servo_seen = len(self.servo_log)
+                loads = self.cfg.scoop_payloads
+                if loads:
+                    self.payload = float(loads[self.scoops_loaded % len(loads)])
+                    self.scoops_loaded += 1
             self.servoing = False
             self.motion = None
             self.speed = np.zeros(6)
@@ -354,7 +370,8 @@ class Controller:
             "pstop_count": self.pstop_count, "script_running": self.script_running,
             "scripts_received": self.scripts_received, "servoing": self.servoing,
             "moving": self.motion is not None, "unlock_refusals": self.unlock_refusals,
-            "ft_zero": self.ft_zero.tolist(),
+            "ft_zero": self.ft_zero.tolist(), "payload": self.payload,
+            "scoops_loaded": self.scoops_loaded,
         }
 
 
