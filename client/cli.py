@@ -28,6 +28,7 @@ import click
 import numpy as np
 
 from bucketfill.core.errors import BucketfillError, InputError
+from bucketfill.core.limits import MAX_TARGET_FILL
 
 ROBOTS = ("sim", "ur10e")
 #: Random collection trials have no target; the log records this nominal one (their config's
@@ -50,8 +51,9 @@ def _backend(kind: str, name: str, known: Sequence[str]) -> str:
 
 
 def _target(value: float) -> float:
-    if not (math.isfinite(value) and 0.0 < value <= 1.5):
-        raise InputError(f"target fill factor must be a fraction in (0, 1.5], got {value:g} "
+    if not (math.isfinite(value) and 0.0 < value <= MAX_TARGET_FILL):
+        raise InputError(f"target fill factor must be a fraction in (0, {MAX_TARGET_FILL:g}], "
+                         f"got {value:g} "
                          "(0.65 = 65 %)", field="target")
     return float(value)
 

@@ -52,6 +52,7 @@ from bucketfill.core.decision import decision_log, drag_option
 from bucketfill.core.devices import Camera, Robot, check_pose
 from bucketfill.core.errors import BucketfillError, InputError, ServiceError
 from bucketfill.core.geometry import BucketPose, scoop_trajectory
+from bucketfill.core.limits import MAX_TARGET_FILL
 from bucketfill.core.perception import depth_map
 from bucketfill.core.rig import RigSpec
 
@@ -108,8 +109,9 @@ class TrialPlan:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not _is_number(self.target) or not 0.0 < float(self.target) <= 1.5:
-            raise InputError(f"target fill factor must be in (0, 1.5], got {self.target!r}",
+        if not _is_number(self.target) or not 0.0 < float(self.target) <= MAX_TARGET_FILL:
+            raise InputError(f"target fill factor must be in (0, {MAX_TARGET_FILL:g}], got "
+                             f"{self.target!r}",
                              field="target")
         if not _is_number(self.depth) or self.depth < 0:
             raise InputError(f"penetration depth must be a number >= 0 (m), got {self.depth!r}",
@@ -141,8 +143,8 @@ def make_plans(rig: RigSpec, target: float, trials: int, *, depth: float | None 
             <= rig.depth_range[1]):
         raise InputError(f"depth range must lie in [{rig.depth_range[0]}, {rig.depth_range[1]}]"
                          f" m with min < max, got {depth_range!r}", field="depth_range")
-    if not _is_number(target) or not 0.0 < float(target) <= 1.5:
-        raise InputError(f"target fill factor must be in (0, 1.5], got {target!r}",
+    if not _is_number(target) or not 0.0 < float(target) <= MAX_TARGET_FILL:
+        raise InputError(f"target fill factor must be in (0, {MAX_TARGET_FILL:g}], got {target!r}",
                          field="target")
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED]))
     plans = []

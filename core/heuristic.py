@@ -63,6 +63,7 @@ import numpy as np
 from bucketfill.core.decision import decision_log, drag_option
 from bucketfill.core.errors import InputError
 from bucketfill.core.geometry import BucketGeometry, DepthMapSpec, scoop_trajectory
+from bucketfill.core.limits import check_bounds, check_target, drag_options
 
 DecisionRule = Literal["transition", "greedy"]
 DECISION_RULES: tuple[str, ...] = ("transition", "greedy")
@@ -183,43 +184,6 @@ class HeuristicDecision:
 def _finite(v: Any) -> bool:
     return (not isinstance(v, bool) and isinstance(v, int | float | np.integer | np.floating)
             and math.isfinite(float(v)))
-
-
-def check_target(y_d: Any) -> float:
-    """A target fill factor (fraction) in (0, 1.5]; raises InputError otherwise."""
-    try:
-        y = float(y_d)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"target fill must be a number, got {y_d!r}",
-                         field="target_fill") from exc
-    if not math.isfinite(y) or not 0.0 < y <= 1.5:
-        raise InputError(f"target fill must be in (0, 1.5], got {y_d}", field="target_fill")
-    return y
-
-
-def check_bounds(bounds: Any) -> np.ndarray:
-    """An action box (3, 2) (m), finite, min <= max per row; raises InputError otherwise."""
-    b = np.asarray(bounds, dtype=np.float64)
-    if b.shape != (3, 2):
-        raise InputError(f"bounds must have shape (3, 2), got {b.shape}", field="bounds")
-    if not np.all(np.isfinite(b)):
-        raise InputError("bounds must be finite", field="bounds")
-    if np.any(b[:, 0] > b[:, 1]):
-        raise InputError("bounds need min <= max in every row", field="bounds")
-    return b
-
-
-def drag_options(remaining_stroke: float, drag_step: float) -> np.ndarray:
-    """The drag lengths ``{d, 2d, …, n d}`` with ``n d <= L`` [2.1] (metres), shape (n,)."""
-    L = float(remaining_stroke)
-    d = float(drag_step)
-    if not math.isfinite(L) or L < 0:
-        raise InputError(f"remaining stroke must be finite and >= 0, got {remaining_stroke}",
-                         field="remaining_stroke")
-    if not math.isfinite(d) or d <= 0:
-        raise InputError(f"drag step must be > 0, got {drag_step}", field="drag_step")
-    n = math.floor(L / d + 1e-9)
-    return d * np.arange(1, n + 1, dtype=np.float64)
 
 
 def _signed_area(poly: np.ndarray) -> float:

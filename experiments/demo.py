@@ -40,6 +40,7 @@ import click
 import numpy as np
 
 from bucketfill.core.errors import InputError, ServiceError
+from bucketfill.core.limits import MAX_TARGET_FILL
 
 
 @dataclass(frozen=True)
@@ -77,8 +78,10 @@ class DemoSettings:
         if self.train_trials < 4:
             raise InputError("train_trials must be >= 4 (training needs 4 trials)",
                              field="train_trials")
-        if not self.targets or not all(math.isfinite(t) and 0 < t <= 1.5 for t in self.targets):
-            raise InputError(f"targets must be fill fractions in (0, 1.5], got {self.targets}",
+        if not self.targets or not all(math.isfinite(t) and 0 < t <= MAX_TARGET_FILL
+                                       for t in self.targets):
+            raise InputError(f"targets must be fill fractions in (0, {MAX_TARGET_FILL:g}], got "
+                             f"{self.targets}",
                              field="targets")
 
 

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from bucketfill.core.errors import InputError
+from bucketfill.core.limits import MAX_TARGET_FILL
 from bucketfill.core.trials import TrialDataset, TrialRecord, TrialWriter
 from bucketfill.experiments.closed_loop import prediction_scores
 from bucketfill.experiments.report import Report, fmt, new_figure
@@ -82,8 +83,10 @@ class FlywheelSettings:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise InputError(f"seed must be a non-negative integer, got {self.seed!r}",
                              field="seed")
-        if not self.targets or not all(math.isfinite(t) and 0 < t <= 1.5 for t in self.targets):
-            raise InputError(f"targets must be fill fractions in (0, 1.5], got {self.targets}",
+        if not self.targets or not all(math.isfinite(t) and 0 < t <= MAX_TARGET_FILL
+                                       for t in self.targets):
+            raise InputError(f"targets must be fill fractions in (0, {MAX_TARGET_FILL:g}], got "
+                             f"{self.targets}",
                              field="targets")
         lo, hi = self.depth_range
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):

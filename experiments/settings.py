@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bucketfill.core.errors import InputError
+from bucketfill.core.limits import MAX_TARGET_FILL
 
 TARGETS: tuple[float, ...] = (0.40, 0.65, 0.95)
 """The seed's target fill factors (Fig 4-6)."""
@@ -41,8 +42,9 @@ def _range(obj: Any, name: str, lo: float = 0.0) -> None:
 
 def _targets(obj: Any) -> None:
     t = tuple(float(v) for v in obj.targets)
-    if not t or not all(math.isfinite(v) and 0.0 < v <= 1.5 for v in t):
-        raise InputError(f"targets must be fill fractions in (0, 1.5], got {obj.targets!r}",
+    if not t or not all(math.isfinite(v) and 0.0 < v <= MAX_TARGET_FILL for v in t):
+        raise InputError(f"targets must be fill fractions in (0, {MAX_TARGET_FILL:g}], got "
+                         f"{obj.targets!r}",
                          field="targets")
     if len({target_key(v) for v in t}) != len(t):
         raise InputError(f"targets must differ by at least one percent point: {t}",
@@ -188,9 +190,9 @@ class CostTraceSettings:
 
     def __post_init__(self) -> None:
         t = float(self.target)
-        if not (math.isfinite(t) and 0.0 < t <= 1.5):
-            raise InputError(f"target must be a fill fraction in (0, 1.5], got {self.target!r}",
-                             field="target")
+        if not (math.isfinite(t) and 0.0 < t <= MAX_TARGET_FILL):
+            raise InputError(f"target must be a fill fraction in (0, {MAX_TARGET_FILL:g}], got "
+                             f"{self.target!r}", field="target")
         d = float(self.depth)
         if not (math.isfinite(d) and d > 0):
             raise InputError(f"depth must be > 0 m, got {self.depth!r}", field="depth")

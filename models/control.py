@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from bucketfill.core.errors import InputError, WorkCancelled
+from bucketfill.core.limits import check_bounds, check_target, drag_options
 
 Status = Literal["converged", "max_iter", "failed"]
 
@@ -158,25 +159,6 @@ def _as_2d(name: str, value: Any, cols: int | None = None) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise InputError(f"{name} contains NaN or infinite values", field=name)
     return arr
-
-
-def check_bounds(bounds: Any, n: int = 3) -> np.ndarray:
-    """Validate an action box: shape (n, 2), finite, min <= max per row."""
-    b = np.asarray(bounds, dtype=np.float64)
-    if b.shape != (n, 2):
-        raise InputError(f"bounds must have shape ({n}, 2), got {b.shape}", field="bounds")
-    if not np.all(np.isfinite(b)):
-        raise InputError("bounds must be finite", field="bounds")
-    if np.any(b[:, 0] > b[:, 1]):
-        raise InputError("bounds need min <= max in every row", field="bounds")
-    return b
-
-
-def check_target(y_d: float) -> float:
-    y = float(y_d)
-    if not math.isfinite(y) or not 0.0 < y <= 1.5:
-        raise InputError(f"target fill must be in (0, 1.5], got {y_d}", field="target_fill")
-    return y
 
 
 # ---------------------------------------------------------------------------------------------
@@ -404,21 +386,6 @@ def optimise_scoop(
 
 # ---------------------------------------------------------------------------------------------
 # the transition decision
-
-
-def drag_options(remaining_stroke: float, drag_step: float) -> np.ndarray:
-    """The drag lengths ``{d, 2d, …, n d}`` with ``n d <= L`` [2.1] (metres)."""
-    L = float(remaining_stroke)
-    d = float(drag_step)
-    if not math.isfinite(L) or L < 0:
-        raise InputError(
-            f"remaining stroke must be finite and >= 0, got {remaining_stroke}",
-            field="remaining_stroke",
-        )
-    if not math.isfinite(d) or d <= 0:
-        raise InputError(f"drag step must be > 0, got {drag_step}", field="drag_step")
-    n = math.floor(L / d + 1e-9)
-    return d * np.arange(1, n + 1, dtype=np.float64)
 
 
 def soil_predictive(

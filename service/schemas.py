@@ -23,6 +23,7 @@ from pydantic import (
     model_validator,
 )
 
+from bucketfill.core.limits import MAX_TARGET_FILL
 from bucketfill.core.trials import PLAUSIBLE_HEIGHT_M
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
@@ -54,6 +55,9 @@ Angle = Annotated[float, Field(strict=True, ge=-math.tau, le=math.tau, allow_inf
 """A bucket rotation (rad), within one turn either way."""
 
 ModelName = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")]
+
+TargetFill = Annotated[float, Field(strict=True, gt=0.0, le=MAX_TARGET_FILL, allow_inf_nan=False)]
+"""A target fill factor (fraction) in (0, MAX_TARGET_FILL]."""
 
 MAX_SOIL_DIM = 64
 MAX_MAP_SIDE = 512
@@ -259,9 +263,8 @@ class TrajectoryOut(BaseModel):
 
 class OptimiseScoopRequest(SoilInput, ArmInput):
     model: ModelName | None = Field(None, description="Model name; default the first active.")
-    target_fill: Annotated[float, Field(strict=True, gt=0.0, le=1.5, allow_inf_nan=False)] = (
-        Field(description="Target fill factor y_d (fraction), in (0, 1.5].")
-    )
+    target_fill: TargetFill = Field(
+        description=f"Target fill factor y_d (fraction), in (0, {MAX_TARGET_FILL:g}].")
     bounds: BoundsRows | None = Field(
         None, description="Tighter action box [[min, max]] × 3 (m), inside the model's."
     )
@@ -289,9 +292,8 @@ class OptimiseScoopResponse(ScoopOut):
 # --------------------------------------------------------------------------- decide
 class DecideTransitionRequest(SoilInput, ArmInput):
     model: ModelName | None = Field(None, description="Model name; default the first active.")
-    target_fill: Annotated[float, Field(strict=True, gt=0.0, le=1.5, allow_inf_nan=False)] = (
-        Field(description="Target fill factor y_d (fraction), in (0, 1.5].")
-    )
+    target_fill: TargetFill = Field(
+        description=f"Target fill factor y_d (fraction), in (0, {MAX_TARGET_FILL:g}].")
     remaining_stroke: Annotated[float, Field(strict=True, ge=0.0, allow_inf_nan=False)] = Field(
         description="Drag stroke left in the workspace L (m)."
     )

@@ -32,3 +32,16 @@ def test_a_record_refuses_an_unknown_decision_and_a_malformed_drag_option():
     with pytest.raises(ValueError, match="drag option"):
         decision_log(controller="x", decision="drag", action=[0, 0, 0], predicted_fill=None,
                      predicted_var=None, scoop_cost=None, drag_options=[{"length": 0.03}])
+
+
+def test_the_target_limit_is_defined_once_and_every_part_applies_it():
+    from bucketfill.client.loop import TrialPlan
+    from bucketfill.core.errors import InputError
+    from bucketfill.core.limits import MAX_TARGET_FILL, check_target
+
+    assert check_target(MAX_TARGET_FILL) == MAX_TARGET_FILL
+    for bad in (0.0, MAX_TARGET_FILL + 1e-9, math.nan, True, "high"):
+        with pytest.raises(InputError):
+            check_target(bad)
+    with pytest.raises(InputError, match=f"{MAX_TARGET_FILL:g}"):
+        TrialPlan(target=MAX_TARGET_FILL + 0.1, depth=0.03)
