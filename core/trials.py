@@ -380,21 +380,6 @@ class TrialDataset:
         return (np.asarray(maps).reshape(-1, h, w), np.asarray(us).reshape(-1, 3),
                 np.asarray(ys, dtype=float))
 
-    def to_drag_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """D_d from every pair of steps i < j of each trial: maps_from (m, H, W), the dragged
-        length between them v (m,) (m), maps_to (m, H, W)."""
-        src, vs, dst = [], [], []
-        for rec in self:
-            travelled = np.concatenate([[0.0], np.cumsum(rec.drag_lengths)])
-            for i in range(len(rec.maps)):
-                for j in range(i + 1, len(rec.maps)):
-                    src.append(rec.maps[i])
-                    vs.append(travelled[j] - travelled[i])
-                    dst.append(rec.maps[j])
-        h, w = self.map_shape
-        return (np.asarray(src).reshape(-1, h, w), np.asarray(vs, dtype=float),
-                np.asarray(dst).reshape(-1, h, w))
-
     def all_maps(self) -> np.ndarray:
         """Every depth map of every trial (N, H, W), for fitting the encoder."""
         h, w = self.map_shape

@@ -54,18 +54,6 @@ def test_scoop_data_takes_the_last_map_of_each_trial(tmp_path):
     np.testing.assert_allclose(y, [0.0, 0.1])
 
 
-def test_drag_data_pairs_every_earlier_step_with_every_later_one(tmp_path):
-    w = TrialWriter(tmp_path, _manifest())
-    w.append(_record(0, k=3))
-    src, v, dst = TrialDataset(tmp_path).to_drag_data()
-    assert src.shape == (6, 4, 5) and dst.shape == (6, 4, 5)
-    np.testing.assert_allclose(sorted(v), [0.03, 0.03, 0.03, 0.06, 0.06, 0.09])
-    rec = _record(0, k=3)
-    np.testing.assert_array_equal(src[0], rec.maps[0])
-    np.testing.assert_array_equal(dst[2], rec.maps[3])
-    assert v[2] == pytest.approx(0.09)
-
-
 def test_truncated_last_index_line_is_ignored_and_rewritten(tmp_path):
     w = TrialWriter(tmp_path, _manifest())
     w.append(_record(0))

@@ -221,3 +221,25 @@ def test_bundle_metrics_carry_every_models_fit_report(bundle):
     for m in (bundle.metrics["fill"], *bundle.metrics["soil"].values()):
         assert isinstance(m["fit"]["converged"], bool) and m["fit"]["iterations"] > 0
     assert isinstance(bundle.metrics["warnings"], list)
+
+
+def test_drag_pairs_join_every_earlier_step_to_every_later_one_with_the_length_between():
+    from bucketfill.core.trials import TrialRecord
+    from bucketfill.models.encoder import PCAEncoder
+    from bucketfill.models.training import drag_xy, fill_xy
+
+    rng = np.random.default_rng(0)
+    rec = TrialRecord(trial_id=0, seed=1, drag_depth=0.02, drag_lengths=np.full(3, 0.03),
+                      maps=rng.normal(size=(4, 4, 5)), u=np.array([0.01, 0.02, 0.03]),
+                      fill_factor=0.4)
+    enc = PCAEncoder(n_components=2).fit(rec.maps)
+    X, Y = drag_xy([rec], enc)
+    S = enc.transform(rec.maps)
+    assert X.shape == (6, 3) and Y.shape == (6, 2)
+    np.testing.assert_allclose(sorted(X[:, 2]), [0.03, 0.03, 0.03, 0.06, 0.06, 0.09])
+    i = int(np.argmax(X[:, 2]))  # the only 0.09 pair: first map to last
+    np.testing.assert_allclose(X[i, :2], S[0]) and np.testing.assert_allclose(Y[i], S[3])
+    Xf, yf = fill_xy([rec], enc, "proprio")
+    np.testing.assert_allclose(Xf[0], [*S[3], 0.02, 0.09, 0.01, 0.02, 0.03])
+    assert yf.tolist() == [0.4]
+    assert fill_xy([rec], enc, "seed")[0].shape == (1, 5)
