@@ -60,8 +60,8 @@ class DemoSettings:
     - ``serve_timeout_s``: how long to wait for the service to become ready.
     """
 
-    train_trials: int = 250
-    fill_points: int = 200
+    train_trials: int = 400
+    fill_points: int = 250
     soil_points: int = 500
     episodes: int = 10
     targets: tuple[float, ...] = (0.40, 0.65, 0.95)
