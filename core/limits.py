@@ -3,8 +3,8 @@
 - :data:`MAX_TARGET_FILL`: the largest target fill factor anyone may ask for (fraction of the
   struck capacity; a heaped bucket holds at most about 1.23 in the simulator, the margin leaves
   room for other buckets and soils).
-- :func:`check_target`, :func:`check_bounds` (an action box), :func:`drag_options` (the
-  drag lengths a remaining stroke allows, METHOD [2.1]).
+- :func:`check_target`, :func:`check_targets`, :func:`check_bounds` (an action box),
+  :func:`drag_options` (the drag lengths a remaining stroke allows, METHOD [2.1]).
 """
 
 from __future__ import annotations
@@ -33,6 +33,22 @@ def check_target(y_d: Any, field: str = "target_fill") -> float:
         raise InputError(f"target fill must be in (0, {MAX_TARGET_FILL:g}], got {y_d}",
                          field=field)
     return y
+
+
+def check_targets(values: Any, field: str = "targets") -> tuple[float, ...]:
+    """A non-empty sequence of target fill factors, each in (0, :data:`MAX_TARGET_FILL`]."""
+    try:
+        targets = tuple(values)
+    except TypeError:
+        raise InputError(f"targets must be a sequence of fill fractions, got {values!r}",
+                         field=field) from None
+    if not targets:
+        raise InputError("targets must not be empty", field=field)
+    try:
+        return tuple(check_target(t, field) for t in targets)
+    except InputError:
+        raise InputError(f"targets must be fill fractions in (0, {MAX_TARGET_FILL:g}], got "
+                         f"{values}", field=field) from None
 
 
 def check_bounds(bounds: Any, n: int = 3) -> np.ndarray:

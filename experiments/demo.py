@@ -40,7 +40,7 @@ import click
 import numpy as np
 
 from bucketfill.core.errors import InputError, ServiceError
-from bucketfill.core.limits import MAX_TARGET_FILL
+from bucketfill.core.limits import check_targets
 
 
 @dataclass(frozen=True)
@@ -78,11 +78,7 @@ class DemoSettings:
         if self.train_trials < 4:
             raise InputError("train_trials must be >= 4 (training needs 4 trials)",
                              field="train_trials")
-        if not self.targets or not all(math.isfinite(t) and 0 < t <= MAX_TARGET_FILL
-                                       for t in self.targets):
-            raise InputError(f"targets must be fill fractions in (0, {MAX_TARGET_FILL:g}], got "
-                             f"{self.targets}",
-                             field="targets")
+        check_targets(self.targets)
 
 
 def free_port() -> int:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.limits import MAX_TARGET_FILL
+from bucketfill.core.limits import check_targets
 from bucketfill.core.trials import TrialDataset, TrialRecord, TrialWriter
 from bucketfill.experiments.closed_loop import prediction_scores
 from bucketfill.experiments.report import Report, fmt, new_figure
@@ -83,11 +83,7 @@ class FlywheelSettings:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise InputError(f"seed must be a non-negative integer, got {self.seed!r}",
                              field="seed")
-        if not self.targets or not all(math.isfinite(t) and 0 < t <= MAX_TARGET_FILL
-                                       for t in self.targets):
-            raise InputError(f"targets must be fill fractions in (0, {MAX_TARGET_FILL:g}], got "
-                             f"{self.targets}",
-                             field="targets")
+        check_targets(self.targets)
         lo, hi = self.depth_range
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
             raise InputError(f"depth_range must be MIN < MAX (m), got {self.depth_range}",
