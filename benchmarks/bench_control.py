@@ -9,6 +9,12 @@ so that numbers from a shared machine are not dominated by thread contention.
 
 Goals on 2 cores: optimise-scoop median <= 10 ms, decide-transition median <= 50 ms, >= 50x
 faster than the reference.
+
+The full-stroke decision (remaining stroke 0.36 m, 12 drag options, default samples) is timed
+for both samplers in the same run, interleaved: the method's importance sampling (k = 64 per
+option) and the Gauss–Hermite quadrature (``ControlSettings(sampler="quadrature")``, 5 × 5
+nodes per option); the ratio and the largest cost difference per option (in units of the
+importance sampler's standard error) are printed.
 """
 
 from __future__ import annotations
@@ -121,6 +127,7 @@ def main(threads: int = 1) -> None:
         lambda: decide_transition(fill, soil, s, y_d, 0.2, DRAG_STEP, BOUNDS, k=64), 15
     )
     t_ref_dec = _reference_decide(fill, soil, s, y_d, 64, settings)
+    full_stroke(fill, soil, s, y_d)
     rows = [
         ("optimise-scoop (1 state)", t_opt, t_ref_opt, 0.010),
         ("decide-transition (k=64, 8 options)", t_dec, t_ref_dec, 0.050),
@@ -134,6 +141,35 @@ def main(threads: int = 1) -> None:
             f"{name:<38} {1e3 * t:>10.2f} {1e3 * ref:>13.1f} {ref / t:>8.1f}x {1e3 * goal:>8.0f}  "
             f"{'yes' if ok else 'NO'}"
         )
+
+
+FULL_STROKE = 0.36
+
+
+def full_stroke(fill: VHGPR, soil: list[VHGPR], s: np.ndarray, y_d: float,
+                repeats: int = 9) -> None:
+    """The full-stroke decision, importance sampling against quadrature, interleaved."""
+    paths = {"importance": ControlSettings(), "quadrature": ControlSettings(sampler="quadrature")}
+    times: dict[str, list[float]] = {name: [] for name in paths}
+    last = {}
+    for name, st in paths.items():  # warm-up
+        last[name] = decide_transition(fill, soil, s, y_d, FULL_STROKE, DRAG_STEP, BOUNDS,
+                                       settings=st)
+    for _ in range(repeats):
+        for name, st in paths.items():
+            t = time.perf_counter()
+            decide_transition(fill, soil, s, y_d, FULL_STROKE, DRAG_STEP, BOUNDS, settings=st)
+            times[name].append(time.perf_counter() - t)
+    imp, quad = last["importance"], last["quadrature"]
+    z = max(abs(q.cost - i.cost) / i.stderr
+            for i, q in zip(imp.drag_options, quad.drag_options, strict=True))
+    t_imp, t_quad = statistics.median(times["importance"]), statistics.median(times["quadrature"])
+    print(f"full-stroke decide-transition ({FULL_STROKE} m, {len(imp.drag_options)} options), "
+          f"same run:")
+    print(f"  importance (k={imp.drag_options[0].n_samples}) median {1e3 * t_imp:.1f} ms, "
+          f"quadrature ({quad.drag_options[0].n_samples} nodes) median {1e3 * t_quad:.1f} ms, "
+          f"ratio {t_imp / t_quad:.2f}x; decisions {imp.decision} / {quad.decision}, "
+          f"max |cost difference| {z:.2f} SE")
 
 
 if __name__ == "__main__":

@@ -101,6 +101,14 @@ class ControlSettings:
     """Standard-deviation factor of the moment-matched Gaussian proposal q."""
     seed: int = 0
     """Seed of the importance-sampling draws (common random numbers across drag options)."""
+    sampler: Literal["importance", "quadrature"] = "importance"
+    """How ``C_d`` integrates over the soil state after a drag: ``k`` importance samples from
+    the widened proposal (the method's estimator), or a deterministic Gauss–Hermite product
+    rule of ``quadrature_nodes``² nodes on the moment-matched Gaussian, weighted by the soil
+    models' density ratio (``k`` is then not used)."""
+    quadrature_nodes: int = 5
+    """Nodes per soil component of the quadrature rule: odd, >= 3 (the inner three carry the
+    embedded rule of the error estimate)."""
 
 
 @dataclass(frozen=True)
@@ -126,10 +134,11 @@ class DragOption:
     length: float
     cost: float
     stderr: float
-    """Monte Carlo standard error of ``cost`` (self-normalised importance sampling)."""
+    """Monte Carlo standard error of ``cost`` (self-normalised importance sampling); for the
+    quadrature sampler, its error estimate (the difference to the embedded 3-point rule)."""
     n_samples: int
     ess: float
-    """Effective sample size of the importance weights."""
+    """Effective sample size of the importance (or quadrature) weights."""
 
 
 @dataclass(frozen=True)
@@ -400,6 +409,59 @@ def soil_predictive(
     return torch.stack(means, dim=-1), torch.stack(vars_, dim=-1)
 
 
+def _quadrature_rule(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gauss–Hermite nodes ``t`` (n,) for a standard normal, their log weights, and the log
+    weights of the rule embedded in the inner three nodes (exact to degree 2 on the same
+    standard normal; ``-inf`` on the other nodes)."""
+    x, w = np.polynomial.hermite.hermgauss(n)
+    t = math.sqrt(2.0) * x
+    w = w / math.sqrt(math.pi)
+    order = np.argsort(np.abs(t), kind="stable")
+    centre, a = int(order[0]), float(abs(t[order[1]]))
+    w3 = np.zeros(n)
+    w3[order[1:3]] = 1.0 / (2.0 * a * a)
+    w3[centre] = 1.0 - 1.0 / (a * a)
+    with np.errstate(divide="ignore"):
+        return (torch.as_tensor(t), torch.as_tensor(np.log(w)), torch.as_tensor(np.log(w3)))
+
+
+def _quadrature_nodes(
+    soil_models: Sequence[SoilModel], lats: Sequence[Any], mean: torch.Tensor,
+    var: torch.Tensor, n: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Product-rule nodes (n_v, n^{n_s}, n_s) on each option's moment-matched Gaussian, with the
+    log weights of the rule and of its embedded rule (n_v, n^{n_s}), each times the density
+    ratio ``P(s*|ξ) / N(s*; mean, var)`` (the soil models' predictive is not exactly Gaussian)."""
+    n_v, n_s = mean.shape
+    t, lw, lw3 = _quadrature_rule(n)
+    grid = torch.cartesian_prod(*([torch.arange(n)] * n_s)).reshape(-1, n_s)  # (m, n_s)
+    eps = t[grid]
+    m = eps.shape[0]
+    sd = var.sqrt()
+    nodes = mean[:, None, :] + sd[:, None, :] * eps[None, :, :]
+    log_n = (-0.5 * eps**2 - torch.log(sd[:, None, :]) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    flat = nodes.reshape(-1, n_s)
+    log_p = torch.stack(
+        [
+            mdl.log_density_from_latent(
+                type(lat)(*(x.repeat_interleave(m) for x in lat)), flat[:, j]
+            )
+            for j, (mdl, lat) in enumerate(zip(soil_models, lats, strict=True))
+        ]
+    ).sum(0).reshape(n_v, m)
+    ratio = log_p - log_n
+    return nodes, lw[grid].sum(-1)[None] + ratio, lw3[grid].sum(-1)[None] + ratio
+
+
+def _weighted_cost(log_w: torch.Tensor, costs: torch.Tensor) -> float:
+    """Self-normalised weighted mean of the finite costs (``inf`` when none is finite)."""
+    finite = torch.isfinite(log_w) & torch.isfinite(costs)
+    if not bool(finite.any()):
+        return math.inf
+    w = torch.softmax(torch.where(finite, log_w, torch.full_like(log_w, -math.inf)), dim=0)
+    return float((w * torch.where(finite, costs, torch.zeros_like(costs))).sum())
+
+
 def decide_transition(
     fill_model: FillModel,
     soil_models: Sequence[SoilModel],
@@ -427,8 +489,10 @@ def decide_transition(
     soil models' Gauss–Hermite densities, and scored by their optimal scoop cost. The current
     state and each option's predicted mean state are optimised multi-started; then all samples
     of all v are optimised in one batched call, each warm-started from its option's optimum.
-    The draws are common across v. ``should_stop`` is asked before each stage and every
-    optimiser iteration (see :func:`minimise_on_unit_box`).
+    The draws are common across v. With ``settings.sampler == "quadrature"`` the draws are
+    the nodes of a Gauss–Hermite product rule instead (see :class:`ControlSettings`), optimised
+    the same way, and ``stderr`` is the rule's error estimate. ``should_stop`` is asked before
+    each stage and every optimiser iteration (see :func:`minimise_on_unit_box`).
     """
     settings = settings or ControlSettings()
     y_d = check_target(y_d)
@@ -450,13 +514,32 @@ def decide_transition(
         raise InputError(
             f"samples must be in [1, {settings.max_samples}], got {k}", field="samples"
         )
+    quadrature = settings.sampler == "quadrature"
+    if quadrature:
+        if settings.quadrature_nodes not in (5, 7, 9):
+            raise InputError(f"quadrature_nodes must be 5, 7 or 9, got "
+                             f"{settings.quadrature_nodes}", field="quadrature_nodes")
+        k = settings.quadrature_nodes**n_s
+    elif settings.sampler != "importance":
+        raise InputError(f"unknown sampler {settings.sampler!r}", field="sampler")
     lengths = drag_options(remaining_stroke, drag_step)
     n_v = lengths.size
     _check_stop(should_stop)
     samples = np.empty((0, n_s))
     log_w = torch.empty(0, dtype=torch.float64)
+    log_w3 = torch.empty(0, dtype=torch.float64)
     mean = torch.empty((0, n_s), dtype=torch.float64)
-    if n_v:
+    if n_v and quadrature:
+        Xi = torch.as_tensor(np.column_stack([np.repeat(s_now, n_v, axis=0), lengths]))
+        with torch.no_grad():
+            lats = [mdl.latent(Xi) for mdl in soil_models]
+            mean = torch.stack([lat.a for lat in lats], dim=-1)
+            var = torch.stack([lat.variance for lat in lats], -1)
+            nodes, log_w, log_w3 = _quadrature_nodes(
+                soil_models, lats, mean, var, settings.quadrature_nodes
+            )
+        samples = nodes.reshape(-1, n_s).numpy()
+    elif n_v:
         Xi = torch.as_tensor(np.column_stack([np.repeat(s_now, n_v, axis=0), lengths]))
         with torch.no_grad():
             lats = [mdl.latent(Xi) for mdl in soil_models]  # one evaluation per option
@@ -503,7 +586,17 @@ def decide_transition(
                                  starts=warm, should_stop=should_stop)
         costs = torch.tensor([r.cost for r in results], dtype=torch.float64).reshape(n_v, k)
     options: list[DragOption] = []
-    if n_v:
+    if n_v and quadrature:
+        for i in range(n_v):
+            est = _weighted_cost(log_w[i], costs[i])
+            low = _weighted_cost(log_w3[i], costs[i])
+            finite = torch.isfinite(log_w[i]) & torch.isfinite(costs[i])
+            w = torch.softmax(torch.where(finite, log_w[i], torch.full_like(log_w[i], -math.inf)),
+                              dim=0)
+            ess = float(1.0 / (w**2).sum()) if bool(finite.any()) else 0.0
+            err = abs(est - low) if math.isfinite(est) and math.isfinite(low) else math.inf
+            options.append(DragOption(float(lengths[i]), est, err, k, ess))
+    elif n_v:
         for i in range(n_v):
             lw = log_w[i]
             finite = torch.isfinite(lw) & torch.isfinite(costs[i])

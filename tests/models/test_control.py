@@ -272,3 +272,97 @@ def test_proprio_must_be_one_pair_of_non_negative_lengths(models):
     with pytest.raises(InputError, match="proprio"):
         decide_transition(_RecordingFill(), soil, np.array([0.5, 0.0]), 0.65, DRAG_STEP,
                           DRAG_STEP, BOUNDS, k=4, proprio=[0.03, -0.1])
+
+
+# ---------------------------------------------------------------------------------------------
+# the quadrature sampler (ControlSettings.sampler = "quadrature")
+
+QUAD = ControlSettings(sampler="quadrature")
+
+
+@pytest.mark.parametrize("n", [5, 7, 9])
+def test_quadrature_rule_and_its_embedded_rule_integrate_standard_normal_moments(n):
+    from bucketfill.models.control import _quadrature_rule
+
+    t, log_w, log_w3 = _quadrature_rule(n)
+    w, w3 = torch.exp(log_w), torch.exp(log_w3)
+    assert int((w3 > 0).sum()) == 3 and bool((w3 >= 0).all())
+    for deg, moment in ((0, 1.0), (1, 0.0), (2, 1.0), (3, 0.0), (4, 3.0), (6, 15.0)):
+        assert float((w * t**deg).sum()) == pytest.approx(moment, abs=1e-10)
+    for deg, moment in ((0, 1.0), (1, 0.0), (2, 1.0)):
+        assert float((w3 * t**deg).sum()) == pytest.approx(moment, abs=1e-12)
+
+
+def test_quadrature_drag_cost_agrees_with_importance_sampling_within_its_error(models):
+    fill, soil = models
+    s = np.array([0.3, 0.0])
+    args = (fill, soil, s, 0.65, 4 * DRAG_STEP, DRAG_STEP, BOUNDS)
+    ref = decide_transition(*args, k=512, settings=ControlSettings(max_samples=4096))
+    quad = decide_transition(*args, settings=QUAD)
+    assert [o.length for o in quad.drag_options] == [o.length for o in ref.drag_options]
+    assert quad.decision == ref.decision
+    assert quad.scoop_cost == ref.scoop_cost  # the current state is solved the same way
+    for q, r in zip(quad.drag_options, ref.drag_options, strict=True):
+        assert q.n_samples == 25 and r.n_samples == 512
+        assert 0 <= q.stderr < r.stderr  # the rule's error estimate is far below the MC error
+        assert abs(q.cost - r.cost) <= 3 * r.stderr, (q, r)
+
+
+@pytest.mark.slow
+def test_quadrature_drag_cost_agrees_with_plain_monte_carlo(models):
+    fill, soil = models
+    s = np.array([0.3, 0.0])
+    dec = decide_transition(fill, soil, s, 0.65, 2 * DRAG_STEP, DRAG_STEP, BOUNDS,
+                            settings=QUAD)
+    for opt in dec.drag_options:
+        mc, mc_se = _plain_monte_carlo(fill, soil, s, opt.length, 0.65, 1200, seed=11)
+        assert abs(opt.cost - mc) <= 4 * math.hypot(opt.stderr, mc_se), (opt, mc, mc_se)
+
+
+def test_quadrature_is_deterministic_and_ignores_seed_and_sample_count(models):
+    fill, soil = models
+    args = (fill, soil, np.array([0.3, 0.0]), 0.65, 3 * DRAG_STEP, DRAG_STEP, BOUNDS)
+    a = decide_transition(*args, settings=QUAD)
+    b = decide_transition(*args, k=7, settings=ControlSettings(sampler="quadrature", seed=5))
+    assert [(o.cost, o.stderr, o.ess) for o in a.drag_options] == \
+        [(o.cost, o.stderr, o.ess) for o in b.drag_options]
+
+
+def test_finer_quadrature_moves_the_cost_less_than_its_error_estimate(models):
+    fill, soil = models
+    args = (fill, soil, np.array([0.3, 0.0]), 0.65, 3 * DRAG_STEP, DRAG_STEP, BOUNDS)
+    a = decide_transition(*args, settings=QUAD)
+    b = decide_transition(*args, settings=ControlSettings(sampler="quadrature",
+                                                          quadrature_nodes=9))
+    for o5, o9 in zip(a.drag_options, b.drag_options, strict=True):
+        assert o9.n_samples == 81
+        assert abs(o5.cost - o9.cost) <= o5.stderr + 1e-12, (o5, o9)
+
+
+def test_quadrature_decides_as_the_method_on_the_clear_cases(models):
+    fill, soil = models
+    ideal = decide_transition(fill, soil, np.array([1.0, 0.0]), 0.65, 0.2, DRAG_STEP, BOUNDS,
+                              settings=QUAD)
+    empty = decide_transition(fill, soil, np.array([0.05, 0.0]), 0.65, 0.2, DRAG_STEP, BOUNDS,
+                              settings=QUAD)
+    assert ideal.decision == "scoop" and empty.decision == "drag"
+
+
+def test_quadrature_look_ahead_advances_the_arm_state_too(models):
+    _, soil = models
+    fill = _RecordingFill()
+    decide_transition(fill, soil, np.array([0.5, 0.0]), 0.65, 2 * DRAG_STEP, DRAG_STEP,
+                      BOUNDS, proprio=[0.03, 0.05], settings=QUAD)
+    rows = np.vstack(fill.rows)
+    assert set(np.round(rows[:, 3], 12)) == {round(0.05 + v, 12)
+                                             for v in (0.0, DRAG_STEP, 2 * DRAG_STEP)}
+
+
+@pytest.mark.parametrize("settings", [ControlSettings(sampler="quadrature", quadrature_nodes=3),
+                                      ControlSettings(sampler="quadrature", quadrature_nodes=6),
+                                      ControlSettings(sampler="nope")])  # type: ignore[arg-type]
+def test_bad_sampler_settings_are_refused(models, settings):
+    fill, soil = models
+    with pytest.raises(InputError):
+        decide_transition(fill, soil, np.array([0.5, 0.0]), 0.65, DRAG_STEP, DRAG_STEP, BOUNDS,
+                          settings=settings)
