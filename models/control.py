@@ -198,6 +198,9 @@ class BoxResult:
     f: torch.Tensor
     iterations: torch.Tensor
     converged: torch.Tensor
+    failed: torch.Tensor | None = None
+    """(b,) bool: stopped because the gradient or Hessian was not finite (their ``z`` is the
+    last finite point); None in results built before this field existed."""
 
 
 def minimise_on_unit_box(
@@ -223,6 +226,7 @@ def minimise_on_unit_box(
     f = torch.full((b,), math.inf, dtype=z.dtype)  # set from each iteration's first evaluation
     iters = torch.zeros(b, dtype=torch.long)
     done = torch.zeros(b, dtype=torch.bool)
+    failed = torch.zeros(b, dtype=torch.bool)
     alphas = torch.tensor(settings.line_search, dtype=z.dtype)
     n_alpha = alphas.numel()
     eye = torch.eye(p, dtype=z.dtype)
@@ -270,7 +274,20 @@ def minimise_on_unit_box(
         # restrict the Hessian to the free variables: identity on held ones
         mask = free[:, :, None] * free[:, None, :]
         Hf = H * mask + eye * (1.0 - free)[:, :, None]
-        evals, evecs = torch.linalg.eigh(Hf)
+        # a problem whose derivatives overflowed (extreme but finite inputs) stops where it is,
+        # reported as failed, instead of taking the whole batch down in eigh
+        sane = torch.isfinite(Hf).flatten(1).all(dim=1) & torch.isfinite(g_free).all(dim=1)
+        if not bool(sane.all()):
+            done[idx[~sane]] = True
+            failed[idx[~sane]] = True
+            idx, zd, Hf, g_free, free = idx[sane], zd[sane], Hf[sane], g_free[sane], free[sane]
+            if idx.numel() == 0:
+                continue
+        try:
+            evals, evecs = torch.linalg.eigh(Hf)
+        except torch.linalg.LinAlgError:  # eigh did not converge: take gradient steps this time
+            evals = torch.ones(Hf.shape[:2], dtype=Hf.dtype)
+            evecs = eye.expand_as(Hf).clone()
         scale = evals.abs().amax(dim=1, keepdim=True).clamp_min(1e-12)
         evals = evals.abs().clamp_min(1e-6 * scale)
         step = -(evecs @ ((evecs.transpose(1, 2) @ g_free[:, :, None]) / evals[:, :, None]))[..., 0]
@@ -288,7 +305,7 @@ def minimise_on_unit_box(
         z[idx] = torch.where(improved[:, None], new_z, zd)
         f[idx] = torch.where(improved, best_f, f[idx])
         done[idx] = ~improved
-    return BoxResult(z=z, f=f, iterations=iters, converged=done)
+    return BoxResult(z=z, f=f, iterations=iters, converged=done & ~failed, failed=failed)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -374,7 +391,7 @@ def optimise_scoop(
     for i in range(b):
         c = float(cost[i])
         status: Status
-        if not math.isfinite(c):
+        if not math.isfinite(c) or (res.failed is not None and bool(res.failed[flat[i]])):
             status = "failed"
         elif bool(res.converged[flat[i]]):
             status = "converged"

@@ -366,3 +366,19 @@ def test_bad_sampler_settings_are_refused(models, settings):
     with pytest.raises(InputError):
         decide_transition(fill, soil, np.array([0.5, 0.0]), 0.65, DRAG_STEP, DRAG_STEP, BOUNDS,
                           settings=settings)
+
+
+def test_a_problem_whose_derivatives_overflow_is_reported_failed_not_raised():
+    from bucketfill.models.control import minimise_on_unit_box
+
+    def fn(z, idx):  # problem 0 is a bowl; problem 1 overflows to inf derivatives
+        bowl = ((z - 0.3) ** 2).sum(dim=1)
+        wild = torch.where(idx == 1, 1e308 * torch.exp(50.0 * z[:, 0]), torch.zeros_like(bowl))
+        return bowl + wild
+
+    res = minimise_on_unit_box(fn, torch.full((2, 3), 0.8, dtype=torch.float64),
+                               ControlSettings())
+    assert res.failed is not None and res.failed.tolist() == [False, True]
+    assert res.converged.tolist() == [True, False]
+    assert res.z[0] == pytest.approx(torch.full((3,), 0.3, dtype=torch.float64), abs=1e-6)
+    assert torch.all(res.z[1] == 0.8)  # stopped where it was
