@@ -20,9 +20,31 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
+
+Status = Literal["converged", "max_iter", "failed"]
+"""How a scoop optimiser ended."""
+
+
+@dataclass(frozen=True)
+class ScoopResult:
+    """The best scoop for one state, from any controller's optimiser (the GP controllers'
+    projected Newton, the heuristic's candidate grid)."""
+
+    action: np.ndarray
+    """u, shape (3,), metres."""
+    mean: float
+    """Predicted mean fill factor E[y*] (fraction)."""
+    var: float
+    """Predicted variance V[y*] (0 for the deterministic heuristic)."""
+    cost: float
+    """The expected squared error to the target, C_s."""
+    status: Status
+    iterations: int
+
 
 KEYS = ("controller", "decision", "action", "predicted_fill", "predicted_var", "scoop_cost",
         "status", "iterations", "drag_options", "model_version")

@@ -60,7 +60,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from bucketfill.core.decision import decision_log, drag_option
+from bucketfill.core.decision import ScoopResult, decision_log, drag_option
 from bucketfill.core.errors import InputError
 from bucketfill.core.geometry import BucketGeometry, DepthMapSpec, scoop_trajectory
 from bucketfill.core.limits import check_bounds, check_target, drag_options
@@ -129,22 +129,6 @@ class HeuristicSettings:
 
 
 @dataclass(frozen=True)
-class HeuristicScoop:
-    """The best scoop for one depth map (the fields of the GP controllers' ``ScoopResult``)."""
-
-    action: np.ndarray
-    """u, shape (3,), metres."""
-    mean: float
-    """Predicted fill factor (fraction)."""
-    var: float
-    """Predicted variance: 0, the heuristic is deterministic."""
-    cost: float
-    """``(mean − y_d)²``."""
-    status: str
-    iterations: int
-
-
-@dataclass(frozen=True)
 class HeuristicDragOption:
     """The cost of dragging ``length`` (m) more and then scooping the best candidate."""
 
@@ -162,7 +146,7 @@ class HeuristicDecision:
     ``rule`` the decision rule."""
 
     decision: Literal["scoop", "drag"]
-    scoop: HeuristicScoop
+    scoop: ScoopResult
     scoop_cost: float
     drag_step: float
     drag_options: list[HeuristicDragOption] = field(default_factory=list)
@@ -351,7 +335,7 @@ class SweptVolumeHeuristic:
 
     # -- the scoop ---------------------------------------------------------------------------
 
-    def optimise_scoop(self, depth_maps: Any, y_d: float, bounds: Any) -> list[HeuristicScoop]:
+    def optimise_scoop(self, depth_maps: Any, y_d: float, bounds: Any) -> list[ScoopResult]:
         """The scoop minimising ``(ŷ − y_d)²`` for each map (b, rows, cols) (or one (rows, cols)).
 
         Every candidate action of a grid over the box is scored exactly (one matrix product
@@ -367,14 +351,14 @@ class SweptVolumeHeuristic:
         if self.settings.refine:
             return self._refine(W, y_d, bounds, grid[best][:, None, :])
         return [
-            HeuristicScoop(action=grid[k].copy(), mean=float(pred[i, k]), var=0.0,
+            ScoopResult(action=grid[k].copy(), mean=float(pred[i, k]), var=0.0,
                            cost=float((pred[i, k] - y_d) ** 2), status="converged",
                            iterations=0)
             for i, k in enumerate(best)
         ]
 
     def _refine(self, W: np.ndarray, y_d: float, bounds: np.ndarray,
-                starts: np.ndarray) -> list[HeuristicScoop]:
+                starts: np.ndarray) -> list[ScoopResult]:
         raise InputError("refine needs the torch heuristic", field="refine")
 
     # -- the soil model of a drag -------------------------------------------------------------
@@ -535,8 +519,8 @@ __all__ = [
     "DECISION_RULES",
     "HeuristicDecision",
     "HeuristicDragOption",
-    "HeuristicScoop",
     "HeuristicSettings",
+    "ScoopResult",
     "SweptVolumeHeuristic",
     "check_bounds",
     "check_target",

@@ -118,6 +118,13 @@ def depth_bins(episodes: list[dict[str, Any]], depth_range: tuple[float, float],
     return out
 
 
+def depth_bins_by_controller(episodes: list[dict[str, Any]], s: ClosedLoopSettings
+                             ) -> dict[str, list[dict[str, Any]]]:
+    """:func:`depth_bins` of each controller's episodes over the settings' depth range."""
+    return {c: depth_bins([e for e in episodes if e["controller"] == c], s.depth_range)
+            for c in s.controllers}
+
+
 def _reachability(data: Path | None, params: WorldParams,
                   targets: tuple[float, ...]) -> dict[str, Any]:
     """What the world and the training data say about each target (percent)."""
@@ -380,8 +387,7 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
             summary[ctrl_name][target_key(t)].update(
                 {k: scores[k] for k in ("pred_bias", "pred_err_sd", "coverage_90")})
             stats[ctrl_name][target_key(t)]["prediction"] = scores
-    summary["bins"] = {c: depth_bins([e for e in episodes if e["controller"] == c],
-                                     s.depth_range) for c in s.controllers}
+    summary["bins"] = depth_bins_by_controller(episodes, s)
     paired: dict[str, dict[str, Any]] = {}
     if "vhgpr" in s.controllers:
         for other in s.controllers:
@@ -452,8 +458,7 @@ intervals over episodes ({s.stats.resamples} resamples).""")
     report.text("`pred bias`: mean of (predicted − realised) fill of the executed scoop, points; "
                 "`pred err sd`: its standard deviation; `cov 90`: share of episodes whose fill "
                 "lies in the model's central 90 % predictive interval.")
-    bins = {c: depth_bins([e for e in episodes if e["controller"] == c], s.depth_range)
-            for c in s.controllers}
+    bins = depth_bins_by_controller(episodes, s)
     rows = [[c] + [f"{fmt(b['bias'], 1) if b['bias'] is not None else '-'} (n {b['n']})"
                    for b in per] for c, per in bins.items()]
     edges = next(iter(bins.values()))

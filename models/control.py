@@ -28,10 +28,9 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 
+from bucketfill.core.decision import ScoopResult, Status
 from bucketfill.core.errors import InputError, WorkCancelled
 from bucketfill.core.limits import check_bounds, check_target, drag_options
-
-Status = Literal["converged", "max_iter", "failed"]
 
 StopCheck = Callable[[], bool]
 """``should_stop()``: asked once per iteration of the batched loops; True stops the work with
@@ -109,22 +108,6 @@ class ControlSettings:
     quadrature_nodes: int = 5
     """Nodes per soil component of the quadrature rule: odd, >= 3 (the inner three carry the
     embedded rule of the error estimate)."""
-
-
-@dataclass(frozen=True)
-class ScoopResult:
-    """The optimal scoop for one soil state."""
-
-    action: np.ndarray
-    """u_opt, shape (3,), metres."""
-    mean: float
-    """Predicted mean fill factor E[y*]."""
-    var: float
-    """Predicted variance V[y*]."""
-    cost: float
-    """C_s(s, u_opt)."""
-    status: Status
-    iterations: int
 
 
 @dataclass(frozen=True)
@@ -456,18 +439,31 @@ def _quadrature_nodes(
     m = eps.shape[0]
     sd = var.sqrt()
     nodes = mean[:, None, :] + sd[:, None, :] * eps[None, :, :]
-    log_n = (-0.5 * eps**2 - torch.log(sd[:, None, :]) - 0.5 * math.log(2 * math.pi)).sum(-1)
-    flat = nodes.reshape(-1, n_s)
-    log_p = torch.stack(
+    log_n = _gaussian_log_density(eps, sd)
+    log_p = _soil_log_density(soil_models, lats, nodes.reshape(-1, n_s), m).reshape(n_v, m)
+    ratio = log_p - log_n
+    return nodes, lw[grid].sum(-1)[None] + ratio, lw3[grid].sum(-1)[None] + ratio
+
+
+def _gaussian_log_density(eps: torch.Tensor, sd: torch.Tensor) -> torch.Tensor:
+    """log N(mean + sd·eps; mean, sd²) summed over the soil components: (n_v, m) for standard
+    offsets ``eps`` (m, n_s) shared by every option and per-option ``sd`` (n_v, n_s)."""
+    return (-0.5 * eps**2 - torch.log(sd[:, None, :]) - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def _soil_log_density(soil_models: Sequence[SoilModel], lats: Sequence[Any],
+                      points: torch.Tensor, per_option: int) -> torch.Tensor:
+    """log P(s*|ξ) (n_v · per_option,) of the soil states ``points`` (n_v · per_option, n_s) by
+    the soil models' quadrature, from each option's latent moments ``lats`` repeated over its
+    ``per_option`` points (the points of one option share its inputs)."""
+    return torch.stack(
         [
             mdl.log_density_from_latent(
-                type(lat)(*(x.repeat_interleave(m) for x in lat)), flat[:, j]
+                type(lat)(*(x.repeat_interleave(per_option) for x in lat)), points[:, j]
             )
             for j, (mdl, lat) in enumerate(zip(soil_models, lats, strict=True))
         ]
-    ).sum(0).reshape(n_v, m)
-    ratio = log_p - log_n
-    return nodes, lw[grid].sum(-1)[None] + ratio, lw3[grid].sum(-1)[None] + ratio
+    ).sum(0)
 
 
 def _weighted_cost(log_w: torch.Tensor, costs: torch.Tensor) -> float:
@@ -566,20 +562,9 @@ def decide_transition(
             gen = torch.Generator().manual_seed(settings.seed)
             eps = torch.randn((k, n_s), generator=gen, dtype=torch.float64)
             draws = mean[:, None, :] + sd_q[:, None, :] * eps[None, :, :]  # (n_v, k, n_s)
-            log_q = (
-                -0.5 * eps**2 - torch.log(sd_q[:, None, :]) - 0.5 * math.log(2 * math.pi)
-            ).sum(-1)
+            log_q = _gaussian_log_density(eps, sd_q)
             flat = draws.reshape(-1, n_s)
-            # P(s*|ξ) by the soil models' quadrature, from the moments of each option repeated
-            # over its k draws (the samples of one option share its inputs)
-            log_p = torch.stack(
-                [
-                    mdl.log_density_from_latent(
-                        type(lat)(*(t.repeat_interleave(k) for t in lat)), flat[:, j]
-                    )
-                    for j, (mdl, lat) in enumerate(zip(soil_models, lats, strict=True))
-                ]
-            ).sum(0).reshape(n_v, k)
+            log_p = _soil_log_density(soil_models, lats, flat, k).reshape(n_v, k)
             log_w = log_p - log_q
         samples = flat.numpy()
     # the arm's own state after each option: same depth, dragged + v (exact)

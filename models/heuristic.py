@@ -19,12 +19,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from bucketfill.core.decision import ScoopResult
 from bucketfill.core.geometry import BucketGeometry, DepthMapSpec
 from bucketfill.core.heuristic import (
     DECISION_RULES,
     HeuristicDecision,
     HeuristicDragOption,
-    HeuristicScoop,
     HeuristicSettings,
 )
 from bucketfill.core.heuristic import SweptVolumeHeuristic as _NumpyHeuristic
@@ -87,11 +87,9 @@ class SweptVolumeHeuristic(_NumpyHeuristic):
         return vol / self.bucket.struck_capacity
 
     def _refine(self, W: np.ndarray, y_d: float, bounds: np.ndarray,
-                starts: np.ndarray) -> list[HeuristicScoop]:
+                starts: np.ndarray) -> list[ScoopResult]:
         cs = replace(self.control, max_iter=self.settings.refine_iter)
-        res = optimise_scoop(_HeuristicModel(self), W, y_d, bounds, settings=cs, starts=starts)
-        return [HeuristicScoop(action=r.action, mean=r.mean, var=r.var, cost=r.cost,
-                               status=r.status, iterations=r.iterations) for r in res]
+        return optimise_scoop(_HeuristicModel(self), W, y_d, bounds, settings=cs, starts=starts)
 
 
 class _HeuristicModel:
@@ -129,7 +127,6 @@ __all__ = [
     "DECISION_RULES",
     "HeuristicDecision",
     "HeuristicDragOption",
-    "HeuristicScoop",
     "HeuristicSettings",
     "SweptVolumeHeuristic",
 ]
