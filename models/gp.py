@@ -35,6 +35,7 @@ from threadpoolctl import threadpool_limits
 from bucketfill.core.errors import BundleError, InputError, ModelFitError
 
 from .bundle import read_bundle, write_bundle
+from .jet import LatentJet, SEJet, se_jet
 from .likelihood import (
     LOG_2PI,
     SignalGP,
@@ -46,7 +47,7 @@ from .likelihood import (
 )
 from .settings import NumericalSettings
 
-__all__ = ["VHGPR", "HomoscedasticGP", "LatentMoments", "data_sha256"]
+__all__ = ["VHGPR", "HomoscedasticGP", "LatentJet", "LatentMoments", "data_sha256"]
 
 T = TypeVar("T", bound="_GPModel")
 
@@ -453,6 +454,53 @@ class _GPModel:
             s2=lat.s2,
         )
 
+    def latent_jet(self, X: torch.Tensor, cols: Sequence[int]) -> LatentJet:
+        """Latent moments at raw X (m, d) with their gradients and Hessians in the input
+        columns ``cols`` (p of them), in closed form (:mod:`bucketfill.models.jet`).
+
+        The values equal :meth:`latent`'s to round-off; the derivatives are those of
+        :meth:`latent` (the clamp of a round-off-negative variance included). Raw units; the
+        derivatives are with respect to the raw inputs. Not differentiable itself.
+        """
+        self._require_fitted()
+        x = _check_tensor(X, "X", self.n_inputs, 2)
+        idx = [int(c) for c in cols]
+        if not idx or len(set(idx)) != len(idx) or min(idx) < 0 or max(idx) >= self.n_inputs:
+            raise InputError(f"cols must be distinct input columns in [0, {self.n_inputs}), "
+                             f"got {list(cols)!r}", field="cols")
+        ci = torch.as_tensor(idx)
+        with torch.no_grad():
+            xn = (x - self._x_mean_t) / self._x_std_t
+            f, g, mu0 = self._jet_normalised(xn, ci)
+            sd = self._x_std_t[ci]
+            g1, g2 = sd[None, :], sd[None, :, None] * sd[None, None, :]
+            ys, yv = self._y_std, self._y_std**2
+            assert f.var is not None and f.var_grad is not None and f.var_hess is not None
+            if g is None:
+                zeros = torch.zeros_like(f.mean)
+                mu, s2 = zeros + mu0, zeros
+                dmu = ds2 = torch.zeros_like(f.mean_grad)
+                hmu = hs2 = torch.zeros_like(f.mean_hess)
+            else:
+                assert g.var is not None and g.var_grad is not None and g.var_hess is not None
+                mu, s2 = g.mean + mu0, g.var
+                dmu, ds2, hmu, hs2 = g.mean_grad, g.var_grad, g.mean_hess, g.var_hess
+            return LatentJet(
+                a=f.mean * ys + self._y_mean, c2=f.var * yv,
+                mu=mu + self._log_y_var, s2=s2,
+                da=f.mean_grad * ys / g1, dc2=f.var_grad * yv / g1,
+                dmu=dmu / g1, ds2=ds2 / g1,
+                ha=f.mean_hess * ys / g2, hc2=f.var_hess * yv / g2,
+                hmu=hmu / g2, hs2=hs2 / g2,
+            )
+
+    def _jet_normalised(
+        self, xn: torch.Tensor, cols: torch.Tensor
+    ) -> tuple[SEJet, SEJet | None, float | torch.Tensor]:
+        """(the jet of f's mean and variance, that of g's or None when g is a constant, the
+        constant added to g's mean), normalised units."""
+        raise NotImplementedError
+
     def log_density(self, X: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """log p(y* | x*, D) (m,) by Gauss–Hermite quadrature over g*; raw units, differentiable.
 
@@ -533,8 +581,20 @@ class _GPModel:
             "seed": self.seed,
             "restarts": self.restarts,
             "fit_info": _jsonable(self.fit_info_),
+            **self._manifest_extra(),
         }
         return write_bundle(path, self.kind, arrays, manifest)
+
+    def _manifest_extra(self) -> dict[str, Any]:
+        """Further manifest fields of a subclass (read back by :meth:`_from_manifest`)."""
+        return {}
+
+    @classmethod
+    def _from_manifest(cls: type[T], manifest: dict[str, Any], settings: NumericalSettings) -> T:
+        """The unfitted model a bundle's manifest describes (``load`` fills it in)."""
+        return cls(seed=int(manifest["seed"]), settings=settings,
+                   restarts=int(manifest["restarts"]),
+                   input_names=list(manifest["input_names"]))
 
     @classmethod
     def load(cls: type[T], path: str | Path) -> T:
@@ -542,9 +602,7 @@ class _GPModel:
         arrays, manifest = read_bundle(path, cls.kind)
         try:
             settings = NumericalSettings.from_dict(manifest["settings"])
-            model = cls(seed=int(manifest["seed"]), settings=settings,
-                        restarts=int(manifest["restarts"]),
-                        input_names=list(manifest["input_names"]))
+            model = cls._from_manifest(manifest, settings)
             norm = manifest["normalisation"]
             n_inputs, n_train = int(manifest["n_inputs"]), int(manifest["n_train"])
         except (KeyError, TypeError, ValueError, InputError) as exc:
@@ -741,6 +799,19 @@ class HomoscedasticGP(_GPModel):
             if math.isnan(self.bound_):
                 self.bound_ = float(self._mll(xn, yn)) - n * math.log(self._y_std)
 
+    def _jet_normalised(
+        self, xn: torch.Tensor, cols: torch.Tensor
+    ) -> tuple[SEJet, SEJet | None, float | torch.Tensor]:
+        if getattr(self, "_jet_chol", None) is not self._chol:
+            self._jet_inv = torch.cholesky_inverse(self._chol)  # (K_f + σ²I)^{-1}, cached
+            self._jet_chol = self._chol
+        kern = self.gp.covar_module
+        k = dense_kernel(kern, xn, self._xn)
+        ls = kern.base_kernel.lengthscale.detach().reshape(-1)[cols]
+        f = se_jet(k, xn[:, cols], self._xn[:, cols], ls, self._alpha, self._signal_var,
+                   self._jet_inv)
+        return f, None, self._log_noise
+
     def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
         k_star = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)
         a = k_star @ self._alpha
@@ -922,6 +993,25 @@ class VHGPR(_GPModel):
             self._noise_signal_var = self.likelihood.noise_kernel.outputscale.detach().reshape(())
             self._terms = terms
             self.bound_ = float(terms.bound) - n * math.log(self._y_std)
+
+    def _jet_normalised(
+        self, xn: torch.Tensor, cols: torch.Tensor
+    ) -> tuple[SEJet, SEJet | None, float | torch.Tensor]:
+        if getattr(self, "_jet_chol", None) is not self._chol_f:
+            # (K_f + R)^{-1} and (K_g + Λ^{-1})^{-1} = Λ^½ B^{-1} Λ^½, cached per fitted model
+            self._jet_inv_f = torch.cholesky_inverse(self._chol_f)
+            lam = self._sqrt_lam
+            self._jet_inv_g = lam[:, None] * torch.cholesky_inverse(self._chol_b) * lam[None, :]
+            self._jet_chol = self._chol_f
+        kf, kg = self.gp.covar_module, self.likelihood.noise_kernel
+        xc, Xc = xn[:, cols], self._xn[:, cols]
+        k_f = dense_kernel(kf, xn, self._xn)
+        k_g = dense_kernel(kg, xn, self._xn)
+        f = se_jet(k_f, xc, Xc, kf.base_kernel.lengthscale.detach().reshape(-1)[cols],
+                   self._alpha, self._signal_var, self._jet_inv_f)
+        g = se_jet(k_g, xc, Xc, kg.base_kernel.lengthscale.detach().reshape(-1)[cols],
+                   self._beta, self._noise_signal_var, self._jet_inv_g)
+        return f, g, self._mu0
 
     def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
         k_f = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)

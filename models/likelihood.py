@@ -31,11 +31,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import gpytorch
+import numpy as np
 import torch
 from gpytorch.constraints import Positive
 from gpytorch.kernels import RBFKernel, ScaleKernel
 
-from bucketfill.core.errors import ModelFitError
+from bucketfill.core.errors import InputError, ModelFitError
 
 from .settings import NumericalSettings
 
@@ -370,3 +371,128 @@ class VHGPRMarginalLogLikelihood(gpytorch.mlls.MarginalLogLikelihood):
 
     def forward(self, x: torch.Tensor, y: torch.Tensor, **kwargs: Any) -> torch.Tensor:
         return self.terms(x, y).bound
+
+
+# --------------------------------------------------------------------------- chained likelihood
+
+
+def se_kernel_matrix(x1: torch.Tensor, x2: torch.Tensor, lengthscale: torch.Tensor,
+                     outputscale: torch.Tensor) -> torch.Tensor:
+    """σ0² exp(−½ Σ_k (x1_ik − x2_jk)² / l_k²) (n1, n2) for x1 (n1, d), x2 (n2, d), lengthscale
+    (1, d) and outputscale () given as tensors (the fused kernel of :func:`dense_kernel`,
+    differentiable in all four)."""
+    out: torch.Tensor = _ARDSquaredExponential.apply(x1, x2, lengthscale, outputscale)
+    return out
+
+
+class HeteroscedasticGaussianLikelihood(gpytorch.likelihoods.Likelihood):
+    """p(y | f, g) = N(y | f, exp(g)): a likelihood over two latent functions (chained GP).
+
+    The latent values come in the last dimension, ``[..., 0]`` = f (the mean of y) and
+    ``[..., 1]`` = g (the log noise variance), as a two-task
+    :class:`~gpytorch.distributions.MultitaskMultivariateNormal` (n, 2) from a model such as
+    :class:`bucketfill.models.sparse.ChainedSVGP`, whose f and g are independent under q. Use
+    it the GPyTorch way: ``likelihood(model(x))`` is the predictive distribution of y (the
+    Gauss–Hermite mixture below), ``likelihood(samples)`` the conditional N(f, exp(g)), and
+    ``gpytorch.mlls.VariationalELBO(likelihood, model, num_data)`` trains the model.
+
+    - :meth:`forward` ``(function_samples (..., n, 2))`` -> ``Normal(f, exp(g / 2))``.
+    - :meth:`expected_log_prob`: E_q[log N(y | f, e^g)] per point (..., n). The expectation
+      over f is closed form, −½ log 2π − ½ g − ½ ((y − m_f)² + v_f) e^{−g}; the one over
+      g ~ N(m_g, v_g) is a Gauss–Hermite rule of ``quadrature_nodes`` nodes.
+    - :meth:`marginal`: p(y) = ∫ N(y | m_f, v_f + e^g) N(g | m_g, v_g) dg by the same rule: a
+      mixture of ``quadrature_nodes`` normals (``torch.distributions.MixtureSameFamily``) whose
+      ``log_prob`` is the Gauss–Hermite predictive density, ``mean`` m_f and ``variance``
+      v_f + Σ_j w_j e^{g_j} (≈ v_f + exp(m_g + v_g/2), METHOD [3.14]).
+    - :meth:`log_marginal`: log p(y) per point (for ``gpytorch.mlls.PredictiveLogLikelihood``).
+
+    Units are whatever the model's are (the sparse model works in normalised units).
+    """
+
+    def __init__(self, quadrature_nodes: int = 20) -> None:
+        super().__init__()
+        if isinstance(quadrature_nodes, bool) or not isinstance(quadrature_nodes, int) \
+                or quadrature_nodes < 2:
+            raise InputError(f"quadrature_nodes must be an integer >= 2, got "
+                             f"{quadrature_nodes!r}", field="quadrature_nodes")
+        self.quadrature_nodes = quadrature_nodes
+        nodes, weights = np.polynomial.hermite.hermgauss(quadrature_nodes)
+        # g_j = m_g + √2 s_g t_j with weights w_j / √π (sum to one)
+        self.register_buffer("gh_nodes", torch.from_numpy(math.sqrt(2.0) * nodes),
+                             persistent=False)
+        self.register_buffer("gh_log_weights",
+                             torch.from_numpy(np.log(weights) - 0.5 * math.log(math.pi)),
+                             persistent=False)
+
+    # ---- the latent moments
+
+    @staticmethod
+    def _check_latent(values: torch.Tensor, what: str) -> None:
+        if values.ndim < 2 or values.shape[-1] != 2:
+            raise InputError(
+                f"{what} must end in a dimension of 2 (f and g), got shape "
+                f"{tuple(values.shape)}: this likelihood needs a two-latent model (e.g. "
+                "ChainedSVGP)", field="function_dist")
+
+    def _moments(self, function_dist: Any) -> tuple[torch.Tensor, ...]:
+        """(m_f, v_f, m_g, v_g), each (..., n), of a two-task distribution (..., n, 2)."""
+        if not isinstance(function_dist, gpytorch.distributions.MultivariateNormal):
+            raise InputError(f"function_dist must be a MultitaskMultivariateNormal, got "
+                             f"{type(function_dist).__name__}", field="function_dist")
+        mean = function_dist.mean
+        self._check_latent(mean, "function_dist's mean")
+        var = function_dist.variance.clamp_min(0.0)
+        return mean[..., 0], var[..., 0], mean[..., 1], var[..., 1]
+
+    def _check_observations(self, observations: torch.Tensor, like: torch.Tensor) -> None:
+        if not isinstance(observations, torch.Tensor):
+            raise InputError(f"observations must be a torch.Tensor, got "
+                             f"{type(observations).__name__}", field="observations")
+        try:
+            torch.broadcast_shapes(observations.shape, like.shape)
+        except RuntimeError as exc:
+            raise InputError(f"observations have shape {tuple(observations.shape)}, the latent "
+                             f"values {tuple(like.shape)} per function", field="observations"
+                             ) from exc
+
+    def _g_nodes(self, m_g: torch.Tensor, v_g: torch.Tensor) -> torch.Tensor:
+        """Gauss–Hermite nodes of g (..., n, J)."""
+        nodes = self.gh_nodes.to(m_g)
+        return m_g[..., None] + v_g.sqrt()[..., None] * nodes
+
+    # ---- GPyTorch's likelihood interface
+
+    def forward(self, function_samples: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
+        """The conditional N(y | f, exp(g)) of latent samples (..., n, 2)."""
+        self._check_latent(function_samples, "function_samples")
+        f, g = function_samples[..., 0], function_samples[..., 1]
+        return torch.distributions.Normal(f, torch.exp(0.5 * g))
+
+    def expected_log_prob(self, observations: torch.Tensor, function_dist: Any,
+                          *args: Any, **kwargs: Any) -> torch.Tensor:
+        """E_q[log N(y | f, e^g)] (..., n): closed form over f, Gauss–Hermite over g."""
+        m_f, v_f, m_g, v_g = self._moments(function_dist)
+        self._check_observations(observations, m_f)
+        g = self._g_nodes(m_g, v_g)  # (..., n, J)
+        sq = ((observations - m_f).pow(2) + v_f)[..., None]
+        log_n = -0.5 * (LOG_2PI + g + sq * torch.exp(-g))
+        return (log_n * torch.exp(self.gh_log_weights.to(m_f))).sum(-1)
+
+    def marginal(self, function_dist: Any, *args: Any, **kwargs: Any) -> Any:
+        """The predictive distribution of y: a Gauss–Hermite mixture of normals (..., n)."""
+        m_f, v_f, m_g, v_g = self._moments(function_dist)
+        g = self._g_nodes(m_g, v_g)
+        scale = (v_f[..., None] + torch.exp(g)).sqrt()
+        logits = self.gh_log_weights.to(m_f).expand(scale.shape)
+        return torch.distributions.MixtureSameFamily(
+            torch.distributions.Categorical(logits=logits),
+            torch.distributions.Normal(m_f[..., None].expand(scale.shape), scale),
+        )
+
+    def log_marginal(self, observations: torch.Tensor, function_dist: Any,
+                     *args: Any, **kwargs: Any) -> torch.Tensor:
+        """log p(y) (..., n) by the Gauss–Hermite rule of :meth:`marginal`."""
+        dist = self.marginal(function_dist)
+        self._check_observations(observations, dist.mean)
+        out: torch.Tensor = dist.log_prob(observations)
+        return out
