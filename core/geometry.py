@@ -50,12 +50,19 @@ def parabola_coefficients(u1: float, u3: float) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class ScoopTrajectory:
-    """A sampled scoop: phase ``t`` (n,), centre ``x``, ``z`` (n,) in metres, ``theta`` (n,) rad."""
+    """A sampled scoop: phase ``t`` (n,), centre ``x``, ``z`` (n,) in metres, ``theta`` (n,) rad.
+
+    ``action``: the scoop action u (3,) (m) the samples were drawn from, when the sender states
+    it (the exploration trial does): a simulated arm then runs exactly that action, after
+    checking that it gives these samples, instead of fitting it back from them (the fit's
+    round-off is ~1e-17 m). A real arm follows the samples and ignores it.
+    """
 
     t: np.ndarray
     x: np.ndarray
     z: np.ndarray
     theta: np.ndarray
+    action: np.ndarray | None = None
 
 
 def scoop_trajectory(

@@ -1,70 +1,44 @@
 """Training-data collection in the simulated world, and the heteroscedasticity study.
 
-A trial (as in the seed's data collection, uniform random actions): a fresh world, tare the
-wrist sensor with the empty bucket in the air, penetrate to a random depth, drag a random number
-of steps of ``drag_step`` (a depth map after penetration and after every step, through
-``core.perception``), scoop with a random action from the box, weigh with the F/T sensor.
-Trial ``i`` of a collection seeded ``S`` is fully determined by ``trial_seed(S, i)``.
+A trial is the random-exploration trial of :mod:`bucketfill.core.exploration` (its seeding,
+depth-range, stratification and weighing rules live there, shared with ``bucketfill-edge
+collect``), run on the simulated rig's backends (:mod:`bucketfill.sim.devices`): a fresh world per
+trial, tare the wrist sensor with the empty bucket in the air, penetrate, drag, a depth map after
+penetration and after every step, scoop with a random action from the box, weigh once. Trial
+``i`` of a collection seeded ``S`` is fully determined by ``trial_seed(S, i)``.
 """
 
 from __future__ import annotations
 
 import itertools
-import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeAlias
 
 import numpy as np
 from scipy import stats
 
 from bucketfill.core.errors import InputError
+from bucketfill.core.exploration import ExplorationSettings, plan_exploration, run_exploration
 from bucketfill.core.geometry import DepthMapSpec
 from bucketfill.core.perception import depth_map
-from bucketfill.core.trials import TrialRecord, TrialWriter, make_manifest, trial_seed
+from bucketfill.core.trials import TrialRecord, TrialWriter, trial_seed
+from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot, SimSettings
 from bucketfill.sim.params import WorldParams
 from bucketfill.sim.world import World
 
+#: How random trials are drawn (:class:`bucketfill.core.exploration.ExplorationSettings`).
+CollectSettings: TypeAlias = ExplorationSettings
 
-@dataclass(frozen=True)
-class CollectSettings:
-    """How random trials are drawn.
-
-    - ``depth_range``: uniform penetration depth (m).
-    - ``min_steps``, ``max_steps``: uniform number of drag steps (``max_steps=None``: as many as
-      the stroke allows).
-    - ``spec``: the depth-map grid.
-    """
-
-    depth_range: tuple[float, float] = (0.005, 0.05)
-    min_steps: int = 0
-    max_steps: int | None = None
-    spec: DepthMapSpec = field(default_factory=DepthMapSpec)
-    depth_bins: int = 5
-    """Stratification (0: none, depth and steps drawn independently): the depth range is cut
-    into ``depth_bins`` equal bins and every block of ``depth_bins × (number of step counts)``
-    consecutive trials visits each (depth bin, step count) cell once, in a seeded order, the
-    depth uniform within its bin. Early-drag states, the ones a controller scoops from at low
-    targets, are then as well covered as late ones in every data set, not only on average."""
-
-
-def _stratum(trial_id: int, seed: int, n_bins: int, n_steps: int) -> tuple[int, int]:
-    """(depth bin, step offset) of trial ``trial_id`` of a stratified collection seeded ``seed``:
-    block ``trial_id // cells`` is a seeded permutation of the ``cells = n_bins * n_steps``
-    cells."""
-    cells = n_bins * n_steps
-    block, pos = divmod(trial_id, cells)
-    order = np.random.default_rng(np.random.SeedSequence([seed, block, 0x57A7])).permutation(
-        cells)
-    cell = int(order[pos])
-    return cell // n_steps, cell % n_steps
+#: Tared force readings per weighing of a simulated collection (one, as the data sets have
+#: always been weighed; the dig loop's simulated arm averages ``SimSettings.weigh_samples``).
+WEIGH_READINGS = 1
 
 
 def manifest_for(params: WorldParams, spec: DepthMapSpec, seed: int | None) -> dict[str, object]:
-    """The data-set manifest of a simulated collection."""
-    return make_manifest(world=params.to_dict(), scoop_box=params.scoop_box_array,
-                         drag_step=params.drag_step, depth_map=spec.to_dict(),
-                         bucket=params.bucket.to_dict(), seed=seed)
+    """The data-set manifest of a simulated collection (the rig's, :meth:`RigSpec.manifest`)."""
+    return params.rig_spec(spec).manifest(seed)
 
 
 def observe(world: World, spec: DepthMapSpec) -> np.ndarray:
@@ -79,41 +53,40 @@ def weigh(world: World, readings: int = 1) -> float:
     return float(-fz / p.force.gravity / (p.density * p.struck_capacity))
 
 
+class _SimCollector:
+    """The simulated rig's devices, connected, reset per trial (one world at a time)."""
+
+    def __init__(self, params: WorldParams, settings: ExplorationSettings) -> None:
+        self.params = params
+        self.settings = settings
+        self.rig_spec = params.rig_spec(settings.spec)
+        settings.check(self.rig_spec)
+        self.sim = SimRig(seed=0, params=params)
+        self.robot = SimRobot(rig=self.sim, settings=SimSettings(weigh_samples=WEIGH_READINGS))
+        self.camera = SimDepthCamera(rig=self.sim)
+        self.robot.connect()
+        self.camera.connect()
+
+    def trial(self, trial_id: int, seed: int, collection_seed: int | None) -> TrialRecord:
+        plan = plan_exploration(trial_id, collection_seed, self.rig_spec, self.settings,
+                                seed=seed)
+        self.sim.reset(plan.world_seed)
+        rec = run_exploration(self.robot, self.camera, self.rig_spec, plan,
+                              spec=self.settings.spec)
+        world = self.sim.world
+        rec.meta = {"true_fill_factor": world.fill_factor(), "soil_mass_kg": world.soil_mass(),
+                    "source": "sim"}
+        return rec
+
+
 def run_trial(trial_id: int, seed: int, params: WorldParams,
               settings: CollectSettings | None = None,
               collection_seed: int | None = None) -> TrialRecord:
     """One random trial (see the module docstring) as a TrialRecord. With
     ``settings.depth_bins`` > 0 and ``collection_seed`` given, its depth bin and step count
     come from the collection's stratification (:class:`CollectSettings`)."""
-    s = settings or CollectSettings()
-    act, wseed = np.random.SeedSequence(seed).spawn(2)
-    rng = np.random.default_rng(act)
-    world = World(seed=int(wseed.generate_state(1, np.uint32)[0]), params=params)
-    n_max = math.floor(params.stroke / params.drag_step + 1e-9)
-    hi = n_max if s.max_steps is None else min(n_max, s.max_steps)
-    steps = int(rng.integers(s.min_steps, hi + 1))
-    depth = float(rng.uniform(*s.depth_range))
-    if s.depth_bins > 0 and collection_seed is not None:
-        b, offset = _stratum(trial_id, collection_seed, s.depth_bins, hi - s.min_steps + 1)
-        steps = s.min_steps + offset
-        lo, width = s.depth_range[0], (s.depth_range[1] - s.depth_range[0]) / s.depth_bins
-        depth = float(lo + width * (b + rng.uniform()))
-    box = params.scoop_box_array
-    u = rng.uniform(box[:, 0], box[:, 1])
-    world.tare()
-    world.penetrate(depth)
-    maps = [observe(world, s.spec)]
-    for _ in range(steps):
-        world.drag(params.drag_step)
-        maps.append(observe(world, s.spec))
-    world.scoop(u, settle=False)
-    measured = weigh(world)
-    return TrialRecord(
-        trial_id=trial_id, seed=seed, drag_depth=depth,
-        drag_lengths=np.full(steps, params.drag_step), maps=np.array(maps), u=u,
-        fill_factor=measured,
-        meta={"true_fill_factor": world.fill_factor(), "soil_mass_kg": world.soil_mass(),
-              "source": "sim"})
+    return _SimCollector(params, settings or CollectSettings()).trial(trial_id, seed,
+                                                                     collection_seed)
 
 
 @dataclass
@@ -139,7 +112,8 @@ def collect(out: str | Path, trials: int, seed: int, params: WorldParams | None 
         raise InputError(f"seed must be a non-negative integer, got {seed!r}", field="seed")
     p = params or WorldParams()
     s = settings or CollectSettings()
-    writer = TrialWriter(out, manifest_for(p, s.spec, seed))
+    sim = _SimCollector(p, s)
+    writer = TrialWriter(out, sim.rig_spec.manifest(seed))
     done = writer.completed_ids()
     todo = [i for i in range(trials) if i not in done]
     bar = None
@@ -149,7 +123,7 @@ def collect(out: str | Path, trials: int, seed: int, params: WorldParams | None 
         bar = tqdm(total=trials, initial=trials - len(todo), unit="trial", desc="collect")
     try:
         for i in todo:
-            writer.append(run_trial(i, trial_seed(seed, i), p, s, collection_seed=seed))
+            writer.append(sim.trial(i, trial_seed(seed, i), collection_seed=seed))
             if bar is not None:
                 bar.update(1)
             if on_trial is not None:

@@ -59,7 +59,12 @@ from bucketfill.core.devices import (
     register_robot,
 )
 from bucketfill.core.errors import DeviceError, InputError, WorldError
-from bucketfill.core.geometry import BucketGeometry, BucketPose, ScoopTrajectory
+from bucketfill.core.geometry import (
+    BucketGeometry,
+    BucketPose,
+    ScoopTrajectory,
+    scoop_trajectory,
+)
 from bucketfill.core.rig import RigSpec
 from bucketfill.sim.params import WorldParams
 from bucketfill.sim.world import World
@@ -306,6 +311,10 @@ class SimRobot(Robot):
         if abs(th[-1] - theta_end) > s.path_tolerance:
             raise InputError(f"sim: the scoop must end at theta_end={theta_end} rad, got "
                              f"{th[-1]:.6g}", field="trajectory")
+        box = self.rig.params.scoop_box_array
+        stated = self._stated_action(trajectory, theta_end)
+        if stated is not None:
+            return stated
         lin = np.max(np.abs(th - (th[0] + (th[-1] - th[0]) * t)))
         u2 = float(x[-1] - x[0])
         xlin = np.max(np.abs(x - (x[0] + u2 * t)))
@@ -317,9 +326,34 @@ class SimRobot(Robot):
                              "velocity", field="trajectory")
         u1 = float(b * b / (4.0 * a)) if a > 0 and b < 0 else 0.0
         u = np.array([u1, u2, float(a + b)])
-        box = self.rig.params.scoop_box_array
         near = (u >= box[:, 0] - s.box_tolerance) & (u <= box[:, 1] + s.box_tolerance)
         if not np.all(near):
+            raise InputError(f"sim: scoop action {u.tolist()} is outside the box "
+                             f"{box.tolist()}", field="trajectory")
+        return np.clip(u, box[:, 0], box[:, 1])
+
+    def _stated_action(self, trajectory: ScoopTrajectory, theta_end: float) -> np.ndarray | None:
+        """The action the trajectory states, when its samples are exactly that action's parabola
+        from their first sample (then it is run as stated, without the fit's round-off); None
+        otherwise. An action outside the scoop box is refused like a fitted one."""
+        if trajectory.action is None:
+            return None
+        u = np.asarray(trajectory.action, dtype=float)
+        if u.shape != (3,) or not np.all(np.isfinite(u)):
+            return None
+        x, z, th = (np.asarray(a, dtype=float) for a in
+                    (trajectory.x, trajectory.z, trajectory.theta))
+        try:
+            again = scoop_trajectory(u, (float(x[0]), float(z[0])), float(th[0]), theta_end,
+                                     n=len(x))
+        except InputError:
+            return None
+        if not all(np.array_equal(a, b) for a, b in ((again.t, trajectory.t), (again.x, x),
+                                                     (again.z, z), (again.theta, th))):
+            return None
+        box = self.rig.params.scoop_box_array
+        if np.any(u < box[:, 0] - self.settings.box_tolerance) or \
+                np.any(u > box[:, 1] + self.settings.box_tolerance):
             raise InputError(f"sim: scoop action {u.tolist()} is outside the box "
                              f"{box.tolist()}", field="trajectory")
         return np.clip(u, box[:, 0], box[:, 1])

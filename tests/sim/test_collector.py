@@ -87,3 +87,30 @@ def test_stratified_collection_visits_every_depth_bin_and_step_count_once_per_bl
         assert sorted(block) == [(b, k) for b in (0, 1) for k in (0, 1, 2)]
     assert all(0.01 <= r.drag_depth <= 0.03 for r in recs)
     assert cells[:6] != cells[6:]  # each block in its own seeded order
+
+
+def test_a_seeded_collection_gives_exactly_the_pinned_trials(tmp_path):
+    # trial seed, depth (m), drag steps, scoop action (m), weighed and true fill, sum of the
+    # depth maps (m) of trials 0..2 of a collection seeded 11: the values the collection gave
+    # before it ran through the exploration trial of bucketfill.core.exploration
+    pinned = [
+        (4136876978894435649, 0.025691262373680197, 0,
+         [0.005800469277370393, 0.05977285504715606, 0.04752315610164813],
+         0.3937524746470669, 0.4036515122737241, -6.572859503743752),
+        (1272314845828062425, 0.006244719444248749, 0,
+         [0.014532367760006095, 0.032982572209223904, 0.0014900833216787257],
+         0.25897897068890424, 0.2591182148816884, -24.3879961704009),
+        (1334171594198643077, 0.030142421621690625, 2,
+         [0.00017730176746455384, 0.03972419983070184, 0.013251784662370857],
+         0.5952461833145568, 0.5861735539002974, -2.6426480593545882),
+    ]
+    collect(tmp_path, 3, seed=11, settings=CollectSettings(max_steps=2), progress=False)
+    recs = list(TrialDataset(tmp_path))
+    assert [r.trial_id for r in recs] == [0, 1, 2]
+    for rec, (seed, depth, steps, u, fill, true_fill, map_sum) in zip(recs, pinned, strict=True):
+        assert rec.seed == seed
+        assert rec.drag_depth == depth and rec.n_steps == steps
+        assert rec.u.tolist() == u
+        assert rec.fill_factor == fill and rec.meta["true_fill_factor"] == true_fill
+        assert float(rec.maps.sum()) == pytest.approx(map_sum, rel=1e-12)
+        np.testing.assert_array_equal(rec.drag_lengths, np.full(steps, 0.03))

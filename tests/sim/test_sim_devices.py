@@ -198,3 +198,24 @@ def test_bad_rig_argument_raises_input_error() -> None:
         make_robot("sim", rig="not a rig")
     with pytest.raises(InputError, match="seed"):
         SimRig(seed=-1)
+
+
+def test_a_stated_action_is_run_exactly_and_a_false_one_is_fitted_from_the_samples(
+        devices) -> None:
+    import dataclasses
+
+    _, robot = devices
+    robot.tare()
+    robot.penetrate(0.02)
+    u = np.array([0.0123, 0.0456, 0.0234])
+    traj = _scoop(robot, u)
+    fitted = robot.scoop_action(traj)
+    assert not np.array_equal(fitted, u)  # the fit's round-off
+    np.testing.assert_allclose(fitted, u, atol=1e-12)
+    assert robot.scoop_action(dataclasses.replace(traj, action=u.copy())).tolist() == u.tolist()
+    other = dataclasses.replace(traj, action=u + np.array([0.001, 0.0, 0.0]))  # not these samples
+    np.testing.assert_array_equal(robot.scoop_action(other), fitted)
+    outside = dataclasses.replace(_scoop(robot, np.array([0.0, 0.07, 0.0])),
+                                  action=np.array([0.0, 0.07, 0.0]))
+    with pytest.raises(InputError, match="outside the box"):
+        robot.scoop_action(outside)
