@@ -1,262 +1,426 @@
-"""Benchmark of the model service over real HTTP.
+"""Benchmark of the model service: the full-stroke decision, in process and over real HTTP.
 
-``bucketfill serve`` runs under uvicorn on loopback (a subprocess); a separate load process
-sends requests at concurrency 1 and 8 (threads with keep-alive httpx clients) and reports p50 /
-p99 latency and throughput of predict, optimise-scoop and decide-transition. The same calls are
-timed in-process on the same bundle set, so the HTTP overhead (median over HTTP at concurrency 1
-minus median in-process) is measured in the same run.
+The decision the excavator asks for at the start of a drag: ``/v1/decide-transition`` with
+``remaining_stroke`` 0.36 m (12 drag options of 0.03 m), the default samples (no ``samples``
+field) and target fill 0.65, on a bundle set trained by ``bucketfill train`` at its defaults
+(fill n = 250, soil n = 1000 per component) from 400 simulator trials (``bucketfill sim
+collect``). The soil states cycle through ``STATES`` rows of the fill model's training data
+(with their arm state), the same ones in process and over HTTP.
 
-Goals (2 cores): predict p99 ≤ 10 ms at concurrency 1; decide-transition p99 ≤ 100 ms;
-HTTP overhead ≤ 2 ms at the median.
+For every decision path the service can be set to (``BUCKETFILL_DECISION_SAMPLER``: each value
+of ``ControlSettings.sampler``; the method's importance sampling is the current exact path)
+the benchmark, in the same run:
 
-    python benchmarks/bench_service.py [--model-dir DIR] [--requests N]
+- times ``ControllerBundle.decide_transition`` in this process (one torch thread);
+- starts ``bucketfill serve`` (real uvicorn, the way users start it) on a free loopback port
+  with that path and its default settings otherwise, and times the same requests from a
+  separate load process at concurrency 1, 4 and 8 (threads, one keep-alive connection each):
+  p50 / p95 / p99 latency, decisions per second, errors (any answer but 200, by code);
+- counts on the ``STATES`` soil states how often the path decides as the exact path does.
 
-Without ``--model-dir`` a small bundle set is trained first on simulator trials (as the tests do).
+Ratios are against the exact path measured in the same run. The OpenAPI example request
+(remaining stroke 0.06 m, samples 16) is an extra row at concurrency 1.
+
+Goals (issue 12, 2 cores): full stroke over HTTP p99 <= 33 ms at concurrency 1 (a camera
+frame); at concurrency 8 >= 30 decisions/s, p99 <= 300 ms, no errors.
+
+    python benchmarks/bench_service.py [--model-dir DIR] [--requests N] [--max-seconds S]
+                                       [--samplers importance,quadrature]
+
+Without ``--model-dir`` the bundle set is built once (collect + train, a few minutes on 2
+cores) and cached under ``$BUCKETFILL_BENCH_CACHE`` (default ``~/.cache/bucketfill-bench``);
+``--fresh`` rebuilds it (do so after a change to training or the simulator).
 """
 
 from __future__ import annotations
 
 import argparse
+import http.client
 import json
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
+import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-GOAL_PREDICT_P99_MS = 10.0
-GOAL_DECIDE_P99_MS = 100.0
-GOAL_OVERHEAD_MS = 2.0
-CONCURRENCY = (1, 8)
+REPO = Path(__file__).resolve().parent.parent
+FULL_STROKE_M = 0.36
+TARGET_FILL = 0.65
+STATES = 16
+CONCURRENCY = (1, 4, 8)
+N_TRIALS = 400  # the demo's and the closed-loop study's training set
+GOAL_C1_P99_MS = 33.0
+GOAL_C8_RATE = 30.0
+GOAL_C8_P99_MS = 300.0
 
 
-# --------------------------------------------------------------------------- set-up
-def build_bundle_root(base: Path, n_trials: int = 60, seed: int = 0) -> Path:
-    """Collect simulator trials and train a small bundle set under ``base``; return its root."""
-    from bucketfill.models.training import TrainConfig, train_bundle_set
-    from bucketfill.sim.collector import collect
-
-    data = base / "trials"
-    collect(data, trials=n_trials, seed=seed, progress=False)
+# --------------------------------------------------------------------------- the bundle set
+def default_bundle_root(fresh: bool = False) -> Path:
+    """The benchmark's bundle root: 400 simulator trials (seed 0) and ``bucketfill train`` at
+    its defaults, built with the commands users run and cached (see the module docstring; a
+    cached set that no longer loads is rebuilt)."""
+    cache = Path(os.environ.get("BUCKETFILL_BENCH_CACHE",
+                                Path.home() / ".cache" / "bucketfill-bench"))
+    base = cache / f"trials{N_TRIALS}-seed0-train-defaults"
     root = base / "bundles"
-    train_bundle_set(
-        data, root, name="bench", version="v1", config=TrainConfig(fill_points=150, soil_points=300)
-    )
+    if fresh and base.exists():
+        shutil.rmtree(base)
+    if root.is_dir() and any(root.glob("*/*/manifest.json")):
+        try:
+            created = load_first_bundle(root).manifest.get("created_at")
+            print(f"bundle set: {root} (cached, created {created}; --fresh rebuilds it)")
+            return root
+        except Exception as exc:  # any failure to load means: build it again
+            print(f"cached bundle set {root} does not load ({exc}); building it again")
+    base.mkdir(parents=True, exist_ok=True)
+    if root.exists():
+        shutil.rmtree(root)
+    cli = [sys.executable, "-m", "bucketfill.cli"]
+    t0 = time.perf_counter()
+    if not (base / "trials").exists():
+        subprocess.run([*cli, "sim", "collect", "--trials", str(N_TRIALS), "--seed", "0",
+                        "--out", str(base / "trials"), "--no-progress"], check=True)
+    subprocess.run([*cli, "train", "--data", str(base / "trials"), "--out", str(root),
+                    "--name", "bench"], check=True)
+    print(f"bundle set: {root} (collected and trained in {time.perf_counter() - t0:.0f} s)")
     return root
 
 
-def _free_port() -> int:
+def load_first_bundle(model_dir: Path, settings: Any = None) -> Any:
+    """The active (newest) version of the first bundle set under ``model_dir``."""
+    from bucketfill.models.bundleset import ControllerBundle, find_bundle_sets
+
+    sets = find_bundle_sets(model_dir)
+    if not sets:
+        raise SystemExit(f"no bundle sets under {model_dir}")
+    return ControllerBundle.load(sets[sorted(sets)[0]][-1], settings=settings)
+
+
+def decision_bodies(bundle: Any, n: int = STATES, stroke: float = FULL_STROKE_M
+                    ) -> list[dict[str, Any]]:
+    """``n`` full-stroke request bodies: soil state (and arm state) of evenly spaced rows of the
+    fill model's training data, target 0.65, no ``samples`` (the default)."""
+    X = np.asarray(bundle.fill_model.train_X, dtype=float)
+    n_s = len(bundle.soil_names)
+    rows = np.linspace(0, len(X) - 1, n).round().astype(int)
+    bodies = []
+    for r in rows:
+        body: dict[str, Any] = {"soil_state": [float(v) for v in X[r, :n_s]],
+                                "target_fill": TARGET_FILL, "remaining_stroke": stroke}
+        if bundle.needs_proprio:
+            body["penetration_depth"] = float(X[r, n_s])
+            body["dragged_length"] = float(X[r, n_s + 1])
+        bodies.append(body)
+    return bodies
+
+
+def decide_in_process(bundle: Any, body: dict[str, Any]) -> Any:
+    """The bundle call the service makes for ``body``."""
+    arm = ({"depth": body["penetration_depth"], "dragged": body["dragged_length"]}
+           if "penetration_depth" in body else {})
+    return bundle.decide_transition(np.asarray(body["soil_state"])[None], body["target_fill"],
+                                    body["remaining_stroke"], k=body.get("samples"), **arm)
+
+
+def samplers() -> list[str]:
+    """Every value of ``ControlSettings.sampler`` (the decision paths the service offers)."""
+    from bucketfill.models.control import ControlSettings
+
+    return list(typing.get_args(typing.get_type_hints(ControlSettings)["sampler"]))
+
+
+# --------------------------------------------------------------------------- the server
+def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
 
 
-def start_server(model_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
-    """Start ``bucketfill serve`` on a free loopback port and wait until it is ready."""
-    import httpx
-
-    port = _free_port()
-    env = {**os.environ, "BUCKETFILL_TORCH_THREADS": "1"}
+def start_server(model_dir: Path, env: dict[str, str] | None = None,
+                 timeout_s: float = 180.0) -> tuple[subprocess.Popen[bytes], str]:
+    """Start ``bucketfill serve`` on a free loopback port (its settings from ``env``, the
+    ``BUCKETFILL_*`` variables) and wait until it is ready; return (process, base URL)."""
+    port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "bucketfill.cli", "serve", "--model-dir", str(model_dir),
          "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        env=env,
+        env={**os.environ, **(env or {})},
     )
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"bucketfill serve exited with {proc.returncode}")
         try:
-            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+            if request(url, "GET", "/readyz", timeout=2)[0] == 200:
                 return proc, url
-        except httpx.HTTPError:
+        except OSError:
             pass
         time.sleep(0.2)
     proc.kill()
-    raise RuntimeError("bucketfill serve did not become ready")
+    raise RuntimeError(f"bucketfill serve was not ready within {timeout_s:g} s")
 
 
-# --------------------------------------------------------------------------- load process
-def _load(url: str, path: str, body: dict[str, Any], n: int, concurrency: int, out: Any) -> None:
-    """Send ``n`` requests from ``concurrency`` threads; put (latencies s, wall s, errors)."""
-    import httpx
+def stop_server(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
-    per_thread = [n // concurrency + (1 if i < n % concurrency else 0) for i in range(concurrency)]
+
+def request(url: str, method: str, path: str, body: bytes | None = None,
+            timeout: float = 60.0, conn: http.client.HTTPConnection | None = None
+            ) -> tuple[int, bytes, dict[str, str]]:
+    """One request (on ``conn`` when given, kept alive); (status, body, headers)."""
+    own = conn is None
+    if conn is None:
+        host, port = url.removeprefix("http://").split(":")
+        conn = http.client.HTTPConnection(host, int(port), timeout=timeout)
+    try:
+        headers = {"content-type": "application/json"} if body is not None else {}
+        conn.request(method, path, body=body, headers=headers)
+        resp = conn.getresponse()
+        data = resp.read()
+        return resp.status, data, {k.lower(): v for k, v in resp.getheaders()}
+    finally:
+        if own:
+            conn.close()
+
+
+def error_code(status: int, data: bytes) -> str:
+    """The service's error code of an answer (or the status)."""
+    try:
+        return str(json.loads(data)["error"]["code"])
+    except (ValueError, KeyError, TypeError):
+        return str(status)
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory (MB) of process ``pid`` and its children."""
+    total = 0.0
+    pids = [pid]
+    children = Path(f"/proc/{pid}/task/{pid}/children")
+    if children.exists():
+        pids += [int(p) for p in children.read_text().split()]
+    for p in pids:
+        try:
+            status = Path(f"/proc/{p}/status").read_text()
+        except OSError:
+            continue
+        if "VmRSS:" in status:
+            total += int(status.split("VmRSS:")[1].split()[0]) / 1024
+    return total
+
+
+# --------------------------------------------------------------------------- the load process
+def _load(url: str, path: str, bodies: list[bytes], n: int, concurrency: int,
+          max_seconds: float, out: Any) -> None:
+    """Send ``n`` requests (cycling through ``bodies``) from ``concurrency`` threads, one
+    keep-alive connection each, stopping early after ``max_seconds``; put (latencies s, wall
+    s, error codes)."""
+    host, port = url.removeprefix("http://").split(":")
     latencies: list[float] = []
-    errors = [0]
+    errors: list[str] = []
     lock = threading.Lock()
-    payload = json.dumps(body).encode()
-    headers = {"content-type": "application/json"}
+    counter = iter(range(n))
+    stop_at = [0.0]
 
-    def worker(count: int) -> None:
-        with httpx.Client(base_url=url, timeout=30) as client:
-            for _ in range(3):  # warm the connection
-                client.post(path, content=payload, headers=headers)
-            barrier.wait()
-            mine = []
-            for _ in range(count):
-                t0 = time.perf_counter()
-                r = client.post(path, content=payload, headers=headers)
-                mine.append(time.perf_counter() - t0)
-                if r.status_code != 200:
-                    with lock:
-                        errors[0] += 1
+    def worker(i: int) -> None:
+        conn = http.client.HTTPConnection(host, int(port), timeout=120)
+        request(url, "POST", path, bodies[i % len(bodies)], conn=conn)  # warm the connection
+        barrier.wait()
+        while time.perf_counter() < stop_at[0]:
             with lock:
-                latencies.extend(mine)
+                j = next(counter, None)
+            if j is None:
+                break
+            t0 = time.perf_counter()
+            try:
+                status, data, _ = request(url, "POST", path, bodies[j % len(bodies)], conn=conn)
+                code = None if status == 200 else error_code(status, data)
+            except OSError as exc:
+                code = type(exc).__name__
+                conn.close()
+                conn = http.client.HTTPConnection(host, int(port), timeout=120)
+            dt = time.perf_counter() - t0
+            with lock:
+                latencies.append(dt)
+                if code is not None:
+                    errors.append(code)
+        conn.close()
 
     barrier = threading.Barrier(concurrency + 1)
-    threads = [threading.Thread(target=worker, args=(c,)) for c in per_thread]
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(concurrency)]
     for t in threads:
         t.start()
+    stop_at[0] = time.perf_counter() + max_seconds + 3600  # set properly after the warm-up
     barrier.wait()
     start = time.perf_counter()
+    stop_at[0] = start + max_seconds
     for t in threads:
         t.join()
-    out.put((latencies, time.perf_counter() - start, errors[0]))
+    out.put((latencies, time.perf_counter() - start, errors))
 
 
-def measure_http(url: str, path: str, body: dict[str, Any], n: int, concurrency: int) -> dict:
-    """Run the load in a separate process; return p50, p99 (ms), throughput (1/s), errors."""
+def measure_http(url: str, path: str, bodies: list[dict[str, Any]], n: int, concurrency: int,
+                 max_seconds: float) -> dict[str, Any]:
+    """The load from a separate process; latency percentiles (ms), decisions/s, errors."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_load, args=(url, path, body, n, concurrency, queue))
+    payloads = [json.dumps(b).encode() for b in bodies]
+    proc = ctx.Process(target=_load,
+                       args=(url, path, payloads, n, concurrency, max_seconds, queue))
     proc.start()
-    latencies, wall, errors = queue.get(timeout=600)
+    latencies, wall, errors = queue.get(timeout=max_seconds + 600)
     proc.join()
     lat = np.asarray(latencies) * 1e3
-    return {
-        "p50": float(np.percentile(lat, 50)),
-        "p99": float(np.percentile(lat, 99)),
-        "throughput": len(lat) / wall,
-        "errors": errors,
-        "n": len(lat),
-    }
+    ok = len(lat) - len(errors)
+    return {**percentiles(lat), "rate": ok / wall, "errors": errors, "n": len(lat)}
 
 
-def measure_inprocess(call: Callable[[], object], n: int) -> dict:
-    """Time ``call`` ``n`` times in this process; p50 and p99 in ms."""
-    for _ in range(3):
-        call()
+def percentiles(lat_ms: Any) -> dict[str, float]:
+    lat = np.asarray(lat_ms, dtype=float)
+    if lat.size == 0:
+        return {"p50": float("nan"), "p95": float("nan"), "p99": float("nan")}
+    return {f"p{q}": float(np.percentile(lat, q)) for q in (50, 95, 99)}
+
+
+def measure_inprocess(call: Callable[[int], object], n: int, max_seconds: float
+                      ) -> dict[str, Any]:
+    """Time ``call(i)`` for i = 0 .. n-1 in this process (stopping after ``max_seconds``)."""
+    call(0)
     lat = []
-    for _ in range(n):
+    stop = time.perf_counter() + max_seconds
+    for i in range(n):
         t0 = time.perf_counter()
-        call()
+        call(i)
         lat.append(time.perf_counter() - t0)
+        if time.perf_counter() > stop:
+            break
     arr = np.asarray(lat) * 1e3
-    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+    return {**percentiles(arr), "rate": len(arr) / (arr.sum() / 1e3), "n": len(arr),
+            "errors": []}
+
+
+def load_average() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
 
 # --------------------------------------------------------------------------- main
-def _requests(bundle: Any) -> dict[str, tuple[str, dict[str, Any], Callable[[], object], int]]:
-    X = np.asarray(bundle.fill_model.train_X, dtype=float)
-    n_s = len(bundle.soil_names)
-    s = X[len(X) // 2, :n_s]
-    u = np.clip(X[len(X) // 2, n_s:], bundle.action_bounds[:, 0], bundle.action_bounds[:, 1])
-    d = float(bundle.drag_step)
-    stroke = 8 * d
-    S, U, V = s[None], u[None], np.array([d])
-
-    def predict_call() -> object:
-        return bundle.predict_fill(S, U), bundle.predict_soil(S, V)
-
-    return {
-        "predict": (
-            "/v1/predict",
-            {"fill": [{"soil_state": s.tolist(), "action": u.tolist()}],
-             "soil": [{"soil_state": s.tolist(), "drag_length": d}]},
-            predict_call,
-            1,
-        ),
-        "optimise-scoop": (
-            "/v1/optimise-scoop",
-            {"soil_state": s.tolist(), "target_fill": 0.65},
-            lambda: bundle.optimise_scoop(S, 0.65),
-            1,
-        ),
-        "decide-transition": (
-            "/v1/decide-transition",
-            {"soil_state": s.tolist(), "target_fill": 0.65, "remaining_stroke": stroke,
-             "samples": 64},
-            lambda: bundle.decide_transition(s, 0.65, stroke, k=64),
-            8,
-        ),
-    }
+def _errors_text(errors: list[str]) -> str:
+    if not errors:
+        return "0"
+    counts: dict[str, int] = {}
+    for e in errors:
+        counts[e] = counts.get(e, 0) + 1
+    return f"{len(errors)} (" + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ")"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model-dir", type=Path, default=None)
-    parser.add_argument("--requests", type=int, default=400, help="requests per predict run")
+    parser.add_argument("--fresh", action="store_true", help="rebuild the cached bundle set")
+    parser.add_argument("--requests", type=int, default=120, help="requests per row at most")
+    parser.add_argument("--max-seconds", type=float, default=30.0,
+                        help="seconds per row at most (the row then has fewer requests)")
+    parser.add_argument("--samplers", default=None,
+                        help="comma-separated decision paths (default: every sampler)")
     args = parser.parse_args(argv)
 
     import torch
 
-    from bucketfill.models.bundleset import ControllerBundle, find_bundle_sets
+    from bucketfill.models.control import ControlSettings
 
     torch.set_num_threads(1)
-    tmp = None
-    model_dir = args.model_dir
-    if model_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="bench-service-")
-        t0 = time.perf_counter()
-        model_dir = build_bundle_root(Path(tmp.name))
-        print(f"trained a bundle set on simulator trials in {time.perf_counter() - t0:.1f} s")
-    sets = find_bundle_sets(model_dir)
-    if not sets:
-        print(f"no bundle sets under {model_dir}", file=sys.stderr)
-        return 2
-    first = sorted(sets)[0]
-    bundle = ControllerBundle.load(sets[first][-1])
-    print(f"model {bundle.name}/{bundle.version}: n_s={len(bundle.soil_names)}, "
-          f"fill points={len(bundle.fill_model.train_X)}; cores={os.cpu_count()}, torch threads=1")
-    proc, url = start_server(model_dir)
-    rows = []
-    try:
-        for name, (path, body, call, scale) in _requests(bundle).items():
-            n = max(20, args.requests // scale // (10 if name != "predict" else 1))
-            ref = measure_inprocess(call, n)
+    model_dir = args.model_dir or default_bundle_root(args.fresh)
+    paths = args.samplers.split(",") if args.samplers else samplers()
+    exact = "importance"
+    if exact not in paths:
+        paths.insert(0, exact)
+    print(f"cores={os.cpu_count()}, torch threads=1 (in process and in the server), "
+          f"load average {load_average()}")
+
+    rows: list[tuple[str, str, int, dict[str, Any]]] = []
+    decisions: dict[str, list[str]] = {}
+    for sampler in paths:
+        bundle = load_first_bundle(model_dir, ControlSettings(sampler=sampler))  # type: ignore[arg-type]
+        bodies = decision_bodies(bundle)
+        if sampler == paths[0]:
+            print(f"model {bundle.name}/{bundle.version}: fill n={len(bundle.fill_model.train_X)}"
+                  f", soil n={[len(m.train_X) for m in bundle.soil_models]}, "
+                  f"fill inputs {bundle.manifest.get('fill_inputs', 'seed')}; full stroke "
+                  f"{FULL_STROKE_M} m = {round(FULL_STROKE_M / bundle.drag_step)} drag "
+                  f"options, default samples {bundle.settings.samples}")
+        decisions[sampler] = [decide_in_process(bundle, b).decision for b in bodies]
+
+        def call(i: int, bundle: Any = bundle, bodies: list[dict[str, Any]] = bodies) -> object:
+            return decide_in_process(bundle, bodies[i % len(bodies)])
+
+        rows.append((sampler, "in process", 1,
+                     measure_inprocess(call, args.requests, args.max_seconds)))
+        proc, url = start_server(model_dir, {"BUCKETFILL_DECISION_SAMPLER": sampler,
+                                             "BUCKETFILL_TORCH_THREADS": "1"})
+        try:
             for c in CONCURRENCY:
-                http = measure_http(url, path, body, max(n, 2 * c), c)
-                rows.append((name, c, http, ref))
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=30)
-        if tmp is not None:
-            tmp.cleanup()
+                http_row = measure_http(url, "/v1/decide-transition", bodies, args.requests, c,
+                                        args.max_seconds)
+                rows.append((sampler, "HTTP", c, http_row))
+            if sampler == exact:
+                _, data, _ = request(url, "GET", "/openapi.json")
+                doc = json.loads(data)
+                example = (doc["paths"]["/v1/decide-transition"]["post"]["requestBody"]
+                           ["content"]["application/json"].get("example"))
+                if example is not None:
+                    rows.append((f"{sampler}, OpenAPI example", "HTTP", 1, measure_http(
+                        url, "/v1/decide-transition", [example], args.requests, 1,
+                        args.max_seconds)))
+        finally:
+            stop_server(proc)
+        print(f"  {sampler}: measured; load average {load_average()}", flush=True)
 
-    print(f"\n{'endpoint':<18} {'conc':>4} {'n':>5} {'p50 ms':>8} {'p99 ms':>8} {'req/s':>8} "
-          f"{'in-proc p50':>11} {'overhead':>9} {'errors':>6}")
-    results: dict[tuple[str, int], dict] = {}
-    for name, c, http, ref in rows:
-        over = http["p50"] - ref["p50"]
-        results[(name, c)] = {**http, "ref": ref, "overhead": over}
-        print(f"{name:<18} {c:>4} {http['n']:>5} {http['p50']:>8.2f} {http['p99']:>8.2f} "
-              f"{http['throughput']:>8.1f} {ref['p50']:>11.2f} {over:>9.2f} {http['errors']:>6}")
+    ref = {(where, c): r for s, where, c, r in rows if s == exact}
+    print(f"\nfull-stroke decide-transition ({FULL_STROKE_M} m, default samples), {STATES} soil "
+          f"states; ratio = exact path's p50 / this p50 in the same place and concurrency")
+    header = (f"{'path':<30} {'where':<10} {'conc':>4} {'n':>4} {'p50 ms':>8} {'p95 ms':>8} "
+              f"{'p99 ms':>8} {'dec/s':>7} {'ratio':>6}  errors")
+    print(header)
+    for sampler, where, c, r in rows:
+        base = ref.get((where, c)) if "example" not in sampler else None
+        ratio = f"{base['p50'] / r['p50']:6.2f}" if base else "     -"
+        print(f"{sampler:<30} {where:<10} {c:>4} {r['n']:>4} {r['p50']:>8.1f} {r['p95']:>8.1f} "
+              f"{r['p99']:>8.1f} {r['rate']:>7.1f} {ratio}  {_errors_text(r['errors'])}")
+    print("\nsame decision as the exact path on the soil states:")
+    for sampler in paths:
+        same = sum(a == b for a, b in zip(decisions[sampler], decisions[exact], strict=True))
+        print(f"  {sampler:<12} {same}/{STATES}")
 
-    def goal(label: str, value: float, target: float) -> None:
-        verdict = "met" if value <= target else "MISSED"
-        print(f"  {label:<48} {value:8.2f} ms  goal ≤ {target:g} ms  "
-              f"ratio {value / target:5.2f}  {verdict}")
+    def goal(label: str, value: float, target: float, lower_is_better: bool = True) -> None:
+        met = value <= target if lower_is_better else value >= target
+        sign = "<=" if lower_is_better else ">="
+        print(f"  {label:<52} {value:8.1f}  goal {sign} {target:g}  {'met' if met else 'MISSED'}")
 
-    print("\ngoals:")
-    goal("predict p99 at concurrency 1", results[("predict", 1)]["p99"], GOAL_PREDICT_P99_MS)
-    goal("decide-transition p99 at concurrency 1", results[("decide-transition", 1)]["p99"],
-         GOAL_DECIDE_P99_MS)
-    goal("decide-transition p99 at concurrency 8", results[("decide-transition", 8)]["p99"],
-         GOAL_DECIDE_P99_MS)
-    for name in ("predict", "optimise-scoop", "decide-transition"):
-        goal(f"HTTP overhead at the median, {name}", results[(name, 1)]["overhead"],
-             GOAL_OVERHEAD_MS)
+    print("\ngoals (over HTTP):")
+    for sampler in paths:
+        by = {(where, c): r for s, where, c, r in rows if s == sampler}
+        goal(f"{sampler}: p99 ms at concurrency 1", by[("HTTP", 1)]["p99"], GOAL_C1_P99_MS)
+        c8 = by[("HTTP", 8)]
+        goal(f"{sampler}: decisions/s at concurrency 8", c8["rate"], GOAL_C8_RATE, False)
+        goal(f"{sampler}: p99 ms at concurrency 8", c8["p99"], GOAL_C8_P99_MS)
+        goal(f"{sampler}: errors at concurrency 8", len(c8["errors"]), 0)
+    print(f"load average at the end {load_average()}")
     return 0
 
 

@@ -2,10 +2,15 @@
 
 Each model has a lane: at most ``model_concurrency`` requests run its model work at once and at
 most ``model_queue`` wait for a slot (per worker process). A request beyond both is refused at
-once with 503 ``overloaded`` and ``Retry-After``; it is never queued until its timeout. A
-waiting request leaves the queue at its deadline with 503 ``timeout``. The lanes live in the
-event loop (the admitting dependency is ``async``); a slot is held until the model work
-(which runs in a worker thread) has returned, so the bound counts work that actually runs.
+once with 503 ``overloaded`` and ``Retry-After``; it is never queued until its timeout. The wait
+in the queue is bounded too (``model_queue_wait_s``): a request is refused at once when the
+lane's recent work time says its wait would be longer (the moving average of the time a slot
+was held, times the requests ahead of it per slot), and a waiting request still without a slot
+at the bound leaves with 503 ``overloaded`` and ``Retry-After``, or at its deadline, if that
+comes first, with 503 ``timeout``. So under overload every request is answered within the wait
+bound plus its own work time. The lanes live in the event loop (the admitting dependency is
+``async``); a slot is held until the model work (which runs in a worker thread) has returned,
+so the bound counts work that actually runs.
 
 The deadline of a request (``request.state.deadline``, monotonic seconds) is set by
 :class:`~bucketfill.service.middleware.TimeoutMiddleware`; :func:`stop_check` turns it into the
@@ -34,13 +39,20 @@ class _Lane:
 
 
 class Admission:
-    """Per-model slots: ``concurrency`` running, ``queue`` waiting, the rest refused."""
+    """Per-model slots: ``concurrency`` running, ``queue`` waiting (each for ``max_wait_s`` at
+    most), the rest refused."""
 
-    def __init__(self, concurrency: int, queue: int, retry_after_s: int) -> None:
+    EWMA_WEIGHT = 0.2
+    """Weight of the newest work time in a lane's moving average."""
+
+    def __init__(self, concurrency: int, queue: int, retry_after_s: int,
+                 max_wait_s: float = math.inf) -> None:
         self.concurrency = concurrency
         self.queue = queue
         self.retry_after_s = retry_after_s
+        self.max_wait_s = max_wait_s
         self._lanes: dict[str, _Lane] = {}
+        self._work_s: dict[str, float] = {}
         self.refused = 0
         """Requests refused with 503 overloaded so far."""
 
@@ -49,21 +61,44 @@ class Admission:
         lane = self._lanes.get(key)
         return (lane.running, len(lane.waiting)) if lane else (0, 0)
 
-    def _refuse(self, key: str) -> ApiError:
+    def work_seconds(self, key: str) -> float | None:
+        """The moving average of the time (s) a slot of ``key`` was held; None before any."""
+        return self._work_s.get(key)
+
+    def record(self, key: str, seconds: float) -> None:
+        """Count ``seconds`` of holding a slot of ``key`` into its moving average."""
+        if not math.isfinite(seconds) or seconds < 0:
+            return
+        old = self._work_s.get(key)
+        self._work_s[key] = seconds if old is None else (
+            old + self.EWMA_WEIGHT * (seconds - old))
+
+    def expected_wait(self, key: str) -> float:
+        """The wait (s) of a request joining ``key``'s queue now: the requests ahead of it
+        (the waiting ones and itself) per slot, times the lane's average work time (0 before
+        any work was timed)."""
+        lane = self._lanes.get(key)
+        work = self._work_s.get(key)
+        if lane is None or work is None:
+            return 0.0
+        return (len(lane.waiting) + 1) * work / self.concurrency
+
+    def _refuse(self, key: str, why: str) -> ApiError:
         self.refused += 1
         return ApiError(
             503,
             "overloaded",
-            f"model {key} is at its limit of {self.concurrency} running and {self.queue} "
-            f"waiting requests; try again in {self.retry_after_s} s",
+            f"model {key} is at its limit ({why}); try again in {self.retry_after_s} s",
             headers={"Retry-After": str(self.retry_after_s)},
         )
 
     async def acquire(self, key: str, deadline: float = math.inf) -> None:
-        """Take a slot of ``key``'s lane, waiting in its queue until ``deadline`` at most.
+        """Take a slot of ``key``'s lane, waiting in its queue until ``deadline`` and for
+        ``max_wait_s`` at most.
 
-        Raises :class:`ApiError` 503 ``overloaded`` at once when the queue is full, 503
-        ``timeout`` when the deadline passes in the queue.
+        Raises :class:`ApiError` 503 ``overloaded`` at once when the queue is full or the
+        expected wait is over ``max_wait_s``, and when the wait reaches ``max_wait_s``; 503
+        ``timeout`` when ``deadline`` passes first.
         """
         lane = self._lanes.setdefault(key, _Lane())
         if lane.running < self.concurrency and not lane.waiting:
@@ -71,10 +106,18 @@ class Admission:
             return
         if len(lane.waiting) >= self.queue:
             self._drop_if_idle(key, lane)
-            raise self._refuse(key)
+            raise self._refuse(key, f"{self.concurrency} running and {self.queue} waiting "
+                                    "requests")
+        expected = self.expected_wait(key)
+        if expected > self.max_wait_s:
+            self._drop_if_idle(key, lane)
+            raise self._refuse(key, f"the wait for a slot would be about {expected:.2g} s, over "
+                                    f"the bound of {self.max_wait_s:g} s")
         slot: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         lane.waiting.append(slot)
-        remaining = deadline - time.monotonic()
+        now = time.monotonic()
+        by_deadline = deadline - now <= self.max_wait_s
+        remaining = min(deadline - now, self.max_wait_s)
         try:
             await asyncio.wait_for(asyncio.shield(slot), timeout=max(remaining, 0.0))
         except (TimeoutError, asyncio.CancelledError) as exc:
@@ -87,6 +130,9 @@ class Admission:
                 self._drop_if_idle(key, lane)
             if isinstance(exc, asyncio.CancelledError):
                 raise
+            if not by_deadline:
+                raise self._refuse(key, f"no slot within the wait bound of "
+                                        f"{self.max_wait_s:g} s") from None
             raise ApiError(
                 503,
                 "timeout",
@@ -131,9 +177,11 @@ async def admit(request: Request) -> AsyncIterator[None]:
     key = _model_key(request, name)
     admission: Admission = request.app.state.admission
     await admission.acquire(key, getattr(request.state, "deadline", math.inf))
+    start = time.monotonic()
     try:
         yield
     finally:
+        admission.record(key, time.monotonic() - start)
         admission.release(key)
 
 

@@ -10,8 +10,9 @@ from __future__ import annotations
 import logging
 import signal
 import threading
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 import anyio.to_thread
@@ -19,6 +20,8 @@ import torch
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from bucketfill.models.bundleset import ControllerBundle
+from bucketfill.models.control import ControlSettings
 from bucketfill.service.admission import Admission
 from bucketfill.service.errors import install_error_handlers
 from bucketfill.service.examples import add_examples
@@ -70,6 +73,21 @@ def _drop_security(schema: dict[str, Any]) -> None:
     schema.get("components", {}).pop("securitySchemes", None)
 
 
+def control_settings(settings: ServiceSettings) -> ControlSettings:
+    """The controller settings every served bundle decides with (``decision_sampler``)."""
+    return ControlSettings(sampler=settings.decision_sampler)  # type: ignore[arg-type]
+
+
+def bundle_loader(settings: ServiceSettings) -> Callable[[Path], ControllerBundle]:
+    """The registry's loader: :meth:`ControllerBundle.load` with :func:`control_settings`."""
+    control = control_settings(settings)
+
+    def load(path: Path) -> ControllerBundle:
+        return ControllerBundle.load(path, settings=control)
+
+    return load
+
+
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the service app; ``settings`` default to the ``BUCKETFILL_*`` environment."""
     settings = settings if settings is not None else load_settings()
@@ -80,6 +98,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         on_load=lambda name, ok: metrics.reloads.labels(
             name=name, outcome="ok" if ok else "failed"
         ).inc(),
+        loader=bundle_loader(settings),
     )
 
     @asynccontextmanager
@@ -113,7 +132,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.state.metrics = metrics
     app.state.registry = registry
     app.state.admission = Admission(
-        settings.model_concurrency, settings.model_queue, settings.retry_after_s
+        settings.model_concurrency, settings.model_queue, settings.retry_after_s,
+        max_wait_s=settings.model_queue_wait_s,
     )
     install_error_handlers(app)
     app.include_router(router)

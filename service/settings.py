@@ -80,8 +80,15 @@ class ServiceSettings(BaseSettings):
         ge=0,
         le=10_000,
         description="Requests of one model waiting for a slot (per worker process); one more "
-        "is refused at once with 503 overloaded and Retry-After. A waiting request leaves "
-        "the queue at its deadline (request_timeout_s) with 503 timeout.",
+        "is refused at once with 503 overloaded and Retry-After.",
+    )
+    model_queue_wait_s: float = Field(
+        0.5,
+        gt=0,
+        description="The longest a request waits for a slot of its model: one whose wait the "
+        "model's recent work time puts over it is refused at once, one still waiting at it "
+        "leaves, both with 503 overloaded and Retry-After (503 timeout if its deadline, "
+        "request_timeout_s, comes first).",
     )
     retry_after_s: int = Field(
         1, ge=0, le=3600, description="Retry-After (s) of a 503 overloaded answer."
@@ -104,12 +111,27 @@ class ServiceSettings(BaseSettings):
         description="A request body must arrive in full within this many seconds of its head, "
         "else 408 and the connection is closed.",
     )
+    decision_sampler: str = Field(
+        "importance",
+        description="How /v1/decide-transition integrates over the soil state after a drag "
+        "(ControlSettings.sampler): 'importance', the method's importance sampling (the "
+        "request's samples per drag option), or 'quadrature', the Gauss–Hermite product rule "
+        "(a fixed node count; samples is not used).",
+    )
     max_connections: int = Field(
         512,
         ge=1,
         description="Open HTTP connections per worker process; a request on a connection "
         "beyond them gets 503 overloaded and the connection is closed.",
     )
+
+    @field_validator("decision_sampler")
+    @classmethod
+    def _known_sampler(cls, value: str) -> str:
+        options = decision_samplers()
+        if value not in options:
+            raise ValueError(f"must be one of {', '.join(options)}, got {value!r}")
+        return value
 
     @field_validator("auth_tokens", mode="before")
     @classmethod
@@ -135,6 +157,15 @@ class ServiceSettings(BaseSettings):
     def auth_enabled(self) -> bool:
         """True when at least one bearer token is configured."""
         return bool(self.auth_tokens)
+
+
+def decision_samplers() -> tuple[str, ...]:
+    """The values of ``ControlSettings.sampler``: the decision paths the service can run."""
+    import typing
+
+    from bucketfill.models.control import ControlSettings
+
+    return tuple(typing.get_args(typing.get_type_hints(ControlSettings)["sampler"]))
 
 
 def load_settings(**overrides: object) -> ServiceSettings:

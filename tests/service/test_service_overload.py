@@ -96,6 +96,78 @@ def test_admission_waiter_leaves_the_queue_at_its_deadline():
     assert after == (0, 0)
 
 
+def test_admission_refuses_at_once_when_the_expected_wait_is_over_the_bound():
+    async def scenario() -> tuple[ApiError, tuple[int, int], float]:
+        adm = Admission(concurrency=1, queue=8, retry_after_s=3, max_wait_s=0.5)
+        adm.record("m", 1.0)  # the lane's work takes about 1 s a request
+        await adm.acquire("m")
+        expected = adm.expected_wait("m")
+        with pytest.raises(ApiError) as refused:
+            await adm.acquire("m")  # would wait about 1 s for the one slot: refused, not queued
+        load = adm.load("m")
+        adm.release("m")
+        return refused.value, load, expected
+
+    refused, load, expected = asyncio.run(scenario())
+    assert expected == pytest.approx(1.0)
+    assert (refused.status, refused.code) == (503, "overloaded")
+    assert refused.headers == {"Retry-After": "3"}
+    assert "0.5 s" in refused.message
+    assert load == (1, 0)  # nothing joined the queue
+
+
+def test_admission_queues_while_the_expected_wait_is_within_the_bound():
+    async def scenario() -> list[float]:
+        adm = Admission(concurrency=2, queue=8, retry_after_s=1, max_wait_s=0.5)
+        adm.record("m", 0.4)
+        await adm.acquire("m")
+        await adm.acquire("m")
+        waits = [adm.expected_wait("m")]  # (0 waiting + 1) * 0.4 / 2
+        first = asyncio.ensure_future(adm.acquire("m"))
+        await asyncio.sleep(0)
+        waits.append(adm.expected_wait("m"))  # (1 + 1) * 0.4 / 2
+        second = asyncio.ensure_future(adm.acquire("m"))
+        await asyncio.sleep(0)
+        waits.append(adm.expected_wait("m"))  # (2 + 1) * 0.4 / 2 = 0.6: the next is refused
+        with pytest.raises(ApiError):
+            await adm.acquire("m")
+        for _ in range(2):
+            adm.release("m")
+        await first
+        await second
+        for _ in range(2):
+            adm.release("m")
+        return waits
+
+    assert asyncio.run(scenario()) == pytest.approx([0.2, 0.4, 0.6])
+
+
+def test_admission_waiter_leaves_with_overloaded_at_the_wait_bound():
+    async def scenario() -> tuple[ApiError, tuple[int, int]]:
+        adm = Admission(concurrency=1, queue=4, retry_after_s=2, max_wait_s=0.01)
+        await adm.acquire("m")
+        with pytest.raises(ApiError) as late:
+            await adm.acquire("m")  # no deadline: the wait bound ends the wait
+        during = adm.load("m")
+        adm.release("m")
+        return late.value, during
+
+    late, during = asyncio.run(scenario())
+    assert (late.status, late.code) == (503, "overloaded")
+    assert late.headers == {"Retry-After": "2"}
+    assert during == (1, 0)
+
+
+def test_admission_work_time_is_a_moving_average():
+    adm = Admission(concurrency=1, queue=1, retry_after_s=1)
+    assert adm.work_seconds("m") is None
+    adm.record("m", 1.0)
+    adm.record("m", 2.0)
+    adm.record("m", math.nan)  # ignored
+    assert adm.work_seconds("m") == pytest.approx(1.0 + Admission.EWMA_WEIGHT * 1.0)
+    assert adm.work_seconds("other") is None
+
+
 def test_lanes_are_per_model():
     async def scenario() -> None:
         adm = Admission(concurrency=1, queue=0, retry_after_s=1)
@@ -132,6 +204,32 @@ def test_model_request_beyond_the_lane_is_refused_at_once(
     assert light.status_code == 200  # a light request is still answered
     assert app_client.post("/v1/optimise-scoop", json=_scoop(bundle)).status_code == 200
     assert admission.load(NAME) == (0, 0)
+
+
+@pytest.mark.parametrize("app_client", [{"model_concurrency": 1, "model_queue": 4,
+                                         "model_queue_wait_s": 0.05}], indirect=True)
+def test_model_request_waiting_past_the_wait_bound_gets_503_overloaded(
+    app_client: TestClient, bundle: ControllerBundle
+):
+    admission: Admission = app_client.app.state.admission  # type: ignore[attr-defined]
+    app_client.portal.call(admission.acquire, NAME)  # type: ignore[union-attr]
+    try:
+        response = app_client.post("/v1/optimise-scoop", json=_scoop(bundle))
+    finally:
+        app_client.portal.call(admission.release, NAME)  # type: ignore[union-attr]
+    assert response.status_code == 503
+    assert response.json()["error"]["code"] == "overloaded"
+    assert response.headers["Retry-After"] == "1"
+    assert admission.load(NAME) == (0, 0)
+    assert app_client.post("/v1/optimise-scoop", json=_scoop(bundle)).status_code == 200
+
+
+def test_model_requests_record_their_work_time(app_client: TestClient, bundle: ControllerBundle):
+    admission: Admission = app_client.app.state.admission  # type: ignore[attr-defined]
+    assert admission.work_seconds(NAME) is None
+    assert app_client.post("/v1/optimise-scoop", json=_scoop(bundle)).status_code == 200
+    work = admission.work_seconds(NAME)
+    assert work is not None and work > 0
 
 
 @pytest.mark.parametrize("app_client", [{"request_timeout_s": 0.05}], indirect=True)

@@ -1,0 +1,77 @@
+"""The decision path the service runs (``decision_sampler``, ``BUCKETFILL_DECISION_SAMPLER``)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from service_fixtures import NAME, VERSION, arm_state, bundle_arm
+
+from bucketfill.core.errors import InputError
+from bucketfill.models.bundleset import ControllerBundle
+from bucketfill.models.control import ControlSettings
+from bucketfill.service.app import create_app
+from bucketfill.service.settings import ServiceSettings, decision_samplers, load_settings
+
+
+def _body(bundle: ControllerBundle) -> dict[str, object]:
+    X = bundle.fill_model.train_X
+    return {"soil_state": [float(v) for v in X[len(X) // 2, : bundle.n_soil]],
+            **arm_state(bundle), "target_fill": 0.65,
+            "remaining_stroke": 3.5 * bundle.drag_step, "samples": 8}
+
+
+@pytest.fixture(scope="module")
+def quadrature_client(bundle_root: Path) -> Iterator[TestClient]:
+    settings = ServiceSettings(model_dir=bundle_root, load_in_background=False,
+                               decision_sampler="quadrature")
+    with TestClient(create_app(settings)) as client:
+        yield client
+
+
+def test_decision_samplers_are_those_of_the_controller():
+    assert decision_samplers()[0] == "importance"
+    assert set(decision_samplers()) >= {"importance", "quadrature"}
+
+
+def test_unknown_decision_sampler_is_refused_naming_the_setting(tmp_path: Path):
+    with pytest.raises(InputError) as err:
+        load_settings(model_dir=tmp_path, decision_sampler="guess")
+    assert err.value.field == "decision_sampler"
+    assert "BUCKETFILL_DECISION_SAMPLER" in str(err.value)
+    assert "importance" in str(err.value)
+
+
+def test_decision_sampler_is_read_from_the_environment(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+):
+    monkeypatch.setenv("BUCKETFILL_DECISION_SAMPLER", "quadrature")
+    assert load_settings(model_dir=tmp_path).decision_sampler == "quadrature"
+
+
+def test_default_service_decides_with_importance_sampling(
+    client: TestClient, bundle: ControllerBundle
+):
+    response = client.post("/v1/decide-transition", json=_body(bundle))
+    assert response.status_code == 200
+    assert [o["n_samples"] for o in response.json()["drag_options"]] == [8, 8, 8]
+
+
+def test_quadrature_service_decides_as_the_quadrature_controller(
+    quadrature_client: TestClient, bundle_root: Path, bundle: ControllerBundle
+):
+    body = _body(bundle)
+    response = quadrature_client.post("/v1/decide-transition", json=body)
+    assert response.status_code == 200
+    got = response.json()
+    reference = ControllerBundle.load(
+        bundle_root / NAME / VERSION, settings=ControlSettings(sampler="quadrature")
+    ).decide_transition([body["soil_state"]], 0.65, body["remaining_stroke"], k=8,
+                        **bundle_arm(arm_state(bundle)))
+    nodes = ControlSettings().quadrature_nodes ** bundle.n_soil
+    assert [o["n_samples"] for o in got["drag_options"]] == [nodes] * 3  # not the 8 asked for
+    assert got["decision"] == reference.decision
+    assert [o["cost"] for o in got["drag_options"]] == pytest.approx(
+        [o.cost for o in reference.drag_options], rel=1e-9)
