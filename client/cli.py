@@ -4,7 +4,8 @@
   ``--log``; a summary table at the end (fill achieved against target, decisions, faults).
 - ``collect``: random trials for training (no service), logged and/or written as a trial data
   set (``--out``, the format ``bucketfill train`` reads).
-- ``export``: the finished trials of a log as a trial data set.
+- ``export``: the finished trials of a log as a trial data set, or uploaded to a fleet's central
+  trial store (``--out postgresql://...``, :mod:`bucketfill.core.trialstore_pg`).
 
 Everything is validated before anything moves: backend names, the service URL, the target, the
 log path, then the service is probed (``GET /readyz``) and only then are the devices connected.
@@ -395,25 +396,48 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
 
 @edge.command("export")
 @click.option("--log", "log", required=True, help="Trial log (SQLite).")
-@click.option("--out", "out", required=True, help="Trial data set folder (created/appended).")
+@click.option("--out", "out", required=True,
+              help="Trial data set folder (created/appended), or the PostgreSQL URL of a fleet's "
+                   "central trial store (postgresql://...; needs the fleet extra).")
 @click.option("--status", "statuses", default="ok,degraded", show_default=True,
               help="Comma-separated trial statuses to export.")
-def export_cmd(log: str, out: str, statuses: str) -> None:
-    """Write the finished trials of a log as a training data set (bucketfill train --data)."""
+@click.option("--rig", default=None,
+              help="This rig's name in a central store (default: the host name); a log keeps "
+                   "one name, so that re-uploading it adds nothing.")
+def export_cmd(log: str, out: str, statuses: str, rig: str | None) -> None:
+    """Write the finished trials of a log as a training data set (bucketfill train --data), or
+    upload them to a central trial store."""
     from bucketfill.client.store import TrialStore
+    from bucketfill.core import trialstore_pg as pg
 
     path = _log_path(log, must_exist=True)
     wanted = tuple(s.strip() for s in statuses.split(",") if s.strip())
-    with TrialStore(path, readonly=True) as store:
-        res = store.export(out, statuses=wanted)
-    click.echo(f"{res.written} trials written to {res.path}, {res.present} already there, "
-               f"{len(res.skipped)} skipped" + (f", {len(res.damaged)} damaged and skipped"
-                                                if res.damaged else ""))
-    for tid, why in res.skipped:
+    if pg.is_store_url(out):
+        pg.check_url(out)
+        name = pg.check_rig(rig) if rig is not None else pg.default_rig()
+        with TrialStore(path, readonly=True) as store:
+            found = store.exportable(statuses=wanted)
+        with pg.CentralStore(out, migrate=True) as central:
+            up = central.upload(name, found.manifest, found.records, source=str(path.resolve()))
+        skipped, damaged = found.skipped, found.damaged
+        click.echo(f"{up.written} trials uploaded to {up.store} as rig {up.rig}, {up.present} "
+                   f"already there, {len(skipped)} skipped"
+                   + (f", {len(damaged)} damaged and skipped" if damaged else ""))
+    else:
+        if rig is not None:
+            raise InputError("--rig names a rig in a central store: give --out a "
+                             "postgresql:// URL", field="rig")
+        with TrialStore(path, readonly=True) as store:
+            res = store.export(out, statuses=wanted)
+        skipped, damaged = res.skipped, res.damaged
+        click.echo(f"{res.written} trials written to {res.path}, {res.present} already there, "
+                   f"{len(skipped)} skipped" + (f", {len(damaged)} damaged and skipped"
+                                                if damaged else ""))
+    for tid, why in skipped:
         click.echo(f"  skipped trial {tid}: {why}", err=True)
-    for tid, why in res.damaged:
+    for tid, why in damaged:
         click.echo(f"  damaged trial {tid} skipped: {' '.join(why.split())}", err=True)
-    if res.damaged:
+    if damaged:
         raise SystemExit(EXIT_DAMAGED)
 
 

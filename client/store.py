@@ -229,6 +229,18 @@ class ExportResult:
     damaged: list[tuple[int, str]] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class Exportable:
+    """The exportable trials of a log (:meth:`TrialStore.exportable`): their data-set manifest,
+    their records (``trial_id`` the log id), and the trials skipped and damaged as in
+    :class:`ExportResult`."""
+
+    manifest: dict[str, Any]
+    records: list[TrialRecord]
+    skipped: list[tuple[int, str]]
+    damaged: list[tuple[int, str]]
+
+
 def _json(value: Any, field: str) -> str:
     try:
         return json.dumps(value, allow_nan=False, default=_json_default)
@@ -693,13 +705,30 @@ class TrialStore:
         or when ``out_dir`` holds a data set of another manifest or is not a directory (nothing
         is then written).
         """
+        out = Path(out_dir)
+        if out.exists() and not out.is_dir():
+            raise InputError(f"export target {out} exists and is not a directory", field="out")
+        found = self.exportable(statuses, trial_ids)
+        writer = TrialWriter(out, found.manifest)
+        done = writer.completed_ids()
+        written = 0
+        for rec in found.records:
+            if rec.trial_id in done:
+                continue
+            writer.append(rec)
+            written += 1
+        return ExportResult(path=out, written=written, present=len(found.records) - written,
+                            skipped=found.skipped, damaged=found.damaged)
+
+    def exportable(self, statuses: Sequence[str] = ("ok", "degraded"),
+                   trial_ids: Sequence[int] | None = None) -> Exportable:
+        """The trials :meth:`export` would write, as data-set records with their manifest, and
+        the trials it would skip (the same rules and errors; nothing is written). The central
+        trial store's upload (``bucketfill-edge export --out postgresql://...``) reads them."""
         if isinstance(statuses, str) or not statuses or \
                 any(st not in FINAL_STATUSES for st in statuses):
             raise InputError(f"statuses must be a non-empty subset of {FINAL_STATUSES}",
                              field="status")
-        out = Path(out_dir)
-        if out.exists() and not out.is_dir():
-            raise InputError(f"export target {out} exists and is not a directory", field="out")
         records: list[TrialRecord] = []
         skipped: list[tuple[int, str]] = []
         damaged: list[tuple[int, str]] = []
@@ -734,16 +763,7 @@ class TrialStore:
             why = "; ".join(f"trial {i}: {r}" for i, r in (damaged + skipped)[:3])
             raise InputError(f"no exportable trial with status in {list(statuses)} in "
                              f"{self.path}" + (f" ({why})" if why else ""), field="log")
-        writer = TrialWriter(out, manifest)
-        done = writer.completed_ids()
-        written = 0
-        for rec in records:
-            if rec.trial_id in done:
-                continue
-            writer.append(rec)
-            written += 1
-        return ExportResult(path=out, written=written, present=len(records) - written,
-                            skipped=skipped, damaged=damaged)
+        return Exportable(manifest=manifest, records=records, skipped=skipped, damaged=damaged)
 
     def _record(self, trial: TrialRow) -> TrialRecord:
         """The data-set record of a finished trial; InputError naming what is missing."""

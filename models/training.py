@@ -1,7 +1,8 @@
 """Training the controller's models from collected trials: ``bucketfill train``.
 
 From a trial data set (:mod:`bucketfill.core.trials`, written by ``bucketfill sim collect`` or by
-``bucketfill-edge export``):
+``bucketfill-edge export``), or a fleet's central trial store (a ``postgresql://`` URL,
+:mod:`bucketfill.core.trialstore_pg`; its trials in store order):
 
 1. fit the PCA soil-state encoder on every depth map of the data set;
 2. the fill model (VHGPR on ``x = [s, u]`` → ``y``) on ``fill_points`` trials;
@@ -29,7 +30,8 @@ import click
 import numpy as np
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.trials import TrialDataset, TrialRecord
+from bucketfill.core.trials import TrialRecord
+from bucketfill.core.trialstore_pg import is_store_url, open_trials
 from bucketfill.models.bundleset import (
     ACTION_NAMES,
     FILL_INPUTS,
@@ -148,7 +150,7 @@ def train_bundle_set(
         raise InputError(f"holdout must be in [0, 1), got {cfg.holdout}", field="holdout")
     if cfg.fill_points < 2 or cfg.soil_points < 2:
         raise InputError("fill_points and soil_points must be >= 2", field="fill_points")
-    ds = TrialDataset(data_dir)
+    ds = open_trials(str(data_dir))
     records = list(ds)
     if len(records) < 4:
         raise InputError(
@@ -246,7 +248,8 @@ def train_bundle_set(
         "world": {k: manifest_in[k] for k in manifest_in if k not in ("trials",)},
         "metrics": metrics,
         "training": {
-            "data_dir": str(Path(data_dir).resolve()),
+            "data_dir": ds.source if is_store_url(str(data_dir)) else
+            str(Path(data_dir).resolve()),
             "n_trials": len(records),
             "n_train_trials": len(train_recs),
             "n_holdout_trials": len(hold_recs),
@@ -290,7 +293,8 @@ def metrics_table(metrics: dict[str, Any]) -> str:
     "data_dir",
     required=True,
     type=click.Path(file_okay=False),
-    help="Trial data set folder (bucketfill sim collect / bucketfill-edge export).",
+    help="Trial data set folder (bucketfill sim collect / bucketfill-edge export), or the "
+    "PostgreSQL URL of a central trial store (postgresql://...; needs the fleet extra).",
 )
 @click.option(
     "--out",
