@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One-time set-up on a fresh machine (Debian/Ubuntu, Python >= 3.11):
-#   - system packages the tests use: libusb-1.0-0 (pyrealsense2 loads it) and docker-compose
-#     (validates the compose file without a Docker engine);
+#   - system packages the tests use: libusb-1.0-0 (pyrealsense2 loads it), docker-compose
+#     (validates the compose file without a Docker engine) and postgresql (the central trial
+#     store's tests start a throwaway server from its binaries);
 #   - a virtual environment in .venv with the pinned CPU torch FIRST (any other torch request
 #     would pull a multi-GB CUDA build), then the project with the full install (`full`: the
 #     models, the service, the experiments), its development and hardware extras (ur-rtde,
@@ -14,6 +15,7 @@ cd "$(dirname "$0")/.."
 need=()
 dpkg -s libusb-1.0-0 >/dev/null 2>&1 || need+=(libusb-1.0-0)
 command -v docker-compose >/dev/null 2>&1 || need+=(docker-compose)
+compgen -G '/usr/lib/postgresql/*/bin/initdb' >/dev/null || need+=(postgresql)
 if [ ${#need[@]} -gt 0 ]; then
   if [ "$(id -u)" -eq 0 ]; then
     apt-get update -qq
