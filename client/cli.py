@@ -312,17 +312,23 @@ def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str
 @click.option("--log", "log", default=None, help="Trial log (SQLite) to write.")
 @click.option("--out", "out", default=None, help="Trial data set folder to write.")
 @click.option("--depth-range", type=(float, float), default=(0.005, 0.05), show_default=True,
-              help="Uniform penetration depth range (m).")
+              help="Penetration depths (m), inside the rig's allowed depths.")
+@click.option("--depth-bins", type=int, default=5, show_default=True,
+              help="Stratify the depths in this many equal bins (0: uniform), as bucketfill sim "
+                   "collect does.")
 @click.option("--min-steps", type=int, default=0, show_default=True)
 @click.option("--max-steps", type=int, default=None, help="Default: as the stroke allows.")
 @_with_common
 def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, float],
-                min_steps: int, max_steps: int | None, robot_name: str, camera_name: str,
+                depth_bins: int, min_steps: int, max_steps: int | None, robot_name: str,
+                camera_name: str,
                 robot_host: str | None, replay: str | None, start_pose: str | None,
                 trials: int, seed: int, progress: bool, trace: bool) -> None:
-    """Random trials for training (random depth, drag steps and scoop), no service."""
-    from bucketfill.client.loop import DigLoop, RandomController, make_plans, summary_table
+    """Random trials for training (random depth, drag steps and scoop), no service: the
+    exploration trial of bucketfill.core.exploration, the one bucketfill sim collect runs."""
+    from bucketfill.client.loop import DigLoop, summary_table
     from bucketfill.client.store import TrialStore
+    from bucketfill.core.exploration import ExplorationSettings, plan_exploration
 
     if log is None and out is None:
         raise InputError("give --log PATH and/or --out DIR", field="out")
@@ -331,9 +337,11 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
     pose = _pose(start_pose)
     if robot_name == "ur10e" and pose is None:
         raise InputError("--robot ur10e needs --start-pose x,z[,theta]", field="start_pose")
-    controller = RandomController(devices.spec, min_steps=min_steps, max_steps=max_steps)
-    plans = make_plans(devices.spec, COLLECT_NOMINAL_TARGET, trials, depth_range=depth_range,
-                       seed=seed)
+    explore = ExplorationSettings(depth_range=depth_range, min_steps=min_steps,
+                                  max_steps=max_steps, spec=devices.spec.spec,
+                                  depth_bins=depth_bins)
+    explore.check(devices.spec)
+    plans = [plan_exploration(i, seed, devices.spec, explore) for i in range(trials)]
     if out is not None:
         from bucketfill.core.trials import TrialWriter
 
@@ -359,7 +367,7 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
             outcomes = []
             devices.connect()
             try:
-                loop = DigLoop(devices.robot, devices.camera, store, controller, devices.spec,
+                loop = DigLoop(devices.robot, devices.camera, store, None, devices.spec,
                                prepare_trial=devices.prepare(), on_step=_tracer(trace),
                                run_config={"command": "collect", "seed": seed}, run_seed=seed,
                                start_pose=pose)
@@ -368,7 +376,7 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
 
                     bar = tqdm(total=len(plans), unit="trial", desc="collect")
                 for plan in plans:
-                    outcome = loop.run([plan], progress=False)[0]
+                    outcome = loop.run_exploration(plan, target=COLLECT_NOMINAL_TARGET)
                     outcomes.append(outcome)
                     if outcome.status != "aborted":
                         exported(outcome.trial_id)

@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -51,12 +51,21 @@ from bucketfill.client.store import TrialStore
 from bucketfill.core.decision import decision_log, drag_option
 from bucketfill.core.devices import Camera, Robot, check_pose
 from bucketfill.core.errors import BucketfillError, InputError, ServiceError
+from bucketfill.core.exploration import (
+    ExplorationTrial,
+    exploration_config,
+    fill_factor_of,
+    run_exploration,
+)
 from bucketfill.core.geometry import BucketPose, scoop_trajectory
 from bucketfill.core.limits import MAX_TARGET_FILL
 from bucketfill.core.perception import depth_map
 from bucketfill.core.rig import RigSpec
 
 Fallback = Literal["stop", "heuristic"]
+#: The target a trial log records for an exploration trial (it has none; its config's
+#: ``controller`` is ``"random"``).
+EXPLORATION_TARGET = 0.5
 FALLBACKS: tuple[str, ...] = ("stop", "heuristic")
 
 
@@ -367,12 +376,30 @@ class _Abort(Exception):
     """Internal: the trial is aborted (the fault is already logged)."""
 
 
+@dataclass
+class _Trial:
+    """Internal: the state of the trial in progress (its log id, the controller deciding now,
+    the one that chose the scoop, counts, the length dragged (m), the fill, the faults)."""
+
+    controller: Controller | None
+    chosen_by: str
+    t_start: float
+    tid: int
+    faults: list[str] = field(default_factory=list)
+    degraded: bool = False
+    drags: int = 0
+    decisions: int = 0
+    dragged: float = 0.0
+    fill: float | None = None
+
+
 StepHook = Callable[[int, int, str], None]
 
 
 class DigLoop:
     """Runs trials on ``robot`` and ``camera`` (connected), deciding with ``controller`` and
-    logging to ``store``.
+    logging to ``store``: :meth:`run_trial` (decided trials; ``controller`` ``None``: a loop that
+    runs only :meth:`run_exploration`, the random-exploration trials of training data).
 
     ``fallback``: ``"stop"`` or ``"heuristic"`` (see the module docstring). ``prepare_trial``:
     called with each plan before its trial (the simulator resets its world there; on the rig it
@@ -388,7 +415,7 @@ class DigLoop:
         robot: Robot,
         camera: Camera,
         store: TrialStore,
-        controller: Controller,
+        controller: Controller | None,
         rig: RigSpec,
         *,
         fallback: str = "stop",
@@ -449,7 +476,7 @@ class DigLoop:
         return {
             **self.run_config,
             "plan": {"target": plan.target, "depth": plan.depth, "seed": plan.seed},
-            "controller": self.primary.name,
+            "controller": self.primary.name if self.primary is not None else None,
             "fallback": self.fallback,
             "robot": self.robot.name,
             "camera": self.camera.name,
@@ -469,12 +496,68 @@ class DigLoop:
         re-raised after the arm is stopped and the trial is logged as aborted."""
         if not isinstance(plan, TrialPlan):
             raise InputError("plan must be a TrialPlan", field="plan")
-        lo, hi = self.rig.depth_range
-        if not lo <= plan.depth <= hi:
-            raise InputError(f"penetration depth {plan.depth} m outside [{lo}, {hi}] m",
-                             field="depth")
+        self._check_depth(plan.depth)
+        if self.primary is None:
+            raise InputError("this loop has no controller: it runs exploration trials only",
+                             field="controller")
         if self.prepare_trial is not None:
             self.prepare_trial(plan)
+        trial = self._begin_trial(plan)
+
+        def steps() -> float:
+            self._tare_and_penetrate(trial, plan.depth)
+            dec = self._drag_until_scoop(trial, plan)
+            self._scoop(trial, dec.action)
+            return self._weigh(trial)
+
+        return self._outcome(trial, plan, self._run_guarded(trial, steps))
+
+    def run_exploration(self, explore: ExplorationTrial,
+                        target: float = EXPLORATION_TARGET) -> TrialOutcome:
+        """Run one random-exploration trial (:func:`bucketfill.core.exploration.run_exploration`,
+        the procedure ``bucketfill sim collect`` runs too), each step committed to the store as
+        it completes, its faults handled as in :meth:`run_trial`. ``prepare_trial`` gets a plan
+        whose seed is the trial's world seed; the log records ``target`` (nominal: an
+        exploration trial has none) and the drawn trial under the config's ``plan``."""
+        if not isinstance(explore, ExplorationTrial):
+            raise InputError("explore must be an ExplorationTrial", field="explore")
+        self._check_depth(explore.depth)
+        plan = TrialPlan(target=target, depth=explore.depth, seed=explore.world_seed)
+        if self.prepare_trial is not None:
+            self.prepare_trial(plan)
+        config = {**self._config(plan), "controller": RandomController.name,
+                  "plan": {"target": plan.target, **exploration_config(explore)}}
+        trial = _Trial(controller=None, chosen_by=RandomController.name, t_start=time.monotonic(),
+                       tid=self.store.begin_trial(config=config, target=plan.target,
+                                                  model_name=None, model_version=None))
+
+        def report(kind: str, t0: float, **kw: Any) -> None:
+            if kind == "drag":
+                trial.drags += 1
+            self._step(trial.tid, kind, t0, **kw)
+
+        def steps() -> float:
+            rec = run_exploration(self.robot, self.camera, self.rig, explore,
+                                  start_pose=self.start_pose,
+                                  scoop_samples=self.settings.scoop_samples,
+                                  scoop_duration_s=self.settings.scoop_duration_s,
+                                  on_step=report)
+            return max(0.0, rec.fill_factor)
+
+        return self._outcome(trial, plan, self._run_guarded(trial, steps))
+
+    # -- the named steps of a trial ---------------------------------------------------------
+
+    def _check_depth(self, depth: float) -> None:
+        lo, hi = self.rig.depth_range
+        if not lo <= depth <= hi:
+            raise InputError(f"penetration depth {depth} m outside [{lo}, {hi}] m",
+                             field="depth")
+
+    def _begin_trial(self, plan: TrialPlan) -> _Trial:
+        """Choose the controller (the service again once it is back after a failure, else the
+        fallback), then open the trial in the store with the faults found so far."""
+        assert self.primary is not None
         controller: Controller = self.primary
         faults: list[str] = []
         degraded = False
@@ -496,99 +579,130 @@ class DigLoop:
                                      model_version=self.primary.model_version)
         for f in faults:
             self.store.add_fault(tid, f)
-        drags = 0
-        decisions = 0
-        dragged = 0.0
-        fill: float | None = None
+        return _Trial(controller=controller, chosen_by=controller.name, t_start=t_start, tid=tid,
+                      faults=faults, degraded=degraded)
+
+    def _tare_and_penetrate(self, trial: _Trial, depth: float) -> None:
+        """Go to the start pose (a real arm), tare the empty bucket, penetrate to ``depth``."""
+        t0 = time.time()
+        if self.start_pose is not None:
+            self.robot.move_to(self.start_pose)
+        self.robot.tare()
+        self._step(trial.tid, "weigh", t0, data={"phase": "tare",
+                                                 "pose": self.robot.bucket_pose().as_array()})
+        t0 = time.time()
+        self.robot.penetrate(depth)
+        self._step(trial.tid, "penetrate", t0, action=[depth],
+                   data={"pose": self.robot.bucket_pose().as_array()})
+
+    def _drag_until_scoop(self, trial: _Trial, plan: TrialPlan) -> Decision:
+        """Observe → decide → drag one step, until the controller scoops or the stroke is
+        spent; returns the decision to scoop with."""
+        while True:
+            dm = self._observe(trial)
+            remaining = max(0.0, self.rig.stroke - trial.dragged)
+            spent = remaining < self.rig.drag_step - self.settings.stroke_tolerance
+            t0 = time.time()
+            dec = self._decide(trial, plan, dm, remaining, spent)
+            trial.decisions += 1
+            self._step(trial.tid, "decide", t0, decision={**dec.log, "remaining_stroke": remaining,
+                                                          "spent": spent})
+            if dec.decision == "scoop" or spent:
+                assert trial.controller is not None
+                trial.chosen_by = trial.controller.name
+                return dec
+            self._drag(trial, min(float(dec.drag_step), remaining), dec.drag_step)
+
+    def _observe(self, trial: _Trial) -> np.ndarray:
+        """Capture, and the depth map at the bucket pose (logged)."""
+        t0 = time.time()
+        capture = self.camera.capture()
+        pose = self.robot.bucket_pose()
+        dm = depth_map(capture.points, pose, self.rig.spec)
+        self._step(trial.tid, "observe", t0, depth_map=dm,
+                   data={"pose": pose.as_array(), "points": len(capture.points)})
+        return dm
+
+    def _decide(self, trial: _Trial, plan: TrialPlan, dm: np.ndarray, remaining: float,
+                spent: bool) -> Decision:
+        """Ask the trial's controller (the scoop when the stroke is spent); a service failure
+        stops the arm and either aborts the trial (fallback ``"stop"``) or asks again with the
+        heuristic (``"heuristic"``, the trial is then degraded)."""
+        while True:
+            assert trial.controller is not None
+            try:
+                arm = ArmState(depth=plan.depth, dragged=trial.dragged)
+                return (trial.controller.scoop(dm, plan.target, arm=arm) if spent else
+                        trial.controller.decide(dm, plan.target, remaining, arm=arm))
+            except ServiceError as err:
+                self.robot.stop()
+                self._service_failed = True
+                msg = f"service failed ({type(err).__name__}): {err.message}"
+                trial.faults.append(msg)
+                if self.fallback == "stop":
+                    self.store.add_fault(trial.tid, f"{msg}; fallback stop: arm stopped, "
+                                         "trial aborted")
+                    raise _Abort(msg) from None
+                self.store.add_fault(trial.tid, f"{msg}; fallback heuristic: arm stopped, "
+                                     "trial finished by the heuristic")
+                trial.controller = self._fallback_controller()
+                trial.degraded = True
+
+    def _drag(self, trial: _Trial, step: float, asked: Any) -> None:
+        """Drag one step of ``step`` m (the controller's step, cut to the remaining stroke)."""
+        if not step > 0:
+            raise InputError(f"controller asked for a drag of {asked!r} m", field="drag_step")
+        t0 = time.time()
+        self.robot.drag(step)
+        trial.dragged += step
+        trial.drags += 1
+        self._step(trial.tid, "drag", t0, action=[step])
+
+    def _scoop(self, trial: _Trial, action: Any) -> None:
+        """Scoop with ``action`` (inside the rig's box) from the current pose."""
+        u = self._in_box(action)
+        t0 = time.time()
+        pose = self.robot.bucket_pose()
+        traj = scoop_trajectory(u, (pose.x, pose.z), pose.theta, self.rig.theta_end,
+                                n=self.settings.scoop_samples)
+        report = self.robot.scoop(traj, self.settings.scoop_duration_s)
+        self._step(trial.tid, "scoop", t0, action=u,
+                   data={"samples": report.samples, "clamped": report.clamped,
+                         "duration_s": report.duration_s, "elapsed_s": report.elapsed_s,
+                         "controller": trial.chosen_by})
+
+    def _weigh(self, trial: _Trial) -> float:
+        """The final weighing (logged unclipped); returns the fill factor clipped at 0."""
+        t0 = time.time()
+        mass = float(self.robot.weigh())
+        raw_fill = fill_factor_of(mass, self.rig)
+        self._step(trial.tid, "weigh", t0, data={"phase": "final", "mass_kg": mass,
+                                                 "fill_factor": raw_fill})
+        return max(0.0, raw_fill)
+
+    def _run_guarded(self, trial: _Trial, steps: Callable[[], float]) -> str:
+        """Run ``steps`` (they return the fill) and end the trial in the store: ``ok`` or
+        ``degraded``; on a fault of bucketfill's own kinds ``aborted`` (arm stopped, fault
+        logged); anything else is re-raised after the arm is stopped and the trial logged as
+        aborted. Returns the status; the fill is left in ``trial.fill``."""
         finished = False
-        chosen_by = controller.name
         try:
-            t0 = time.time()
-            if self.start_pose is not None:
-                self.robot.move_to(self.start_pose)
-            self.robot.tare()
-            self._step(tid, "weigh", t0, data={"phase": "tare",
-                                               "pose": self.robot.bucket_pose().as_array()})
-            t0 = time.time()
-            self.robot.penetrate(plan.depth)
-            self._step(tid, "penetrate", t0, action=[plan.depth],
-                       data={"pose": self.robot.bucket_pose().as_array()})
-            while True:
-                t0 = time.time()
-                capture = self.camera.capture()
-                pose = self.robot.bucket_pose()
-                dm = depth_map(capture.points, pose, self.rig.spec)
-                self._step(tid, "observe", t0, depth_map=dm,
-                           data={"pose": pose.as_array(), "points": len(capture.points)})
-                remaining = max(0.0, self.rig.stroke - dragged)
-                spent = remaining < self.rig.drag_step - self.settings.stroke_tolerance
-                t0 = time.time()
-                while True:
-                    try:
-                        arm = ArmState(depth=plan.depth, dragged=dragged)
-                        dec = (controller.scoop(dm, plan.target, arm=arm) if spent else
-                               controller.decide(dm, plan.target, remaining, arm=arm))
-                        break
-                    except ServiceError as err:
-                        self.robot.stop()
-                        self._service_failed = True
-                        msg = f"service failed ({type(err).__name__}): {err.message}"
-                        if self.fallback == "stop":
-                            self.store.add_fault(tid, f"{msg}; fallback stop: arm stopped, "
-                                                 "trial aborted")
-                            faults.append(msg)
-                            raise _Abort(msg) from None
-                        self.store.add_fault(tid, f"{msg}; fallback heuristic: arm stopped, "
-                                             "trial finished by the heuristic")
-                        faults.append(msg)
-                        controller = self._fallback_controller()
-                        degraded = True
-                decisions += 1
-                self._step(tid, "decide", t0, decision={**dec.log, "remaining_stroke": remaining,
-                                                        "spent": spent})
-                if dec.decision == "scoop" or spent:
-                    chosen_by = controller.name
-                    break
-                step = min(float(dec.drag_step), remaining)
-                if not step > 0:
-                    raise InputError(f"controller asked for a drag of {dec.drag_step!r} m",
-                                     field="drag_step")
-                t0 = time.time()
-                self.robot.drag(step)
-                dragged += step
-                drags += 1
-                self._step(tid, "drag", t0, action=[step])
-            u = self._in_box(dec.action)
-            t0 = time.time()
-            pose = self.robot.bucket_pose()
-            traj = scoop_trajectory(u, (pose.x, pose.z), pose.theta, self.rig.theta_end,
-                                    n=self.settings.scoop_samples)
-            report = self.robot.scoop(traj, self.settings.scoop_duration_s)
-            self._step(tid, "scoop", t0, action=u,
-                       data={"samples": report.samples, "clamped": report.clamped,
-                             "duration_s": report.duration_s, "elapsed_s": report.elapsed_s,
-                             "controller": chosen_by})
-            t0 = time.time()
-            mass = float(self.robot.weigh())
-            raw_fill = mass / self.rig.mass_per_fill
-            fill = max(0.0, raw_fill)
-            self._step(tid, "weigh", t0, data={"phase": "final", "mass_kg": mass,
-                                               "fill_factor": raw_fill})
-            status = "degraded" if degraded else "ok"
-            self.store.end_trial(tid, status, fill_factor=fill)
+            trial.fill = steps()
+            status = "degraded" if trial.degraded else "ok"
+            self.store.end_trial(trial.tid, status, fill_factor=trial.fill)
             finished = True
         except _Abort:
             status = "aborted"
         except BucketfillError as err:
             status = "aborted"
             msg = f"{type(err).__name__}: {err.message}"
-            faults.append(msg)
+            trial.faults.append(msg)
             self._safe_stop()
-            self.store.add_fault(tid, f"{msg}; arm stopped, trial aborted")
+            self.store.add_fault(trial.tid, f"{msg}; arm stopped, trial aborted")
         except BaseException as err:
             self._safe_stop()
             try:
-                self.store.end_trial(tid, "aborted",
+                self.store.end_trial(trial.tid, "aborted",
                                      faults=[f"interrupted: {type(err).__name__}: {err}"[:500]])
             finally:
                 finished = True
@@ -596,11 +710,15 @@ class DigLoop:
         finally:
             if not finished:
                 self._safe_stop()
-                self.store.end_trial(tid, "aborted")
-        return TrialOutcome(trial_id=tid, target=plan.target, status=status,
-                            fill_factor=fill if status != "aborted" else None, drags=drags,
-                            decisions=decisions, controller=chosen_by, faults=faults,
-                            elapsed_s=time.monotonic() - t_start, depth=plan.depth)
+                self.store.end_trial(trial.tid, "aborted")
+        return status
+
+    def _outcome(self, trial: _Trial, plan: TrialPlan, status: str) -> TrialOutcome:
+        return TrialOutcome(trial_id=trial.tid, target=plan.target, status=status,
+                            fill_factor=trial.fill if status != "aborted" else None,
+                            drags=trial.drags, decisions=trial.decisions,
+                            controller=trial.chosen_by, faults=trial.faults,
+                            elapsed_s=time.monotonic() - trial.t_start, depth=plan.depth)
 
     def _safe_stop(self) -> None:
         try:

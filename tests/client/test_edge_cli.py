@@ -120,6 +120,38 @@ def test_collect_writes_the_log_and_the_data_set(tmp_path: Path,
         assert [t.id for t in store.trials()] == [r.trial_id for r in ds]
 
 
+def test_edge_collect_on_the_sim_rig_runs_the_trials_of_sim_collect(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # one exploration procedure: the same seeds, depths, drag steps and actions; the fills differ
+    # only by the weighing (the sim arm of the dig loop averages 20 readings, sim collect one)
+    from bucketfill.sim.collector import CollectSettings, collect
+
+    out = tmp_path / "edge"
+    rc = main(["collect", "--trials", "4", "--seed", "6", "--out", str(out), "--max-steps", "3",
+               "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    collect(tmp_path / "sim", 4, seed=6, settings=CollectSettings(max_steps=3), progress=False)
+    edge, sim = list(TrialDataset(out)), list(TrialDataset(tmp_path / "sim"))
+    assert TrialDataset(out).manifest == TrialDataset(tmp_path / "sim").manifest
+    assert [r.seed for r in edge] == [r.seed for r in sim]
+    assert [r.drag_depth for r in edge] == [r.drag_depth for r in sim]
+    assert [r.n_steps for r in edge] == [r.n_steps for r in sim]
+    for a, b in zip(edge, sim, strict=True):
+        assert a.u.tolist() == b.u.tolist()
+        assert a.fill_factor == pytest.approx(b.fill_factor, abs=0.02)
+        np.testing.assert_allclose(a.maps, b.maps, atol=1e-6)  # the log keeps float32 maps
+
+
+def test_edge_collect_refuses_a_depth_range_outside_the_rig_before_anything_moves(
+        tmp_path: Path, connects: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["collect", "--trials", "2", "--out", str(tmp_path / "d"), "--depth-range",
+               "0.01", "0.2", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "depth_range" in err and "allowed penetration depths" in err
+    assert len(err.strip().splitlines()) == 1
+    assert connects == [] and not (tmp_path / "d").exists()
+
+
 def test_export_command_writes_a_data_set_from_a_log(tmp_path: Path,
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     log = tmp_path / "log.sqlite"
