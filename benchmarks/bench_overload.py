@@ -9,9 +9,11 @@ default samples) back to back for ``--seconds`` (30). A client that gets 503 wit
 ``Retry-After`` waits that long before its next request, as the contract asks (``--no-backoff``:
 it does not, the harsher load). Throughout, the server's resident memory is sampled every 0.1
 s and a prober sends a light request every 0.5 s (``/healthz``; a one-item ``/v1/predict``,
-which shares the model's admission lane and so may be refused with 503 ``overloaded``). The
-moment the load stops (the clients send nothing more; their last requests may still run), the
-prober sends ``/healthz`` and a predict and records when each is answered.
+which shares the model's admission lane and so may be refused with 503 ``overloaded``). From
+the moment the load stops (the clients send nothing more; their last requests may still run),
+the prober sends ``/healthz`` and a predict every 0.05 s and records when each first gets 200.
+``--largest``: the clients send the largest decision the request limits allow instead
+(``max_drag_options`` options of ``max_samples`` samples), the bound on memory per request.
 
 Goals (issue 12): every answer within 1 s, a result or 503 ``overloaded`` with Retry-After;
 RSS <= 1.5 GB throughout; after the load stops, light requests answered normally (200) within
@@ -62,6 +64,7 @@ GOAL_RSS_MB = 1536.0
 GOAL_LIGHT_AFTER_S = 1.0
 PROBE_MARGIN_S = 2.0
 RSS_GROWTH_MB = 64.0
+RECOVERY_GIVE_UP_S = 60.0
 # the defaults of the settings the probes test (service/settings.py)
 HEADER_TIMEOUT_S = 10.0
 BODY_TIMEOUT_S = 10.0
@@ -156,9 +159,21 @@ def _light(url: str, bodies: dict[str, tuple[str, str, bytes | None]]
     return got
 
 
+def largest_bodies(bundle: Any) -> list[dict[str, Any]]:
+    """Decisions of the largest size the default request limits allow."""
+    from bucketfill.service.settings import ServiceSettings
+
+    fields = ServiceSettings.model_fields
+    options = int(fields["max_drag_options"].default)
+    samples = int(fields["max_samples"].default)
+    bodies = bs.decision_bodies(bundle, stroke=(options + 0.5) * bundle.drag_step)
+    return [{**b, "samples": samples} for b in bodies]
+
+
 def run_overload(url: str, pid: int, bundle: Any, clients: int, seconds: float,
-                 backoff: bool) -> bool:
-    heavy = [json.dumps(b).encode() for b in bs.decision_bodies(bundle)]
+                 backoff: bool, largest: bool = False) -> bool:
+    bodies = largest_bodies(bundle) if largest else bs.decision_bodies(bundle)
+    heavy = [json.dumps(b).encode() for b in bodies]
     predict = bs.decision_bodies(bundle, 1)[0]
     item = {k: v for k, v in predict.items() if k in ("soil_state", "penetration_depth",
                                                       "dragged_length")}
@@ -177,7 +192,15 @@ def run_overload(url: str, pid: int, bundle: Any, clients: int, seconds: float,
         while not stopped.wait(0.5):
             during.append((time.monotonic() - start, _light(url, light)))
         stop_t = time.monotonic()
-        after = _light(url, light)
+        recovered: dict[str, tuple[int, str, float]] = {}
+        last: dict[str, tuple[int, str, float]] = {}
+        while len(recovered) < len(light) and time.monotonic() - stop_t < RECOVERY_GIVE_UP_S:
+            for name, res in _light(url, {k: v for k, v in light.items()
+                                          if k not in recovered}).items():
+                last[name] = res
+                if res[0] == 200:
+                    recovered[name] = (res[0], res[1], time.monotonic() - stop_t)
+            time.sleep(0.05)
         records = out.get(timeout=600)
         load.join()
         drained = time.monotonic() - stop_t
@@ -192,7 +215,9 @@ def run_overload(url: str, pid: int, bundle: Any, clients: int, seconds: float,
     refused = [r for r in records if r[3] == "overloaded"]
     no_retry_after = sum(1 for r in refused if r[4] is None)
     late = [r for r in records if r[1] > GOAL_ANSWER_S]
-    print(f"\noverload: {clients} clients x {seconds:g} s of full-stroke decisions "
+    kind = (f"largest decisions ({len(bodies) and bodies[0]['samples']} samples)" if largest
+            else "full-stroke decisions")
+    print(f"\noverload: {clients} clients x {seconds:g} s of {kind} "
           f"({'honouring Retry-After' if backoff else 'no back-off'}); load average "
           f"{bs.load_average()}")
     print(f"  answers {len(records)}: " + ", ".join(f"{k} {v}" for k, v in sorted(codes.items()))
@@ -216,8 +241,13 @@ def run_overload(url: str, pid: int, bundle: Any, clients: int, seconds: float,
         n_ok = sum(1 for _, p in during if p[name][0] == 200)
         print(f"  light {name} during the load: {n_ok}/{len(during)} answered 200, slowest "
               f"{dt * 1e3:.1f} ms ({status} {code})")
-    for name, (status, code, dt) in after.items():
-        print(f"  light {name} sent as the load stopped: {status} {code} in {dt * 1e3:.1f} ms")
+    for name in light:
+        if name in recovered:
+            print(f"  light {name} after the load: first 200 {recovered[name][2]:.2f} s after "
+                  "it stopped (asked every 0.05 s)")
+        else:
+            print(f"  light {name} after the load: no 200 within {RECOVERY_GIVE_UP_S:g} s (last "
+                  f"{last[name][0]} {last[name][1]})")
     print(f"  the clients' last requests finished {drained:.2f} s after the load stopped")
     checks = [
         ("every answer within 1 s", len(late) == 0 and lat.size > 0),
@@ -225,7 +255,8 @@ def run_overload(url: str, pid: int, bundle: Any, clients: int, seconds: float,
          set(codes) <= {"ok", "overloaded"} and no_retry_after == 0),
         ("RSS <= 1.5 GB throughout", peak <= GOAL_RSS_MB),
         ("light requests 200 within 1 s after the load",
-         all(s == 200 and dt <= GOAL_LIGHT_AFTER_S for s, _, dt in after.values())),
+         len(recovered) == len(light)
+         and all(dt <= GOAL_LIGHT_AFTER_S for _, _, dt in recovered.values())),
         ("healthz 200 within 1 s during the load",
          all(p["healthz"][0] == 200 and p["healthz"][2] <= GOAL_ANSWER_S for _, p in during)),
     ]
@@ -440,6 +471,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--no-backoff", action="store_true",
                         help="clients do not wait Retry-After after a 503")
+    parser.add_argument("--largest", action="store_true",
+                        help="the largest decision the request limits allow, not the full stroke")
     parser.add_argument("--skip-overload", action="store_true")
     parser.add_argument("--skip-probes", action="store_true")
     parser.add_argument("--env", action="append", default=[],
@@ -458,7 +491,7 @@ def main(argv: list[str] | None = None) -> int:
         proc, url = bs.start_server(model_dir, env)
         try:
             ok &= run_overload(url, proc.pid, bundle, args.clients, args.seconds,
-                               not args.no_backoff)
+                               not args.no_backoff, args.largest)
         finally:
             bs.stop_server(proc)
     if not args.skip_probes:
