@@ -86,9 +86,11 @@ class ControlSettings:
     max_step: float = 0.5
     """Longest Newton step in normalised action coordinates (the box is [0, 1]³)."""
     line_search: tuple[float, ...] = (1.0, 0.35, 0.1)
-    hessian: Literal["fd", "autograd"] = "fd"
-    """Hessian of the Newton step: forward differences of autograd gradients (one batched
-    evaluation of p + 1 gradients, the cheaper) or exact second-order autograd."""
+    hessian: Literal["analytic", "fd", "autograd"] = "analytic"
+    """Gradient and Hessian of the Newton step: in closed form from the fill model's
+    ``latent_jet`` (one product with a cached matrix per action coordinate, no backward pass;
+    models without ``latent_jet`` use "fd"), forward differences of autograd gradients (one
+    batched evaluation of p + 1 gradients), or exact second-order autograd."""
     fd_step: float = 1e-5
     """Forward-difference step in normalised action coordinates."""
     samples: int = 64
@@ -170,6 +172,32 @@ def scoop_cost(
     return cost, lat.a, var
 
 
+def scoop_cost_jet(
+    model: Any, S: torch.Tensor, U: torch.Tensor, y_d: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``C_s`` (b,) with its gradient (b, 3) and Hessian (b, 3, 3) in the action ``U``, in
+    closed form from ``model.latent_jet`` (the fill model's inputs are ``[S, U]``).
+
+    With ``e = exp(μ + σ²/2)`` and ``t = ∇μ + ½∇σ²``: ``C = c² + e + (a − y_d)²``,
+    ``∇C = ∇c² + e t + 2 (a − y_d) ∇a``, ``∇²C = ∇²c² + e (t tᵀ + ∇²μ + ½∇²σ²) + 2 ∇a ∇aᵀ
+    + 2 (a − y_d) ∇²a``.
+    """
+    n_x = S.shape[1]
+    jet = model.latent_jet(torch.cat([S, U], dim=-1), cols=range(n_x, n_x + U.shape[1]))
+    e = torch.exp(jet.mu + 0.5 * jet.s2)
+    t = jet.dmu + 0.5 * jet.ds2
+    r = jet.a - y_d
+    cost = jet.c2 + e + r**2
+    grad = jet.dc2 + e[:, None] * t + 2.0 * r[:, None] * jet.da
+    hess = (
+        jet.hc2
+        + e[:, None, None] * (t[:, :, None] * t[:, None, :] + jet.hmu + 0.5 * jet.hs2)
+        + 2.0 * jet.da[:, :, None] * jet.da[:, None, :]
+        + 2.0 * r[:, None, None] * jet.ha
+    )
+    return cost, grad, hess
+
+
 # ---------------------------------------------------------------------------------------------
 # a batched projected Newton method on the unit box
 
@@ -186,11 +214,17 @@ class BoxResult:
     last finite point); None in results built before this field existed."""
 
 
+Derivatives = Callable[[torch.Tensor, torch.Tensor],
+                       tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+"""``derivs(z, idx) -> (f (r,), gradient (r, p), Hessian (r, p, p))`` of the problems ``idx``."""
+
+
 def minimise_on_unit_box(
     fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     z0: torch.Tensor,
     settings: ControlSettings,
     should_stop: StopCheck | None = None,
+    derivs: Derivatives | None = None,
 ) -> BoxResult:
     """Minimise ``b`` independent smooth functions of ``p`` variables over ``[0, 1]^p``.
 
@@ -199,9 +233,10 @@ def minimise_on_unit_box(
     Newton step (Hessian eigenvalues replaced by their absolute values, floored; the Hessian by
     forward differences of autograd gradients unless ``settings.hessian == "autograd"``) on the free
     variables (those not held at a bound by the gradient), then the best of a few step sizes
-    in one batched evaluation. Problems stop independently. ``should_stop`` (optional) is asked
-    before each of an iteration's two batched evaluations; when it answers True the call raises
-    :class:`~bucketfill.core.errors.WorkCancelled`.
+    in one batched evaluation. Problems stop independently. ``derivs`` (optional) gives the
+    value, gradient and Hessian in closed form; ``fn`` then serves only the line search.
+    ``should_stop`` (optional) is asked before each of an iteration's two batched evaluations;
+    when it answers True the call raises :class:`~bucketfill.core.errors.WorkCancelled`.
     """
     b, p = z0.shape
     z = z0.detach().clone().clamp(0.0, 1.0)
@@ -220,7 +255,9 @@ def minimise_on_unit_box(
         _check_stop(should_stop)
         r = idx.numel()
         zd = z[idx]
-        if settings.hessian == "autograd":
+        if derivs is not None:
+            f0, g, H = derivs(zd, idx)
+        elif settings.hessian == "autograd":
             zi = zd.clone().requires_grad_(True)
             fi = fn(zi, idx)
             (g,) = torch.autograd.grad(fi.sum(), zi, create_graph=True)
@@ -360,8 +397,17 @@ def optimise_scoop(
         U = lo + z * width
         return scoop_cost(model, S_rep[idx], U, y_d)[0]
 
+    derivs: Derivatives | None = None
+    if settings.hessian == "analytic" and callable(getattr(model, "latent_jet", None)):
+        w2 = width[:, None] * width[None, :]
+
+        def derivs(z: torch.Tensor, idx: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            cost, grad, hess = scoop_cost_jet(model, S_rep[idx], lo + z * width, y_d)
+            return cost, grad * width, hess * w2
+
     z0 = (torch.as_tensor(U0.reshape(-1, 3)) - lo) / span
-    res = minimise_on_unit_box(fn, z0, settings, should_stop=should_stop)
+    res = minimise_on_unit_box(fn, z0, settings, should_stop=should_stop, derivs=derivs)
     _check_stop(should_stop)
     f = res.f.reshape(b, m)
     f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf))
