@@ -29,11 +29,13 @@ reader (training) never migrates and refuses a store that is not at :data:`SCHEM
 
 Tables (version 2):
 
-- ``bucketfill_kind``: one row, the *rig kind* every trial of the store shares: the
-  training-relevant part of the data-set manifest (``scoop_box``, ``drag_step``,
-  ``depth_map``, ``bucket``) as canonical JSON and its SHA-256. The first upload sets it; an
-  upload of another kind is refused (:class:`UploadConflictError`), so a store never mixes
-  depth-map grids or action boxes.
+- ``bucketfill_kind``: one row, the *rig kind* every trial of the store shares: the rig's
+  part of the data-set manifest (:data:`KIND_KEYS`: ``scoop_box``, ``drag_step``,
+  ``depth_map``, ``bucket``, and the rig facts :data:`KIND_WORLD_FACTS` of its ``world``:
+  soil density, stroke, scoop angles, penetration depths) as canonical JSON and its SHA-256.
+  The first upload sets it; an upload of another kind is refused
+  (:class:`UploadConflictError`), so a store never mixes depth-map grids, action boxes or rigs
+  that a bundle would describe differently.
 - ``bucketfill_manifests``: each distinct full data-set manifest (canonical JSON, its SHA-256
   unique); rigs of one kind differ in their ``world`` notes (a UR controller's host, a
   simulator's seed).
@@ -78,8 +80,11 @@ from bucketfill.core.errors import InputError
 from bucketfill.core.trials import FORMAT, VERSION, TrialRecord, implausible_values
 
 URL_SCHEMES = ("postgresql://", "postgres://")
-#: The manifest keys that every trial of one store shares (its rig kind).
+#: The manifest keys that every trial of one store shares (its rig kind) ...
 KIND_KEYS = ("scoop_box", "drag_step", "depth_map", "bucket")
+#: ... and the rig facts of its ``world`` (those :func:`bucketfill.core.rig.rig_of_dataset`
+#: reads; ``theta_start`` is 0 where absent, any other fact a world lacks counts as null).
+KIND_WORLD_FACTS = ("density", "stroke", "theta_start", "theta_end", "depth_min", "depth_max")
 #: Seconds to wait for the server when the URL names no ``connect_timeout``.
 CONNECT_TIMEOUT_S = 10
 #: Trials fetched per query while reading.
@@ -285,8 +290,15 @@ def _manifest(manifest: Any) -> dict[str, Any]:
     return out
 
 
+def _kind_of(manifest: dict[str, Any]) -> dict[str, Any]:
+    raw = manifest.get("world")
+    world: dict[str, Any] = raw if isinstance(raw, dict) else {}
+    facts = {k: world.get(k, 0.0 if k == "theta_start" else None) for k in KIND_WORLD_FACTS}
+    return {**{k: manifest[k] for k in KIND_KEYS}, "world": facts}
+
+
 def _kind(manifest: dict[str, Any]) -> str:
-    return _canonical({k: manifest[k] for k in KIND_KEYS})
+    return _canonical(_kind_of(manifest))
 
 
 def _f8(values: np.ndarray) -> bytes:
@@ -589,7 +601,10 @@ class CentralStore:
             stored = json.loads(stored_kind)
         except ValueError:
             return f"the rig kind recorded in the trial store {self.url} is damaged"
-        diff = [k for k in KIND_KEYS if stored.get(k) != man.get(k)]
+        mine = _kind_of(man)
+        diff = [k for k in KIND_KEYS if stored.get(k) != mine[k]]
+        stored_world = stored.get("world") if isinstance(stored.get("world"), dict) else {}
+        diff += [f"world.{k}" for k in KIND_WORLD_FACTS if stored_world.get(k) != mine["world"][k]]
         return (f"rig {rig}'s trials are of another rig kind than the trial store {self.url} "
                 f"holds (they differ in {', '.join(diff)}): use a store of their own; nothing "
                 "was stored")

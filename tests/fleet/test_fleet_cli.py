@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import psycopg
 import pytest
 
@@ -144,7 +145,9 @@ def test_train_from_the_store_uses_exactly_the_data_of_the_directory(
     assert store["training"]["data_dir"] == pg_url
     for key in ("n_trials", "n_train_trials", "n_holdout_trials"):
         assert store["training"][key] == disk["training"][key]
-    assert store["world"] == disk["world"]
+    rig_keys = [k for k in ("world", "rig", "dataset", "action_bounds", "drag_step",
+                            "depth_map_shape") if k in disk]
+    assert rig_keys and all(store[k] == disk[k] for k in rig_keys)
     for part in ("fill", "soil"):
         a, b = store["metrics"][part], disk["metrics"][part]
         if part == "soil":
@@ -159,3 +162,23 @@ def test_train_from_a_database_without_a_store_is_one_line(
     err = [e for e in capsys.readouterr().err.splitlines() if e.strip()]
     assert rc != 0 and len(err) == 1 and "holds no bucketfill trial store" in err[0]
     assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.slow
+def test_train_from_a_store_of_several_rigs_writes_a_bundle_set_that_loads(
+        pg_url: str, rig_logs: dict[str, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from bucketfill.models.bundleset import ControllerBundle
+
+    for rig, log in rig_logs.items():
+        assert edge_main(["export", "--log", str(log), "--out", pg_url, "--rig", rig]) == 0
+    capsys.readouterr()
+    assert cli_main(["train", "--data", pg_url, "--out", str(tmp_path), "--fill-points", "8",
+                     "--soil-points", "20", "--holdout", "0.2", "--model", "homoscedastic"]) == 0
+    payload = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    bundle = ControllerBundle.load(payload["bundle"])
+    assert bundle.manifest["training"]["n_trials"] == 10
+    assert bundle.manifest["training"]["n_holdout_trials"] == 2
+    man = pg.StoreDataset(pg_url).manifest  # the bundle's rig is the store's rig kind
+    assert bundle.drag_step == man["drag_step"]
+    assert np.array_equal(bundle.action_bounds, np.asarray(man["scoop_box"]))

@@ -67,6 +67,15 @@ def test_unreachable_server_is_one_clear_error() -> None:
         pg.CentralStore(f"postgresql://nobody@127.0.0.1:{port}/db?connect_timeout=3")
 
 
+def test_without_the_driver_a_store_url_names_the_fleet_extra(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setitem(sys.modules, "psycopg", None)  # import psycopg raises ImportError
+    with pytest.raises(pg.StoreError, match=r"install the fleet extra \(pip install"):
+        pg.CentralStore("postgresql://u@127.0.0.1:5432/db")
+    with pytest.raises(InputError, match="is not a trial data set"):  # folders need no driver
+        pg.open_trials(str(tmp_path))
+
+
 @pytest.mark.parametrize("rig", ["", " rig", "a b", "-x", "x" * 129, "rig\n"])
 def test_bad_rig_name_is_refused(rig: str) -> None:
     with pytest.raises(pg.StoreError, match="rig name"):
@@ -232,11 +241,16 @@ def test_rigs_of_one_kind_share_a_store_and_read_back_with_a_fleet_manifest(
 def test_another_rig_kind_is_refused(pg_url: str, rig_logs: dict[str, Path]) -> None:
     manifest, records = _exportable(rig_logs["rig-a"])
     other = {**manifest, "drag_step": manifest["drag_step"] * 2}
+    soil = {**manifest, "world": {**manifest["world"], "density": 1700.0}}
     with pg.CentralStore(pg_url, migrate=True) as store:
         store.upload("rig-a", manifest, records[:1])
-        with pytest.raises(pg.UploadConflictError, match=r"another rig kind .* drag_step"):
+        with pytest.raises(pg.UploadConflictError, match=r"another rig kind .* in drag_step"):
             store.upload("rig-z", other, records[1:])
-    assert _count(pg_url) == 1
+        with pytest.raises(pg.UploadConflictError, match=r"differ in world\.density\)"):
+            store.upload("rig-y", soil, records[1:])
+        notes = {**manifest, "world": {**manifest["world"], "host": "10.0.0.7"}}
+        assert store.upload("rig-x", notes, records[1:]).written == 3  # notes may differ
+    assert _count(pg_url) == 4
 
 
 def test_an_implausible_record_is_refused_before_anything_is_stored(
