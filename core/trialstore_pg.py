@@ -211,7 +211,8 @@ def is_store_url(text: object) -> bool:
 
 def redact(url: str) -> str:
     """``url`` with its password (if any) replaced by ``***``: safe to print and to record."""
-    return re.sub(r"(://[^/@:]*):[^/@]*@", r"\1:***@", url)
+    url = re.sub(r"(://[^/@:]*):[^/@]*@", r"\1:***@", url)
+    return re.sub(r"([?&]password=)[^&]*", r"\1***", url, flags=re.IGNORECASE)
 
 
 def _driver() -> Any:

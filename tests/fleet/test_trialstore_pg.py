@@ -55,6 +55,8 @@ def test_password_never_appears_in_messages() -> None:
         pg.CentralStore("postgresql://u:s3cret@h:notaport/db")
     assert "s3cret" not in err.value.message and "u:***@h" in err.value.message
     assert pg.redact("postgresql://u:s3cret@h/db") == "postgresql://u:***@h/db"
+    assert pg.redact("postgresql://u@h/db?sslmode=require&password=s3cret&x=1") == \
+        "postgresql://u@h/db?sslmode=require&password=***&x=1"
 
 
 def test_unreachable_server_is_one_clear_error() -> None:
@@ -124,6 +126,19 @@ def test_a_store_at_version_1_is_migrated_keeping_its_trials(pg_url: str,
     with pg.CentralStore(pg_url, migrate=True) as store:
         assert store.schema_version() == 2
         assert store.upload("rig-a", manifest, records).written == len(records)
+
+
+def test_one_database_holds_a_store_per_schema(pg_url: str, rig_logs: dict[str, Path]) -> None:
+    with psycopg.connect(pg_url, autocommit=True) as conn:
+        conn.execute("CREATE SCHEMA fleet_b")
+    url_b = pg_url + "?options=-csearch_path%3Dfleet_b"
+    with pg.CentralStore(pg_url, migrate=True) as store:
+        store.upload("rig-a", *_exportable(rig_logs["rig-a"]))
+    with pg.CentralStore(url_b, migrate=True) as store:
+        store.upload("rig-b", *_exportable(rig_logs["rig-b"]))
+    assert [o[0] for o in pg.StoreDataset(pg_url).origins] == ["rig-a"] * 4
+    assert [o[0] for o in pg.StoreDataset(url_b).origins] == ["rig-b"] * 3
+    assert _count(pg_url, "fleet_b.bucketfill_trials") == 3
 
 
 def test_reading_a_database_without_a_store_says_so(pg_url: str) -> None:
