@@ -113,8 +113,18 @@ class RigSpec:
         return rig
 
     def manifest(self, seed: int | None) -> dict[str, Any]:
-        """The trial data-set manifest (:func:`bucketfill.core.trials.make_manifest`)."""
-        return make_manifest(world=self.world, scoop_box=self.scoop_box_array,
+        """The trial data-set manifest (:func:`bucketfill.core.trials.make_manifest`): the
+        bucket, drag step, scoop box and depth-map grid at its top, and in its ``world`` the
+        rig's notes with the facts :data:`WORLD_FACTS` where the notes do not record them (a
+        simulated world's parameters do, under the same names), so that :func:`rig_of_dataset`
+        reads the whole rig back."""
+        lo, hi = self.depth_range
+        facts: dict[str, Any] = {"density": self.density, "stroke": self.stroke,
+                                 "theta_end": self.theta_end, "depth_min": lo, "depth_max": hi}
+        if self.theta_start != 0.0:
+            facts["theta_start"] = self.theta_start
+        world = {**facts, **self.world}
+        return make_manifest(world=world, scoop_box=self.scoop_box_array,
                              drag_step=self.drag_step, depth_map=self.spec.to_dict(),
                              bucket=self.bucket.to_dict(), seed=seed)
 
@@ -168,6 +178,38 @@ class RigSpec:
                    spec=DepthMapSpec.from_dict(d["depth_map"]),
                    depth_range=(depth_range[0], depth_range[1]),
                    world=d.get("world", {}))
+
+
+#: The rig facts a data-set manifest's ``world`` records by name (the simulator's parameters
+#: use the same names); ``theta_start`` is 0 where absent.
+WORLD_FACTS = ("density", "stroke", "theta_start", "theta_end", "depth_min", "depth_max")
+#: The rig facts at a data-set manifest's top (a simulated world's parameters repeat them).
+TOP_FACTS = ("bucket", "drag_step", "scoop_box", "depth_map")
+
+
+def rig_of_dataset(manifest: Any) -> RigSpec:
+    """The rig a trial data set's manifest describes (:meth:`RigSpec.manifest`, or a simulated
+    collection's): its top-level bucket, drag step, scoop box and depth-map grid, and the
+    :data:`WORLD_FACTS` of its ``world``; the rest of the world (the simulator's other
+    parameters, a rig's notes) becomes the rig's ``world``, so no fact is kept twice. Raises
+    :class:`InputError` naming what is missing or malformed."""
+    if not isinstance(manifest, dict):
+        raise InputError("a data-set manifest must be a JSON object", field="manifest")
+    world = manifest.get("world")
+    if not isinstance(world, dict):
+        raise InputError("the data-set manifest has no world description", field="world")
+    missing = [k for k in ("density", "stroke", "theta_end", "depth_min", "depth_max")
+               if k not in world] + [k for k in TOP_FACTS if k not in manifest]
+    if missing:
+        raise InputError(f"the data-set manifest does not record the rig's "
+                         f"{', '.join(missing)}", field=missing[0])
+    notes = {k: v for k, v in world.items() if k not in WORLD_FACTS and k not in TOP_FACTS}
+    return RigSpec.from_dict({
+        "bucket": manifest["bucket"], "density": world["density"], "stroke": world["stroke"],
+        "drag_step": manifest["drag_step"], "scoop_box": manifest["scoop_box"],
+        "theta_start": world.get("theta_start", 0.0), "theta_end": world["theta_end"],
+        "depth_map": manifest["depth_map"],
+        "depth_range": [world["depth_min"], world["depth_max"]], "world": notes})
 
 
 def rig_path(source: str | Path) -> Path:

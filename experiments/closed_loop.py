@@ -31,6 +31,7 @@ import numpy as np
 
 from bucketfill.core.errors import InputError
 from bucketfill.core.geometry import DepthMapSpec
+from bucketfill.core.rig import RigSpec
 from bucketfill.core.trials import TrialDataset
 from bucketfill.experiments.controllers import BundleController, RecordingController
 from bucketfill.experiments.data import ensure_data, load_controllers, train_controllers
@@ -266,25 +267,45 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     bundle sets to use instead of training (then ``data`` defaults to their training data);
     ``trained``: already loaded bundle sets by kind (used by ``experiment all``).
     """
-    from bucketfill.client.loop import (
-        Controller,
-        DigLoop,
-        HeuristicController,
-        RigSpec,
-        TrialPlan,
-        make_plans,
-    )
-    from bucketfill.client.store import TrialStore
-    from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
-
     s = settings
     out = Path(out)
     report = Report(out, "Closed-loop fill control on the simulator")
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
-    kinds = tuple(c for c in s.controllers if c != "heuristic")
-
     t = time.perf_counter()
+    models, data_path = _models_and_data(out, s, data, bundles, trained, progress, echo)
+    timings["data_and_training"] = time.perf_counter() - t
+    params, rig = _simulated_rig(s, data_path, models)
+    episodes = _run_episodes(out, s, params, rig, models, timings, progress, echo)
+    stats, summary, paired, model_floor = _score(s, episodes, tuple(models))
+    reach = _reachability(data_path, params, s.targets)
+    goals = _goals(stats, s.targets)
+    timings["total"] = time.perf_counter() - t_all
+
+    report.json("closed_loop.json", summary)
+    report.json("closed_loop_details.json", {
+        "settings": asdict(s), "stats": stats, "paired_rmse_vs_vhgpr": paired,
+        "model_predicted": model_floor, "reachability": reach, "goals": goals,
+        "timings_s": timings, "episodes": episodes,
+        "bundles": {k: {"name": b.name, "version": b.version, "metrics": b.metrics}
+                    for k, b in models.items()},
+        "data": str(data_path) if data_path is not None else None,
+    })
+    _write_report(report, s, stats, episodes, paired, model_floor, reach, goals, timings)
+    _histograms(report, episodes, s.controllers, s.targets)
+    _rmse_plot(report, stats, s.targets)
+    report.write()
+    return ClosedLoopResult(stats=stats, episodes=episodes, summary=summary, goals=goals,
+                            timings=timings, out=out)
+
+
+def _models_and_data(out: Path, s: ClosedLoopSettings, data: str | Path | None,
+                     bundles: str | Path | None, trained: dict[str, ControllerBundle] | None,
+                     progress: bool, echo: Echo
+                     ) -> tuple[dict[str, ControllerBundle], Path | None]:
+    """The GP controllers' bundle sets by kind (given, loaded from ``bundles`` or trained) and
+    the data set they were trained on (``None`` when it is not known)."""
+    kinds = tuple(c for c in s.controllers if c != "heuristic")
     models: dict[str, ControllerBundle] = {}
     if trained is not None:
         models = {k: trained[k] for k in kinds}
@@ -299,18 +320,23 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     if kinds and not models:
         assert data_path is not None
         models = train_controllers(data_path, out / "models", s.data, kinds, echo=echo)
-    timings["data_and_training"] = time.perf_counter() - t
+    return models, data_path
 
+
+def _simulated_rig(s: ClosedLoopSettings, data_path: Path | None,
+                   models: dict[str, ControllerBundle]) -> tuple[WorldParams, RigSpec]:
+    """The world the episodes run in and its rig: the data set's (else the first bundle set's
+    rig), checked against the bundles' depth maps and the settings' depth range."""
     if data_path is not None:
         ds = TrialDataset(data_path)
         params = WorldParams.from_dict(ds.manifest["world"]) if ds.manifest.get("world") \
             else WorldParams()
         spec = DepthMapSpec.from_dict(ds.manifest["depth_map"])
+    elif models:
+        bundle_rig = next(iter(models.values())).rig
+        params, spec = WorldParams.from_rig(bundle_rig), bundle_rig.spec
     else:
-        man = next(iter(models.values())).manifest.get("world", {}) if models else {}
-        params = WorldParams.from_dict(man["world"]) if man.get("world") else WorldParams()
-        spec = DepthMapSpec.from_dict(man["depth_map"]) if man.get("depth_map") \
-            else DepthMapSpec()
+        params, spec = WorldParams(), DepthMapSpec()
     rig = RigSpec.from_world_params(params, spec=spec)
     for kind, b in models.items():
         if tuple(b.depth_map_shape) != spec.shape:
@@ -320,6 +346,18 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     if lo < rig.depth_range[0] or hi > rig.depth_range[1]:
         raise InputError(f"depth range {s.depth_range} m outside the world's "
                          f"{rig.depth_range} m", field="depth_range")
+    return params, rig
+
+
+def _run_episodes(out: Path, s: ClosedLoopSettings, params: WorldParams, rig: RigSpec,
+                  models: dict[str, ControllerBundle], timings: dict[str, float],
+                  progress: bool, echo: Echo) -> list[dict[str, Any]]:
+    """Every controller on the same seeded worlds and depths at every target, through the dig
+    loop on the simulated rig, logged in ``closed_loop_log.sqlite``; one record per episode
+    (:func:`_episode_record`); each controller's wall time into ``timings``."""
+    from bucketfill.client.loop import DigLoop, TrialPlan, make_plans
+    from bucketfill.client.store import TrialStore
+    from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
 
     base = make_plans(rig, s.targets[0], s.episodes, depth_range=s.depth_range, seed=s.seed)
     plans = {t: [TrialPlan(t, p.depth, p.seed) for p in base] for t in s.targets}
@@ -335,12 +373,7 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     episodes: list[dict[str, Any]] = []
     with TrialStore(log_path) as store, robot, camera:
         for ctrl_name in s.controllers:
-            inner: Controller
-            if ctrl_name == "heuristic":
-                inner = HeuristicController(rig)
-            else:
-                inner = BundleController(models[ctrl_name], name=ctrl_name, samples=s.samples)
-            ctrl = RecordingController(inner)
+            ctrl = RecordingController(_controller(ctrl_name, rig, models, s))
             loop = DigLoop(robot, camera, store, ctrl, rig, fallback="stop",
                            prepare_trial=reset,
                            run_config={"command": "experiment closed-loop",
@@ -369,7 +402,25 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
             timings[f"run_{ctrl_name}"] = time.perf_counter() - t
             echo(f"[closed-loop] {ctrl_name}: {total} episodes in "
                  f"{timings[f'run_{ctrl_name}']:.1f} s")
+    return episodes
 
+
+def _controller(name: str, rig: RigSpec, models: dict[str, ControllerBundle],
+                s: ClosedLoopSettings) -> Any:
+    """The controller called ``name``: the heuristic, or a GP bundle set deciding in process."""
+    from bucketfill.client.loop import HeuristicController
+
+    if name == "heuristic":
+        return HeuristicController(rig)
+    return BundleController(models[name], name=name, samples=s.samples)
+
+
+def _score(s: ClosedLoopSettings, episodes: list[dict[str, Any]], kinds: tuple[str, ...]
+           ) -> tuple[dict[str, dict[str, dict[str, Any]]], dict[str, Any],
+                      dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """Per controller and target: the statistics (with the prediction scores), the summary of
+    ``closed_loop.json`` (with the depth bins), the paired RMSE differences against VHGPR and
+    what the GP models predicted at the scoops they ran."""
     stats: dict[str, dict[str, dict[str, Any]]] = {}
     for ctrl_name in s.controllers:
         stats[ctrl_name] = {}
@@ -388,21 +439,35 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
                 {k: scores[k] for k in ("pred_bias", "pred_err_sd", "coverage_90")})
             stats[ctrl_name][target_key(t)]["prediction"] = scores
     summary["bins"] = depth_bins_by_controller(episodes, s)
+    return stats, summary, _paired(s, episodes), _model_floor(s, episodes, kinds)
+
+
+def _paired(s: ClosedLoopSettings, episodes: list[dict[str, Any]]
+            ) -> dict[str, dict[str, Any]]:
+    """Paired RMSE differences, VHGPR against every other controller, per target."""
     paired: dict[str, dict[str, Any]] = {}
-    if "vhgpr" in s.controllers:
-        for other in s.controllers:
-            if other == "vhgpr":
-                continue
-            paired[other] = {}
-            for t in s.targets:
-                a = {e["episode"]: e["fill"] for e in episodes if e["controller"] == "vhgpr"
-                     and e["target"] == t and e["fill"] is not None}
-                b = {e["episode"]: e["fill"] for e in episodes if e["controller"] == other
-                     and e["target"] == t and e["fill"] is not None}
-                common = sorted(set(a) & set(b))
-                if common:
-                    paired[other][target_key(t)] = paired_difference(
-                        [a[i] for i in common], [b[i] for i in common], t, s.stats)
+    if "vhgpr" not in s.controllers:
+        return paired
+    for other in s.controllers:
+        if other == "vhgpr":
+            continue
+        paired[other] = {}
+        for t in s.targets:
+            a = {e["episode"]: e["fill"] for e in episodes if e["controller"] == "vhgpr"
+                 and e["target"] == t and e["fill"] is not None}
+            b = {e["episode"]: e["fill"] for e in episodes if e["controller"] == other
+                 and e["target"] == t and e["fill"] is not None}
+            common = sorted(set(a) & set(b))
+            if common:
+                paired[other][target_key(t)] = paired_difference(
+                    [a[i] for i in common], [b[i] for i in common], t, s.stats)
+    return paired
+
+
+def _model_floor(s: ClosedLoopSettings, episodes: list[dict[str, Any]], kinds: tuple[str, ...]
+                 ) -> dict[str, dict[str, Any]]:
+    """Per GP controller and target: its mean predicted fill and sd at the scoops it ran and the
+    RMSE those predictions imply (percent)."""
     model_floor: dict[str, dict[str, Any]] = {}
     for ctrl_name in kinds:
         model_floor[ctrl_name] = {}
@@ -417,25 +482,7 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
                     "mean_predicted_sd": float(np.mean(sd)),
                     "mean_predicted_fill": float(np.mean(pm)),
                 }
-    reach = _reachability(data_path, params, s.targets)
-    goals = _goals(stats, s.targets)
-    timings["total"] = time.perf_counter() - t_all
-
-    report.json("closed_loop.json", summary)
-    report.json("closed_loop_details.json", {
-        "settings": asdict(s), "stats": stats, "paired_rmse_vs_vhgpr": paired,
-        "model_predicted": model_floor, "reachability": reach, "goals": goals,
-        "timings_s": timings, "episodes": episodes,
-        "bundles": {k: {"name": b.name, "version": b.version, "metrics": b.metrics}
-                    for k, b in models.items()},
-        "data": str(data_path) if data_path is not None else None,
-    })
-    _write_report(report, s, stats, episodes, paired, model_floor, reach, goals, timings)
-    _histograms(report, episodes, s.controllers, s.targets)
-    _rmse_plot(report, stats, s.targets)
-    report.write()
-    return ClosedLoopResult(stats=stats, episodes=episodes, summary=summary, goals=goals,
-                            timings=timings, out=out)
+    return model_floor
 
 
 def _write_report(report: Report, s: ClosedLoopSettings,

@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.geometry import DepthMapSpec
 from bucketfill.core.trials import TrialDataset
 from bucketfill.experiments.data import ensure_data, load_controllers, train_controllers
 from bucketfill.experiments.report import Report, fmt, new_figure, text_table
@@ -76,9 +75,7 @@ def run_cost_trace(out: str | Path, settings: CostTraceSettings, *,
     else:
         path = ensure_data(out, data, s.data, progress=progress, echo=echo)
         bundle = train_controllers(path, out / "models", s.data, ["vhgpr"], echo=echo)["vhgpr"]
-    man = bundle.manifest.get("world", {})
-    params = WorldParams.from_dict(man["world"]) if man.get("world") else WorldParams()
-    spec = DepthMapSpec.from_dict(man["depth_map"]) if man.get("depth_map") else DepthMapSpec()
+    params, spec = WorldParams.from_rig(bundle.rig), bundle.rig.spec
     if data is not None and trained is None and bundles is None:
         params = WorldParams.from_dict(TrialDataset(data).manifest["world"])
     if not params.depth_min <= s.depth <= params.depth_max:

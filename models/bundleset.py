@@ -3,11 +3,13 @@
 On disk, ``ROOT/<name>/<version>/`` (``version`` a sortable string; the newest valid one is
 active) holds:
 
-- ``manifest.json``: schema version, kind ``"controller-bundle"``, name, version, created-at,
-  ``soil_names``, ``action_names``, ``action_bounds`` ((3, 2): min, max, metres), ``drag_step``
-  (m), ``depth_map_shape`` ((rows, cols)), the world description the heuristic needs (depth-map
-  grid, bucket geometry, scoop angles) under ``"world"``, the model kind of the GPs, training
-  metrics, the training-data hash, and the list of sub-bundles;
+- ``manifest.json``: schema version (2), kind ``"controller-bundle"``, name, version,
+  created-at, ``soil_names``, ``action_names``, the rig the data came from under ``"rig"`` (one
+  flat :meth:`bucketfill.core.rig.RigSpec.to_dict`: bucket, drag step, scoop box = the action
+  bounds, scoop angles, depth-map grid, …), the data set's provenance under ``"dataset"``, the
+  model kind of the GPs, training metrics, the training-data hash, and the list of sub-bundles
+  (read and checked in one place, :mod:`bucketfill.models.bundlecheck`, which also reads the
+  nested version 1);
 - ``encoder/``: the PCA soil-state encoder (a model bundle of kind ``"pca-encoder"``);
 - ``fill/``: the fill-factor model over ``x = [s, u]``;
 - ``soil_0/`` … ``soil_{n_s-1}/``: one soil-state model per encoder component over
@@ -21,7 +23,6 @@ problem. No code is ever run from a bundle.
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import tempfile
@@ -34,14 +35,20 @@ import torch
 
 from bucketfill.core.errors import BundleError, InputError
 from bucketfill.models import control
-from bucketfill.models.bundle import read_bundle, seal_manifest, write_bundle
-from bucketfill.models.bundlecheck import check_controller_manifest, part_digests
+from bucketfill.models.bundle import check_seal, read_bundle, seal_manifest, write_bundle
+from bucketfill.models.bundlecheck import (
+    READABLE_VERSIONS,
+    SCHEMA_VERSION,
+    check_controller_manifest,
+    flat_manifest,
+    manifest_rig,
+    part_digests,
+)
 from bucketfill.models.control import ControlSettings, ScoopResult, TransitionDecision
 from bucketfill.models.encoder import PCAEncoder
 from bucketfill.models.gp import VHGPR, HomoscedasticGP
 from bucketfill.models.predictive import central_interval
 
-SCHEMA_VERSION = 1
 KIND = "controller-bundle"
 ACTION_NAMES = ["u1", "u2", "u3"]
 FILL_INPUTS = ("seed", "proprio")
@@ -114,12 +121,10 @@ class ControllerBundle:
         self.fill_model = fill_model
         self.soil_models = soil_models
         self.settings = settings or ControlSettings()
-        self.action_bounds = np.asarray(manifest["action_bounds"], dtype=np.float64)
-        self.drag_step = float(manifest["drag_step"])
-        self.depth_map_shape = (
-            int(manifest["depth_map_shape"][0]),
-            int(manifest["depth_map_shape"][1]),
-        )
+        self.rig = manifest_rig(manifest)
+        self.action_bounds = self.rig.scoop_box_array
+        self.drag_step = float(self.rig.drag_step)
+        self.depth_map_shape = (int(self.rig.spec.rows), int(self.rig.spec.cols))
         self.soil_names = list(manifest["soil_names"])
         self.action_names = list(ACTION_NAMES)
         self.metrics: dict[str, Any] = dict(manifest.get("metrics", {}))
@@ -302,13 +307,17 @@ class ControllerBundle:
             raise BundleError(f"{mpath}: manifest is not a JSON object")
         if manifest.get("kind") != KIND:
             raise BundleError(f"{mpath}: kind is {manifest.get('kind')!r}, expected {KIND!r}")
-        if manifest.get("schema_version") != SCHEMA_VERSION:
+        if manifest.get("schema_version") not in READABLE_VERSIONS:
             raise BundleError(
-                f"{mpath}: schema version {manifest.get('schema_version')!r} is not "
-                f"{SCHEMA_VERSION}"
+                f"{mpath}: schema version {manifest.get('schema_version')!r} is not one of "
+                f"{list(READABLE_VERSIONS)}"
             )
         try:
-            check_controller_manifest(root, manifest)
+            sealed = manifest
+            if manifest["schema_version"] != SCHEMA_VERSION:
+                check_seal(sealed, f"{root.name}/manifest.json")  # the file as written
+                manifest = flat_manifest(sealed)
+            check_controller_manifest(root, manifest, sealed=sealed)
         except BundleError as exc:
             raise BundleError(f"{mpath}: {exc.message}", field=exc.field) from exc
         try:
@@ -328,20 +337,11 @@ class ControllerBundle:
             raise BundleError(f"{root}: unknown model kind {model_kind!r}")
         soil_names = list(manifest["soil_names"])
         n_s = len(soil_names)
-        bounds = np.asarray(manifest["action_bounds"], dtype=np.float64)
-        if (
-            bounds.shape != (3, 2)
-            or not np.all(np.isfinite(bounds))
-            or np.any(bounds[:, 0] > bounds[:, 1])
-        ):
-            raise BundleError(f"{root}: action_bounds must be a finite (3, 2) box")
-        drag_step = float(manifest["drag_step"])
-        if not math.isfinite(drag_step) or drag_step <= 0:
-            raise BundleError(f"{root}: drag_step must be > 0")
+        rig = manifest_rig(manifest)
         encoder = load_encoder(root / "encoder")
         if encoder.k != n_s:
             raise BundleError(f"{root}: encoder has {encoder.k} components, manifest names {n_s}")
-        shape = tuple(int(v) for v in manifest["depth_map_shape"])
+        shape = tuple(rig.spec.shape)
         if encoder.map_shape is None or tuple(encoder.map_shape) != shape:
             raise BundleError(f"{root}: encoder map shape {encoder.map_shape} != manifest {shape}")
         fill_inputs = manifest.get("fill_inputs", "seed")
@@ -412,7 +412,7 @@ def write_bundle_set(
         fill_model.save(tmp / "fill")
         for j, mdl in enumerate(soil_models):
             mdl.save(tmp / f"soil_{j}")
-        full = dict(manifest)
+        full = flat_manifest(manifest)
         full.update(
             schema_version=SCHEMA_VERSION,
             kind=KIND,

@@ -252,14 +252,12 @@ def _count_optimiser(request: Request, model: LoadedModel, endpoint: str, status
 
 
 def world_angle(model: LoadedModel, key: str) -> float | None:
-    """A scoop angle (rad) the bundle's world description records (``theta_end``), or None."""
-    world = model.bundle.manifest.get("world") or {}
-    for source in (world, world.get("world")):
-        if isinstance(source, dict):
-            value = source.get(key)
-            if isinstance(value, int | float) and not isinstance(value, bool):
-                return float(value)
-    return None
+    """A scoop angle (rad) of the bundle's rig (``theta_start`` or ``theta_end``; the rig of
+    the bundle's manifest, read in :mod:`bucketfill.models.bundlecheck`), or None when the
+    model records no rig."""
+    rig = getattr(model.bundle, "rig", None)
+    value = getattr(rig, key, None) if rig is not None else None
+    return float(value) if isinstance(value, int | float) else None
 
 
 BOUNDS_TOLERANCE = 1e-9

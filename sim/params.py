@@ -231,6 +231,22 @@ class WorldParams:
                        depth_range=(float(self.depth_min), float(self.depth_max)),
                        world=self.to_dict())
 
+    @classmethod
+    def from_rig(cls, rig: RigSpec) -> WorldParams:
+        """The world whose :meth:`rig_spec` is ``rig``: the rig's facts, and the simulator's
+        other parameters from ``rig.world`` (as :func:`bucketfill.core.rig.rig_of_dataset`
+        leaves them; absent ones take their defaults). Raises :class:`InputError` for a rig no
+        simulated world can have (a scoop that does not start at rotation 0, unknown world
+        parameters)."""
+        if rig.theta_start != 0.0:
+            raise InputError("a simulated scoop starts at rotation 0", field="theta_start")
+        lo, hi = rig.depth_range
+        return cls.from_dict({**rig.world, "bucket": rig.bucket.to_dict(),
+                              "density": rig.density, "stroke": rig.stroke,
+                              "drag_step": rig.drag_step,
+                              "scoop_box": [list(r) for r in rig.scoop_box],
+                              "theta_end": rig.theta_end, "depth_min": lo, "depth_max": hi})
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready parameters (for data-set manifests)."""
         out: dict[str, Any] = {}

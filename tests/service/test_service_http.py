@@ -159,7 +159,7 @@ def test_optimise_scoop_trajectory_defaults_to_model_scoop_angles(
     body = {"soil_state": _soil(bundle), **_arm(bundle), "target_fill": 0.6,
             "trajectory": {"n_points": 4}}
     data = _post(client, "/v1/optimise-scoop", body)
-    theta_end = bundle.manifest["world"]["world"]["theta_end"]
+    theta_end = bundle.rig.theta_end
     assert data["trajectory"]["theta"] == pytest.approx(np.linspace(0.0, theta_end, 4).tolist())
     assert data["trajectory"]["x"][0] == 0.0 and data["trajectory"]["z"][0] == 0.0
 
