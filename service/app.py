@@ -74,8 +74,10 @@ def _drop_security(schema: dict[str, Any]) -> None:
 
 
 def control_settings(settings: ServiceSettings) -> ControlSettings:
-    """The controller settings every served bundle decides with (``decision_sampler``)."""
-    return ControlSettings(sampler=settings.decision_sampler)  # type: ignore[arg-type]
+    """The controller settings every served bundle decides with (``decision_sampler``,
+    ``decision_hessian``; the rest at their defaults)."""
+    return ControlSettings(sampler=settings.decision_sampler,  # type: ignore[arg-type]
+                           hessian=settings.decision_hessian)  # type: ignore[arg-type]
 
 
 def bundle_loader(settings: ServiceSettings) -> Callable[[Path], ControllerBundle]:

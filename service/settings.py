@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from bucketfill.core.errors import InputError
@@ -118,6 +118,13 @@ class ServiceSettings(BaseSettings):
         "request's samples per drag option), or 'quadrature', the Gauss–Hermite product rule "
         "(a fixed node count; samples is not used).",
     )
+    decision_hessian: str = Field(
+        "analytic",
+        description="How the scoop optimiser of /v1/optimise-scoop and /v1/decide-transition "
+        "takes the Newton step's derivatives (ControlSettings.hessian): 'analytic', in closed "
+        "form from the fill model (the fast path), 'fd', forward differences of autograd "
+        "gradients (the earlier path), or 'autograd', exact second-order autograd.",
+    )
     max_connections: int = Field(
         512,
         ge=1,
@@ -125,10 +132,10 @@ class ServiceSettings(BaseSettings):
         "beyond them gets 503 overloaded and the connection is closed.",
     )
 
-    @field_validator("decision_sampler")
+    @field_validator("decision_sampler", "decision_hessian")
     @classmethod
-    def _known_sampler(cls, value: str) -> str:
-        options = decision_samplers()
+    def _known_option(cls, value: str, info: ValidationInfo) -> str:
+        options = control_options(str(info.field_name).removeprefix("decision_"))
         if value not in options:
             raise ValueError(f"must be one of {', '.join(options)}, got {value!r}")
         return value
@@ -159,13 +166,19 @@ class ServiceSettings(BaseSettings):
         return bool(self.auth_tokens)
 
 
-def decision_samplers() -> tuple[str, ...]:
-    """The values of ``ControlSettings.sampler``: the decision paths the service can run."""
+def control_options(name: str) -> tuple[str, ...]:
+    """The values a ``ControlSettings`` field of a ``Literal`` type takes (``"sampler"``:
+    the decision paths the service can run; ``"hessian"``: the optimiser's derivatives)."""
     import typing
 
     from bucketfill.models.control import ControlSettings
 
-    return tuple(typing.get_args(typing.get_type_hints(ControlSettings)["sampler"]))
+    return tuple(typing.get_args(typing.get_type_hints(ControlSettings)[name]))
+
+
+def decision_samplers() -> tuple[str, ...]:
+    """The values of ``ControlSettings.sampler``: the decision paths the service can run."""
+    return control_options("sampler")
 
 
 def load_settings(**overrides: object) -> ServiceSettings:

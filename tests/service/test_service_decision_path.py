@@ -75,3 +75,38 @@ def test_quadrature_service_decides_as_the_quadrature_controller(
     assert got["decision"] == reference.decision
     assert [o["cost"] for o in got["drag_options"]] == pytest.approx(
         [o.cost for o in reference.drag_options], rel=1e-9)
+
+
+def test_service_defaults_are_the_controller_defaults(tmp_path: Path):
+    settings = load_settings(model_dir=tmp_path)
+    assert settings.decision_sampler == ControlSettings().sampler
+    assert settings.decision_hessian == ControlSettings().hessian
+
+
+def test_unknown_decision_hessian_is_refused_naming_the_setting(tmp_path: Path):
+    with pytest.raises(InputError) as err:
+        load_settings(model_dir=tmp_path, decision_hessian="exact")
+    assert err.value.field == "decision_hessian"
+    assert "analytic" in str(err.value) and "fd" in str(err.value)
+
+
+def test_fd_hessian_service_decides_as_the_fd_controller(
+    bundle_root: Path, bundle: ControllerBundle
+):
+    settings = ServiceSettings(model_dir=bundle_root, load_in_background=False,
+                               decision_hessian="fd")
+    body = _body(bundle)
+    with TestClient(create_app(settings)) as client:
+        served = client.app.state.registry.get(NAME).bundle  # type: ignore[attr-defined]
+        response = client.post("/v1/decide-transition", json=body)
+    assert served.settings.hessian == "fd"
+    assert response.status_code == 200
+    reference = ControllerBundle.load(
+        bundle_root / NAME / VERSION, settings=ControlSettings(hessian="fd")
+    ).decide_transition([body["soil_state"]], 0.65, body["remaining_stroke"], k=8,
+                        **bundle_arm(arm_state(bundle)))
+    got = response.json()
+    assert got["decision"] == reference.decision
+    assert got["scoop_cost"] == pytest.approx(reference.scoop_cost, rel=1e-9)
+    assert [o["cost"] for o in got["drag_options"]] == pytest.approx(
+        [o.cost for o in reference.drag_options], rel=1e-9)
