@@ -8,7 +8,9 @@
   trial store (``--out postgresql://...``, :mod:`bucketfill.core.trialstore_pg`).
 
 Everything is validated before anything moves: backend names, the service URL, the target, the
-log path, then the service is probed (``GET /readyz``) and only then are the devices connected.
+log path, then the service is probed (``GET /readyz``; ``run --wait-ready SECONDS`` waits that
+long, with back-off, for a service that is still starting or not yet reachable) and only then
+are the devices connected.
 A bad configuration prints ONE line on stderr (``error: ...``) and exits with status 2; a run
 cut short by an aborted trial exits with status 1; an export that skipped damaged trials (rows
 not matching their digests, implausible values) after writing the others exits with status 3.
@@ -38,6 +40,9 @@ COLLECT_NOMINAL_TARGET = 0.5
 CAMERAS = ("sim", "realsense", "replay")
 #: Exit status of an export that skipped damaged trials (the others are written).
 EXIT_DAMAGED = 3
+#: Default of ``run --wait-ready``: how long a client that starts with (or before) the service
+#: waits for it to become ready (s); the service image loads its bundles in well under this.
+WAIT_READY_S = 60.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -172,6 +177,10 @@ def _fits_the_model(facts: Any, spec: Any, samples: int | None) -> None:
                              f"outside the rig's box {rig_box.tolist()} m", field="scoop_box")
 
 
+def _notice(line: str) -> None:
+    click.echo(line, err=True)
+
+
 def _tracer(enabled: bool) -> Callable[[int, int, str], None] | None:
     if not enabled:
         return None
@@ -242,13 +251,18 @@ def _count(trials: int, seed: int) -> None:
 @click.option("--samples", type=int, default=None, help="Importance samples per drag option.")
 @click.option("--deadline", type=float, default=30.0, show_default=True,
               help="Deadline of each service call (s), retries included.")
+@click.option("--wait-ready", "wait_ready", type=float, default=WAIT_READY_S, show_default=True,
+              envvar="BUCKETFILL_WAIT_READY",
+              help="Wait up to this long (s) for the service to become ready, asking GET "
+                   "/readyz with back-off while it is unreachable or not ready (a container "
+                   "that starts before the service); 0 = ask once (env BUCKETFILL_WAIT_READY).")
 @_with_common
 def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str | None,
             model_name: str | None, depth: float, random_depth: bool,
             depth_range: tuple[float, float], samples: int | None, deadline: float,
-            robot_name: str, camera_name: str, robot_host: str | None, replay: str | None,
-            start_pose: str | None, trials: int, seed: int, progress: bool,
-            trace: bool) -> None:
+            wait_ready: float, robot_name: str, camera_name: str, robot_host: str | None,
+            replay: str | None, start_pose: str | None, trials: int, seed: int,
+            progress: bool, trace: bool) -> None:
     """Closed-loop trials: observe, ask the service, drag or scoop, weigh, log."""
     from bucketfill.client.loop import (
         FALLBACKS,
@@ -271,6 +285,9 @@ def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str
         raise InputError(f"--deadline must be > 0 s, got {deadline:g}", field="deadline")
     if samples is not None and samples < 1:
         raise InputError(f"--samples must be an integer >= 1, got {samples}", field="samples")
+    if not (math.isfinite(wait_ready) and wait_ready >= 0):
+        raise InputError(f"--wait-ready must be a number of seconds >= 0, got {wait_ready:g}",
+                         field="wait_ready")
     client_settings = ServiceClientSettings(deadline_s=deadline,
                                             read_timeout_s=min(15.0, deadline))
     client = ServiceClient(service_url, token=token, model=model_name, settings=client_settings)
@@ -282,7 +299,10 @@ def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str
     plans = make_plans(devices.spec, target, trials, depth=None if random_depth else depth,
                        depth_range=depth_range if random_depth else None, seed=seed)
     # 2. the service must answer, accept the token and know the model before anything moves
-    client.probe()
+    if wait_ready > 0:
+        client.wait_ready(wait_ready, on_wait=_notice if sys.stderr.isatty() else None)
+    else:
+        client.probe()
     _fits_the_model(client.check_access(), devices.spec, samples)
     # 3. devices, log, run
     with TrialStore(log_path) as store:

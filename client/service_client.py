@@ -464,6 +464,44 @@ class ServiceClient:
                                          f"{detail}") from None
             time.sleep(min(0.2, max(0.0, end - time.monotonic())))
 
+    def wait_ready(self, timeout_s: float, *, max_pause_s: float = 2.0,
+                   on_wait: Callable[[str], None] | None = None) -> float:
+        """Wait until the service is ready, at most ``timeout_s`` (s), for a client that may
+        start before the service (a container start without ordering): ``GET /readyz`` is
+        asked again, with back-off (``backoff_s``, doubled per try, at most ``max_pause_s``),
+        while the service is unreachable (refused, its name not resolvable yet), does not answer
+        within ``probe_timeout_s``, or answers 503. ``on_wait`` gets one line when the first
+        try finds it not ready. Returns the seconds waited. Raises
+        :class:`ServiceUnavailable` after ``timeout_s`` naming the last reason, and at once
+        (:class:`ServiceRejected` / :class:`ServiceError`) on an answer that waiting does not
+        change (e.g. 404: no such route at that URL)."""
+        budget = _finite_arg(timeout_s, "timeout_s", 1e-3)
+        pause_cap = _finite_arg(max_pause_s, "max_pause_s", 1e-3)
+        t0 = time.monotonic()
+        end = t0 + budget
+        pause = min(max(self.settings.backoff_s, 0.05), pause_cap)
+        told = False
+        last = "no attempt made"
+        while True:
+            left = end - time.monotonic()
+            if left > 1e-3:
+                try:
+                    if self.is_ready(deadline_s=min(left, self.settings.probe_timeout_s)):
+                        return time.monotonic() - t0
+                    last = "GET /readyz answers 503 (not ready)"
+                except ServiceUnavailable as err:
+                    last = err.message.split(": ", 1)[-1]
+            left = end - time.monotonic()
+            if left <= 1e-3:
+                raise ServiceUnavailable(f"service {self.base_url} is not ready after "
+                                         f"{budget:g} s: {last}")
+            if not told and on_wait is not None:
+                on_wait(f"service {self.base_url} is not ready yet ({last}); waiting up to "
+                        f"{budget:g} s")
+                told = True
+            time.sleep(min(pause, left))
+            pause = min(pause * 2, pause_cap)
+
     def check_access(self, deadline_s: float | None = None) -> ModelFacts:
         """Check, before anything moves, that the ``/v1`` API accepts this client's token and
         knows its model: ``GET /v1/models/{model}`` (or ``GET /v1/models`` when no model is

@@ -55,7 +55,7 @@ BAD = {
     "url without host": (["--service", "http://:8000"], "no host"),
     "url with credentials": (["--service", "http://edge:pw@127.0.0.1:8000"],
                              "must not carry credentials"),
-    "unreachable host": (["--service", "CLOSED"], "unreachable"),
+    "unreachable host": (["--service", "CLOSED", "--wait-ready", "0"], "unreachable"),
     "target above range": (["--target", "1.7"], "target fill factor"),
     "target zero": (["--target", "0"], "target fill factor"),
     "percent target": (["--target", "65"], "target fill factor"),
@@ -98,7 +98,8 @@ def test_the_installed_entry_point_reports_an_unreachable_service_in_one_line(
     log = tmp_path / "log.sqlite"
     proc = subprocess.run(
         [sys.executable, "-m", "bucketfill.client.cli", "run", "--service",
-         f"http://127.0.0.1:{_closed_port()}", "--target", "0.65", "--log", str(log)],
+         f"http://127.0.0.1:{_closed_port()}", "--target", "0.65", "--log", str(log),
+         "--wait-ready", "0"],
         capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     lines = [x for x in proc.stderr.splitlines() if x.strip()]
