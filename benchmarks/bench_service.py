@@ -7,25 +7,28 @@ field) and target fill 0.65, on a bundle set trained by ``bucketfill train`` at 
 collect``). The soil states cycle through ``STATES`` rows of the fill model's training data
 (with their arm state), the same ones in process and over HTTP.
 
-For every decision path the service can be set to (``BUCKETFILL_DECISION_SAMPLER``: each value
-of ``ControlSettings.sampler``; the method's importance sampling is the current exact path)
-the benchmark, in the same run:
+For every decision path the service can be set to (``BUCKETFILL_DECISION_SAMPLER`` and
+``BUCKETFILL_DECISION_HESSIAN``, i.e. ``ControlSettings.sampler`` and ``.hessian``): the path
+the issue timed (importance sampling, forward-difference Hessians: the reference of the
+ratios), then each sampler with the default Hessian (closed form), the benchmark, in the same
+run:
 
 - times ``ControllerBundle.decide_transition`` in this process (one torch thread);
 - starts ``bucketfill serve`` (real uvicorn, the way users start it) on a free loopback port
   with that path and its default settings otherwise, and times the same requests from a
   separate load process at concurrency 1, 4 and 8 (threads, one keep-alive connection each):
-  p50 / p95 / p99 latency, decisions per second, errors (any answer but 200, by code);
-- counts on the ``STATES`` soil states how often the path decides as the exact path does.
+  p50 / p95 / p99 latency of the decisions (200 answers), decisions per second, errors (any
+  other answer, by code; ``n`` counts both);
+- counts on the ``STATES`` soil states how often the path decides as the reference does.
 
-Ratios are against the exact path measured in the same run. The OpenAPI example request
-(remaining stroke 0.06 m, samples 16) is an extra row at concurrency 1.
+Ratios are against the reference measured in the same run. The OpenAPI example request
+(remaining stroke 0.06 m, samples 16) is an extra row at concurrency 1 on the last server.
 
 Goals (issue 12, 2 cores): full stroke over HTTP p99 <= 33 ms at concurrency 1 (a camera
 frame); at concurrency 8 >= 30 decisions/s, p99 <= 300 ms, no errors.
 
     python benchmarks/bench_service.py [--model-dir DIR] [--requests N] [--max-seconds S]
-                                       [--samplers importance,quadrature]
+                                       [--paths importance:fd,importance:analytic]
 
 Without ``--model-dir`` the bundle set is built once (collect + train, a few minutes on 2
 cores) and cached under ``$BUCKETFILL_BENCH_CACHE`` (default ``~/.cache/bucketfill-bench``);
@@ -48,6 +51,7 @@ import threading
 import time
 import typing
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -132,11 +136,43 @@ def decide_in_process(bundle: Any, body: dict[str, Any]) -> Any:
                                     body["remaining_stroke"], k=body.get("samples"), **arm)
 
 
-def samplers() -> list[str]:
-    """Every value of ``ControlSettings.sampler`` (the decision paths the service offers)."""
+@dataclass(frozen=True)
+class DecisionPath:
+    """One way the service can decide: ``ControlSettings`` fields and the server's settings."""
+
+    sampler: str
+    hessian: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.sampler}, {self.hessian}"
+
+    def control(self) -> Any:
+        from bucketfill.models.control import ControlSettings
+
+        return ControlSettings(sampler=self.sampler, hessian=self.hessian)  # type: ignore[arg-type]
+
+    def env(self) -> dict[str, str]:
+        return {"BUCKETFILL_DECISION_SAMPLER": self.sampler,
+                "BUCKETFILL_DECISION_HESSIAN": self.hessian}
+
+
+REFERENCE = DecisionPath("importance", "fd")
+"""The path the issue timed: importance sampling, forward-difference Hessians."""
+
+
+def decision_paths() -> list[DecisionPath]:
+    """The reference first, then every sampler with the default Hessian (the fast path)."""
     from bucketfill.models.control import ControlSettings
 
-    return list(typing.get_args(typing.get_type_hints(ControlSettings)["sampler"]))
+    hints = typing.get_type_hints(ControlSettings)
+    default_hessian = ControlSettings().hessian
+    paths = [REFERENCE]
+    for sampler in typing.get_args(hints["sampler"]):
+        path = DecisionPath(sampler, default_hessian)
+        if path not in paths:
+            paths.append(path)
+    return paths
 
 
 # --------------------------------------------------------------------------- the server
@@ -257,8 +293,9 @@ def _load(url: str, path: str, bodies: list[bytes], n: int, concurrency: int,
                 conn = http.client.HTTPConnection(host, int(port), timeout=120)
             dt = time.perf_counter() - t0
             with lock:
-                latencies.append(dt)
-                if code is not None:
+                if code is None:
+                    latencies.append(dt)
+                else:
                     errors.append(code)
         conn.close()
 
@@ -287,8 +324,8 @@ def measure_http(url: str, path: str, bodies: list[dict[str, Any]], n: int, conc
     latencies, wall, errors = queue.get(timeout=max_seconds + 600)
     proc.join()
     lat = np.asarray(latencies) * 1e3
-    ok = len(lat) - len(errors)
-    return {**percentiles(lat), "rate": ok / wall, "errors": errors, "n": len(lat)}
+    return {**percentiles(lat), "rate": len(lat) / wall, "errors": errors,
+            "n": len(lat) + len(errors)}
 
 
 def percentiles(lat_ms: Any) -> dict[str, float]:
@@ -336,90 +373,89 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--requests", type=int, default=120, help="requests per row at most")
     parser.add_argument("--max-seconds", type=float, default=30.0,
                         help="seconds per row at most (the row then has fewer requests)")
-    parser.add_argument("--samplers", default=None,
-                        help="comma-separated decision paths (default: every sampler)")
+    parser.add_argument("--paths", default=None,
+                        help="decision paths SAMPLER:HESSIAN, comma-separated (default: the "
+                             "reference importance:fd and every sampler with the default "
+                             "Hessian); the first is the reference of the ratios")
     args = parser.parse_args(argv)
 
     import torch
 
-    from bucketfill.models.control import ControlSettings
-
     torch.set_num_threads(1)
     model_dir = args.model_dir or default_bundle_root(args.fresh)
-    paths = args.samplers.split(",") if args.samplers else samplers()
-    exact = "importance"
-    if exact not in paths:
-        paths.insert(0, exact)
+    paths = ([DecisionPath(*p.split(":")) for p in args.paths.split(",")] if args.paths
+             else decision_paths())
+    ref_path = paths[0]
     print(f"cores={os.cpu_count()}, torch threads=1 (in process and in the server), "
           f"load average {load_average()}")
 
     rows: list[tuple[str, str, int, dict[str, Any]]] = []
     decisions: dict[str, list[str]] = {}
-    for sampler in paths:
-        bundle = load_first_bundle(model_dir, ControlSettings(sampler=sampler))  # type: ignore[arg-type]
+    for path in paths:
+        bundle = load_first_bundle(model_dir, path.control())
         bodies = decision_bodies(bundle)
-        if sampler == paths[0]:
+        if path == ref_path:
             print(f"model {bundle.name}/{bundle.version}: fill n={len(bundle.fill_model.train_X)}"
                   f", soil n={[len(m.train_X) for m in bundle.soil_models]}, "
                   f"fill inputs {bundle.manifest.get('fill_inputs', 'seed')}; full stroke "
                   f"{FULL_STROKE_M} m = {round(FULL_STROKE_M / bundle.drag_step)} drag "
                   f"options, default samples {bundle.settings.samples}")
-        decisions[sampler] = [decide_in_process(bundle, b).decision for b in bodies]
+        decisions[path.label] = [decide_in_process(bundle, b).decision for b in bodies]
 
         def call(i: int, bundle: Any = bundle, bodies: list[dict[str, Any]] = bodies) -> object:
             return decide_in_process(bundle, bodies[i % len(bodies)])
 
-        rows.append((sampler, "in process", 1,
+        rows.append((path.label, "in process", 1,
                      measure_inprocess(call, args.requests, args.max_seconds)))
-        proc, url = start_server(model_dir, {"BUCKETFILL_DECISION_SAMPLER": sampler,
-                                             "BUCKETFILL_TORCH_THREADS": "1"})
+        proc, url = start_server(model_dir, {**path.env(), "BUCKETFILL_TORCH_THREADS": "1"})
         try:
             for c in CONCURRENCY:
                 http_row = measure_http(url, "/v1/decide-transition", bodies, args.requests, c,
                                         args.max_seconds)
-                rows.append((sampler, "HTTP", c, http_row))
-            if sampler == exact:
+                rows.append((path.label, "HTTP", c, http_row))
+            if path == paths[-1]:
                 _, data, _ = request(url, "GET", "/openapi.json")
                 doc = json.loads(data)
                 example = (doc["paths"]["/v1/decide-transition"]["post"]["requestBody"]
                            ["content"]["application/json"].get("example"))
                 if example is not None:
-                    rows.append((f"{sampler}, OpenAPI example", "HTTP", 1, measure_http(
+                    rows.append((f"{path.label}, OpenAPI example", "HTTP", 1, measure_http(
                         url, "/v1/decide-transition", [example], args.requests, 1,
                         args.max_seconds)))
         finally:
             stop_server(proc)
-        print(f"  {sampler}: measured; load average {load_average()}", flush=True)
+        print(f"  {path.label}: measured; load average {load_average()}", flush=True)
 
-    ref = {(where, c): r for s, where, c, r in rows if s == exact}
+    ref = {(where, c): r for label, where, c, r in rows if label == ref_path.label}
     print(f"\nfull-stroke decide-transition ({FULL_STROKE_M} m, default samples), {STATES} soil "
-          f"states; ratio = exact path's p50 / this p50 in the same place and concurrency")
-    header = (f"{'path':<30} {'where':<10} {'conc':>4} {'n':>4} {'p50 ms':>8} {'p95 ms':>8} "
-              f"{'p99 ms':>8} {'dec/s':>7} {'ratio':>6}  errors")
-    print(header)
-    for sampler, where, c, r in rows:
-        base = ref.get((where, c)) if "example" not in sampler else None
+          f"states; path = sampler, Hessian; ratio = {ref_path.label}'s p50 / this p50 in the "
+          "same place and concurrency")
+    print(f"{'path':<36} {'where':<10} {'conc':>4} {'n':>4} {'p50 ms':>8} {'p95 ms':>8} "
+          f"{'p99 ms':>8} {'dec/s':>7} {'ratio':>6}  errors")
+    for label, where, c, r in rows:
+        base = ref.get((where, c)) if "example" not in label else None
         ratio = f"{base['p50'] / r['p50']:6.2f}" if base else "     -"
-        print(f"{sampler:<30} {where:<10} {c:>4} {r['n']:>4} {r['p50']:>8.1f} {r['p95']:>8.1f} "
+        print(f"{label:<36} {where:<10} {c:>4} {r['n']:>4} {r['p50']:>8.1f} {r['p95']:>8.1f} "
               f"{r['p99']:>8.1f} {r['rate']:>7.1f} {ratio}  {_errors_text(r['errors'])}")
-    print("\nsame decision as the exact path on the soil states:")
-    for sampler in paths:
-        same = sum(a == b for a, b in zip(decisions[sampler], decisions[exact], strict=True))
-        print(f"  {sampler:<12} {same}/{STATES}")
+    print(f"\nsame decision as {ref_path.label} on the {STATES} soil states:")
+    for path in paths:
+        same = sum(a == b for a, b in zip(decisions[path.label], decisions[ref_path.label],
+                                          strict=True))
+        print(f"  {path.label:<24} {same}/{STATES}")
 
     def goal(label: str, value: float, target: float, lower_is_better: bool = True) -> None:
         met = value <= target if lower_is_better else value >= target
         sign = "<=" if lower_is_better else ">="
-        print(f"  {label:<52} {value:8.1f}  goal {sign} {target:g}  {'met' if met else 'MISSED'}")
+        print(f"  {label:<56} {value:8.1f}  goal {sign} {target:g}  {'met' if met else 'MISSED'}")
 
     print("\ngoals (over HTTP):")
-    for sampler in paths:
-        by = {(where, c): r for s, where, c, r in rows if s == sampler}
-        goal(f"{sampler}: p99 ms at concurrency 1", by[("HTTP", 1)]["p99"], GOAL_C1_P99_MS)
+    for path in paths:
+        by = {(where, c): r for label, where, c, r in rows if label == path.label}
+        goal(f"{path.label}: p99 ms at concurrency 1", by[("HTTP", 1)]["p99"], GOAL_C1_P99_MS)
         c8 = by[("HTTP", 8)]
-        goal(f"{sampler}: decisions/s at concurrency 8", c8["rate"], GOAL_C8_RATE, False)
-        goal(f"{sampler}: p99 ms at concurrency 8", c8["p99"], GOAL_C8_P99_MS)
-        goal(f"{sampler}: errors at concurrency 8", len(c8["errors"]), 0)
+        goal(f"{path.label}: decisions/s at concurrency 8", c8["rate"], GOAL_C8_RATE, False)
+        goal(f"{path.label}: p99 ms at concurrency 8", c8["p99"], GOAL_C8_P99_MS)
+        goal(f"{path.label}: errors at concurrency 8", len(c8["errors"]), 0)
     print(f"load average at the end {load_average()}")
     return 0
 
