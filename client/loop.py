@@ -15,8 +15,10 @@ so a crash loses at most the step in flight.
 Who decides is a :class:`Controller`: :class:`ServiceController` asks the model service
 (``decide-transition`` with the depth map, which the service encodes; ``optimise-scoop`` when no
 drag is left), :class:`HeuristicController` runs the volume-swept heuristic of Singh & Simmons
-locally (:class:`bucketfill.core.heuristic.SweptVolumeHeuristic`, numpy), :class:`RandomController`
-draws random trials for training data.
+locally (:class:`bucketfill.core.heuristic.SweptVolumeHeuristic`, numpy). Training data comes
+from :meth:`DigLoop.run_exploration`: the random-exploration trial of
+:mod:`bucketfill.core.exploration` (no decisions; the procedure ``bucketfill sim collect`` runs),
+logged step by step like any other trial.
 
 Safety and faults:
 
@@ -66,6 +68,8 @@ Fallback = Literal["stop", "heuristic"]
 #: The target a trial log records for an exploration trial (it has none; its config's
 #: ``controller`` is ``"random"``).
 EXPLORATION_TARGET = 0.5
+#: The controller name a trial log records for an exploration trial.
+EXPLORATION_CONTROLLER = "random"
 FALLBACKS: tuple[str, ...] = ("stop", "heuristic")
 
 
@@ -303,53 +307,6 @@ class HeuristicController:
         return Decision("scoop", np.asarray(best.action, dtype=float), 0.0, log)
 
 
-class RandomController:
-    """Random trials for training data (as the seed collected them): per trial, a number of drag
-    steps uniform in ``[min_steps, max_steps]`` (default: as many as the stroke allows) and a
-    scoop action uniform in the box, drawn from the trial's seed."""
-
-    name = "random"
-    model_name: str | None = None
-    model_version: str | None = None
-
-    def __init__(self, rig: RigSpec, *, min_steps: int = 0, max_steps: int | None = None) -> None:
-        hi = rig.max_drag_steps if max_steps is None else max_steps
-        if isinstance(min_steps, bool) or not isinstance(min_steps, int) or not \
-                0 <= min_steps <= hi <= rig.max_drag_steps:
-            raise InputError(f"need 0 <= min_steps <= max_steps <= {rig.max_drag_steps}",
-                             field="max_steps")
-        self.rig = rig
-        self.min_steps = min_steps
-        self.max_steps = hi
-        self._steps = 0
-        self._done = 0
-        self._u = np.zeros(3)
-
-    def begin_trial(self, plan: TrialPlan) -> None:
-        rng = np.random.default_rng(np.random.SeedSequence([plan.seed, 0xC011EC7]))
-        self._steps = int(rng.integers(self.min_steps, self.max_steps + 1))
-        box = self.rig.scoop_box_array
-        self._u = rng.uniform(box[:, 0], box[:, 1])
-        self._done = 0
-
-    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float, *,
-               arm: ArmState | None = None) -> Decision:
-        if self._done < self._steps:
-            self._done += 1
-            return Decision("drag", self._u, self.rig.drag_step,
-                            decision_log(controller=self.name, decision="drag", action=self._u,
-                                         predicted_fill=None, predicted_var=None,
-                                         scoop_cost=None, planned_steps=self._steps))
-        return self.scoop(depth_map, target)
-
-    def scoop(self, depth_map: np.ndarray, target: float, *,
-              arm: ArmState | None = None) -> Decision:
-        return Decision("scoop", self._u.copy(), 0.0,
-                        decision_log(controller=self.name, decision="scoop", action=self._u,
-                                     predicted_fill=None, predicted_var=None, scoop_cost=None,
-                                     planned_steps=self._steps))
-
-
 # ---------------------------------------------------------------------------------------------
 # The loop
 
@@ -525,9 +482,9 @@ class DigLoop:
         plan = TrialPlan(target=target, depth=explore.depth, seed=explore.world_seed)
         if self.prepare_trial is not None:
             self.prepare_trial(plan)
-        config = {**self._config(plan), "controller": RandomController.name,
+        config = {**self._config(plan), "controller": EXPLORATION_CONTROLLER,
                   "plan": {"target": plan.target, **exploration_config(explore)}}
-        trial = _Trial(controller=None, chosen_by=RandomController.name, t_start=time.monotonic(),
+        trial = _Trial(controller=None, chosen_by=EXPLORATION_CONTROLLER, t_start=time.monotonic(),
                        tid=self.store.begin_trial(config=config, target=plan.target,
                                                   model_name=None, model_version=None))
 

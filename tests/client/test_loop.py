@@ -1,8 +1,8 @@
 """The dig loop on the simulated rig: steps logged, fallbacks, faults, the arm always stopped.
 
-The controllers here are the real local ones (the volume-swept heuristic, the random collector)
-and the service controller pointed at a port nobody listens on (the service is down). The loop
-against the real service under uvicorn is in tests/e2e/.
+The controllers here are the real local ones (the volume-swept heuristic; the exploration trial
+of training data) and the service controller pointed at a port nobody listens on (the service
+is down). The loop against the real service under uvicorn is in tests/e2e/.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ from bucketfill.client.loop import (
     DigLoop,
     HeuristicController,
     LoopSettings,
-    RandomController,
     ServiceController,
     TrialOutcome,
     TrialPlan,
@@ -30,6 +29,7 @@ from bucketfill.client.loop import (
 from bucketfill.client.service_client import ServiceClient, ServiceClientSettings
 from bucketfill.client.store import TrialStore
 from bucketfill.core.errors import DeviceError, InputError
+from bucketfill.core.exploration import ExplorationSettings, ExplorationTrial, plan_exploration
 from bucketfill.core.trials import TrialDataset
 from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
 
@@ -112,15 +112,34 @@ def test_the_observe_step_holds_the_depth_map_of_the_spec_grid(rig: Rig) -> None
     assert decide.decision is not None and decide.decision["controller"] == "heuristic"
 
 
-def test_random_controller_drags_its_planned_steps_and_scoops_its_action(rig: Rig) -> None:
-    ctrl = RandomController(rig.spec)
-    plan = TrialPlan(0.5, 0.02, seed=11)
-    out = rig.loop(ctrl).run_trial(plan)
+def _explore(rig: Rig, n: int, seed: int, max_steps: int | None = None
+             ) -> list[ExplorationTrial]:
+    settings = ExplorationSettings(depth_range=(0.01, 0.04), max_steps=max_steps)
+    return [plan_exploration(i, seed, rig.spec, settings) for i in range(n)]
+
+
+def test_an_exploration_trial_logs_its_steps_and_runs_exactly_its_drawn_trial(rig: Rig) -> None:
+    trial = _explore(rig, 3, seed=11)[2]
+    out = rig.loop(None).run_exploration(trial)
+    assert out.status == "ok" and out.drags == trial.steps and out.decisions == 0
     steps = rig.store.steps(out.trial_id)
-    assert out.drags == ctrl._steps
-    scoop = next(s for s in steps if s.kind == "scoop")
-    np.testing.assert_allclose(scoop.action, ctrl._u)
-    assert next(m for m in rig.sim.motions if m[0] == "scoop")[1] == pytest.approx(ctrl._u)
+    assert [s.kind for s in steps] == (["weigh", "penetrate", "observe"]
+                                       + ["drag", "observe"] * trial.steps + ["scoop", "weigh"])
+    assert next(s for s in steps if s.kind == "scoop").action == trial.action.tolist()
+    assert rig.sim.seed == trial.world_seed  # the world of the drawn trial
+    assert [m for m in rig.sim.motions if m[0] == "penetrate"] == [("penetrate", trial.depth)]
+    assert next(m for m in rig.sim.motions if m[0] == "scoop")[1] == trial.action.tolist()
+    row = rig.store.trial(out.trial_id)
+    assert row.config["controller"] == "random" and row.config["plan"]["seed"] == trial.seed
+    final = steps[-1].data or {}
+    assert final["fill_factor"] == pytest.approx(final["mass_kg"] / rig.spec.mass_per_fill)
+    assert out.fill_factor == pytest.approx(rig.sim.world.fill_factor(), abs=0.01)
+
+
+def test_a_loop_without_a_controller_runs_no_decided_trial(rig: Rig) -> None:
+    with pytest.raises(InputError, match="no controller"):
+        rig.loop(None).run_trial(TrialPlan(0.5, 0.02))
+    assert rig.sim.motions == [] and rig.store.trials() == []
 
 
 def test_a_controller_that_never_scoops_is_capped_at_the_stroke(rig: Rig) -> None:
@@ -232,8 +251,9 @@ def test_a_depth_outside_the_rig_range_is_refused_before_moving(rig: Rig) -> Non
 
 def test_export_writes_the_trials_as_a_data_set_that_training_reads(rig: Rig,
                                                                     tmp_path: Path) -> None:
-    loop = rig.loop(RandomController(rig.spec, max_steps=4))
-    outcomes = loop.run(make_plans(rig.spec, 0.5, 3, depth_range=(0.01, 0.04), seed=7))
+    loop = rig.loop(None)
+    trials = _explore(rig, 3, seed=7, max_steps=4)
+    outcomes = [loop.run_exploration(t) for t in trials]
     res = rig.store.export(tmp_path / "data")
     assert (res.written, res.present, res.skipped) == (3, 0, [])
     ds = TrialDataset(tmp_path / "data")
@@ -245,6 +265,8 @@ def test_export_writes_the_trials_as_a_data_set_that_training_reads(rig: Rig,
         np.testing.assert_allclose(rec.maps, np.stack(maps))
         assert rec.fill_factor == pytest.approx(o.fill_factor)
         assert rec.drag_depth == pytest.approx(o.depth)
+    assert [r.seed for r in ds] == [t.seed for t in trials]
+    assert [r.u.tolist() for r in ds] == [t.action.tolist() for t in trials]
     maps, U, y = ds.to_scoop_data()
     assert maps.shape == (3, 24, 32) and U.shape == (3, 3) and y.shape == (3,)
     assert ds.drag_step == rig.spec.drag_step
@@ -253,7 +275,7 @@ def test_export_writes_the_trials_as_a_data_set_that_training_reads(rig: Rig,
 
 
 def test_export_skips_aborted_trials(rig: Rig, tmp_path: Path) -> None:
-    rig.loop(RandomController(rig.spec, max_steps=2)).run_trial(TrialPlan(0.5, 0.02, seed=1))
+    rig.loop(None).run_exploration(_explore(rig, 1, seed=1, max_steps=2)[0])
     rig.loop(AlwaysDrag(np.array([0.5, 0.0, 0.0]))).run_trial(TrialPlan(0.5, 0.02, seed=2))
     res = rig.store.export(tmp_path / "data")
     assert res.written == 1 and len(TrialDataset(tmp_path / "data")) == 1
@@ -298,7 +320,7 @@ def test_summary_rows_compute_mean_std_and_rmse_to_target() -> None:
 def test_every_controller_logs_the_one_decision_record(rig: Rig) -> None:
     from bucketfill.core.decision import KEYS
 
-    for ctrl in (HeuristicController(rig.spec), RandomController(rig.spec, max_steps=1)):
+    for ctrl in (HeuristicController(rig.spec),):
         out = rig.loop(ctrl).run_trial(TrialPlan(0.5, 0.03, seed=2))
         logs = [s.decision for s in rig.store.steps(out.trial_id) if s.kind == "decide"]
         assert logs and all(set(KEYS) <= set(log) for log in logs)
