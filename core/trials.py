@@ -6,7 +6,9 @@ A data set is a directory::
     DIR/
       dataset.json       the manifest (JSON object, written once, atomically):
                            {"format": "bucketfill-trials", "version": 1,
-                            "seed": int | null, "world": {...} (world parameters or rig notes),
+                            "seed": int | null, "world": {...} (the simulator's parameters,
+                              or a rig's notes with its density, stroke, scoop angles and
+                              depths: bucketfill.core.rig.RigSpec.manifest),
                             "scoop_box": [[min, max]] * 3 (m), "drag_step": d (m),
                             "depth_map": DepthMapSpec.to_dict(), "bucket": BucketGeometry.to_dict()}
       trials/000017.npz  one file per finished trial (numpy savez, no pickle):

@@ -98,3 +98,56 @@ def test_a_rig_description_lacking_a_field_is_refused() -> None:
     with pytest.raises(InputError, match="lacks theta_end") as err:
         RigSpec.from_dict(d)
     assert err.value.field == "theta_end"
+
+
+def _facts(rig: RigSpec) -> dict[str, object]:
+    """A rig's description without its world notes."""
+    return {k: v for k, v in rig.to_dict().items() if k != "world"}
+
+
+def test_a_lab_data_set_records_the_whole_rig_and_reads_it_back() -> None:
+    lab = load_rig(LAB_RIG)
+    manifest = lab.manifest(seed=3)
+    world = manifest["world"]
+    assert (world["density"], world["stroke"], world["theta_end"]) == (900.0, 0.36, 0.75)
+    assert (world["depth_min"], world["depth_max"]) == lab.depth_range
+    assert world["rig"] == "ur10e"
+    from bucketfill.core.rig import rig_of_dataset
+
+    assert rig_of_dataset(manifest) == lab
+
+
+def test_a_simulated_data_set_keeps_its_manifest_and_gives_the_worlds_rig_once() -> None:
+    from bucketfill.core.rig import TOP_FACTS, WORLD_FACTS, rig_of_dataset
+    from bucketfill.core.trials import make_manifest
+
+    params = WorldParams()
+    rig = params.rig_spec()
+    manifest = rig.manifest(seed=0)
+    # as simulated collections have always written it: the world is the parameters alone
+    assert manifest == make_manifest(world=params.to_dict(), scoop_box=params.scoop_box_array,
+                                     drag_step=params.drag_step,
+                                     depth_map=DepthMapSpec().to_dict(),
+                                     bucket=params.bucket.to_dict(), seed=0)
+    back = rig_of_dataset(manifest)
+    assert _facts(back) == _facts(rig)
+    assert not (set(WORLD_FACTS) | set(TOP_FACTS)) & set(back.world)  # each fact once
+    assert WorldParams.from_rig(back) == params
+
+
+def test_a_data_set_that_does_not_record_the_rig_is_refused_by_name() -> None:
+    from bucketfill.core.rig import rig_of_dataset
+
+    manifest = load_rig(LAB_RIG).manifest(seed=0)
+    del manifest["world"]["stroke"]
+    with pytest.raises(InputError, match="does not record the rig's stroke") as err:
+        rig_of_dataset(manifest)
+    assert err.value.field == "stroke"
+    with pytest.raises(InputError, match="no world description"):
+        rig_of_dataset({"scoop_box": [[0, 1]] * 3})
+
+
+def test_a_world_of_a_rig_whose_scoop_starts_turned_is_refused() -> None:
+    rig = dataclasses.replace(WorldParams().rig_spec(), theta_start=0.2)
+    with pytest.raises(InputError, match="starts at rotation 0"):
+        WorldParams.from_rig(rig)
