@@ -303,6 +303,30 @@ def test_latent_gradient_matches_finite_differences(fitted) -> None:
             torch.testing.assert_close(grad[:, j], fd, rtol=1e-3, atol=2e-6)
 
 
+def test_latent_jet_matches_autograd_gradients_and_their_differences(fitted) -> None:
+    model, _, _ = fitted
+    x0 = torch.tensor([[0.3, -0.7], [-1.1, 0.4], [1.5, 1.2]], dtype=torch.float64)
+    jet = model.latent_jet(x0, cols=[0, 1])
+    lat = model.latent(x0)
+
+    def grad_of(name: str, x: torch.Tensor) -> torch.Tensor:
+        xg = x.clone().requires_grad_(True)
+        out, = torch.autograd.grad(getattr(model.latent(xg), name).sum(), xg)
+        return out
+
+    h = 1e-4  # the variances cancel to ~1e-10 (see the finite-difference test above)
+    for name in ("a", "c2", "mu", "s2"):
+        torch.testing.assert_close(getattr(jet, name), getattr(lat, name))
+        torch.testing.assert_close(getattr(jet, "d" + name), grad_of(name, x0),
+                                   rtol=1e-7, atol=1e-10)
+        for j in range(2):
+            step = torch.zeros_like(x0)
+            step[:, j] = h
+            fd = (grad_of(name, x0 + step) - grad_of(name, x0 - step)) / (2 * h)
+            torch.testing.assert_close(getattr(jet, "h" + name)[:, j], fd, rtol=1e-3,
+                                       atol=2e-6, msg=name)
+
+
 def test_save_load_round_trip(fitted, tmp_path: Path) -> None:
     model, _, _ = fitted
     model.save(tmp_path / "m", metrics={"note": 1})
