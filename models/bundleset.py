@@ -28,7 +28,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import torch
@@ -48,6 +48,7 @@ from bucketfill.models.control import ControlSettings, ScoopResult, TransitionDe
 from bucketfill.models.encoder import PCAEncoder
 from bucketfill.models.gp import VHGPR, HomoscedasticGP
 from bucketfill.models.predictive import central_interval
+from bucketfill.models.sparse import SparseVHGPR
 
 KIND = "controller-bundle"
 ACTION_NAMES = ["u1", "u2", "u3"]
@@ -58,9 +59,12 @@ and the length dragged so far (x = [s, depth, dragged, u], metres) — a departu
 two PCA components alias states with different amounts of soil already in the bucket, and the
 arm knows both lengths exactly."""
 PROPRIO_NAMES = ["depth", "dragged"]
-_MODEL_CLASSES: dict[str, type[VHGPR] | type[HomoscedasticGP]] = {
+GPModel: TypeAlias = VHGPR | HomoscedasticGP | SparseVHGPR
+"""The GP models a bundle set holds (one kind for the fill and the soil models)."""
+_MODEL_CLASSES: dict[str, type[VHGPR] | type[HomoscedasticGP] | type[SparseVHGPR]] = {
     "vhgpr": VHGPR,
     "homoscedastic": HomoscedasticGP,
+    "sparse-vhgpr": SparseVHGPR,
 }
 
 
@@ -110,8 +114,8 @@ class ControllerBundle:
         version: str,
         manifest: dict[str, Any],
         encoder: PCAEncoder,
-        fill_model: VHGPR | HomoscedasticGP,
-        soil_models: list[VHGPR | HomoscedasticGP],
+        fill_model: GPModel,
+        soil_models: list[GPModel],
         settings: ControlSettings | None = None,
     ) -> None:
         self.name = name
@@ -353,7 +357,7 @@ class ControllerBundle:
         if fill.n_inputs != n_s + n_p + 3:
             raise BundleError(f"{root}: fill model has {fill.n_inputs} inputs, expected "
                               f"{n_s + n_p + 3} (fill_inputs {fill_inputs!r})")
-        soil: list[VHGPR | HomoscedasticGP] = []
+        soil: list[GPModel] = []
         for j in range(n_s):
             mdl = model_cls.load(root / f"soil_{j}")
             if mdl.n_inputs != n_s + 1:
@@ -395,8 +399,8 @@ def write_bundle_set(
     version: str,
     manifest: dict[str, Any],
     encoder: PCAEncoder,
-    fill_model: VHGPR | HomoscedasticGP,
-    soil_models: list[VHGPR | HomoscedasticGP],
+    fill_model: GPModel,
+    soil_models: list[GPModel],
 ) -> Path:
     """Write a bundle set into a temporary folder beside its target, then rename it in place."""
     if not name or "/" in name or name.startswith("."):

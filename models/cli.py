@@ -18,8 +18,10 @@ from bucketfill.core.errors import InputError
 
 from .gp import VHGPR, HomoscedasticGP, _GPModel
 from .metrics import evaluate as evaluate_metrics
+from .sparse import SparseVHGPR
 
-_KINDS: dict[str, type[_GPModel]] = {"vhgpr": VHGPR, "homoscedastic": HomoscedasticGP}
+_KINDS: dict[str, type[_GPModel]] = {"vhgpr": VHGPR, "homoscedastic": HomoscedasticGP,
+                                     "sparse-vhgpr": SparseVHGPR}
 
 
 def read_csv(path: str | Path, x_cols: list[str], y_col: str) -> tuple[np.ndarray, np.ndarray]:
@@ -76,12 +78,18 @@ def _report(metrics: dict[str, float], kind: str) -> None:
               help="bundle directory to write")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--restarts", default=0, show_default=True, type=click.IntRange(min=0))
+@click.option("--inducing", default=100, show_default=True, type=click.IntRange(min=1),
+              help="sparse-vhgpr: inducing inputs per latent function")
 def fit(data_path: str, x_cols: str, y_col: str, kind: str, out: str, seed: int,
-        restarts: int) -> None:
+        restarts: int, inducing: int) -> None:
     """Fit a GP on a CSV and write a model bundle; prints training NMSE/NLPD."""
     cols = _columns(x_cols)
     x, y = read_csv(data_path, cols, y_col)
-    model = _KINDS[kind](seed=seed, restarts=restarts, input_names=cols).fit(x, y)
+    model: _GPModel
+    if kind == "sparse-vhgpr":
+        model = SparseVHGPR(num_inducing=inducing, seed=seed, input_names=cols).fit(x, y)
+    else:
+        model = _KINDS[kind](seed=seed, restarts=restarts, input_names=cols).fit(x, y)
     metrics = evaluate_metrics(model, x, y)
     model.save(out, metrics={"train": metrics})
     click.echo(f"wrote {kind} bundle to {out} (bound {model.bound_:.4f})")

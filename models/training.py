@@ -24,7 +24,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import click
 import numpy as np
@@ -41,6 +41,7 @@ from bucketfill.models.bundleset import (
 from bucketfill.models.encoder import PCAEncoder
 from bucketfill.models.gp import VHGPR, HomoscedasticGP
 from bucketfill.models.metrics import nlpd, nmse
+from bucketfill.models.sparse import SparseSettings, SparseVHGPR
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,22 @@ class TrainConfig:
     seed: int = 0
     restarts: int = 0
     max_eval_points: int = 500
+    inducing_points: int = 100
+    """Inducing inputs per latent function of each ``"sparse-vhgpr"`` model."""
+    sparse_steps: int = SparseSettings.max_steps
+    """Adam steps of each ``"sparse-vhgpr"`` fit."""
+
+
+MODEL_KINDS = ("vhgpr", "homoscedastic", "sparse-vhgpr")
+GPModel: TypeAlias = VHGPR | HomoscedasticGP | SparseVHGPR
+
+
+def _make_model(cfg: TrainConfig, seed: int, names: list[str]) -> GPModel:
+    if cfg.model_kind == "sparse-vhgpr":
+        return SparseVHGPR(num_inducing=cfg.inducing_points, seed=seed, input_names=names,
+                           training=SparseSettings(max_steps=cfg.sparse_steps))
+    model_cls = VHGPR if cfg.model_kind == "vhgpr" else HomoscedasticGP
+    return model_cls(seed=seed, restarts=cfg.restarts, input_names=names)
 
 
 def _hash_arrays(*arrays: np.ndarray) -> str:
@@ -67,7 +84,7 @@ def _hash_arrays(*arrays: np.ndarray) -> str:
 
 
 def _metrics(
-    model: VHGPR | HomoscedasticGP, X: np.ndarray, y: np.ndarray, y_train: np.ndarray
+    model: GPModel, X: np.ndarray, y: np.ndarray, y_train: np.ndarray
 ) -> dict[str, float]:
     if X.shape[0] == 0:
         return {"nmse": math.nan, "nlpd": math.nan, "n_test": 0}
@@ -111,7 +128,7 @@ def drag_xy(recs: Sequence[TrialRecord], encoder: PCAEncoder) -> tuple[np.ndarra
     return np.asarray(rows_x), np.asarray(rows_y)
 
 
-def _fit_line(model: VHGPR | HomoscedasticGP) -> str:
+def _fit_line(model: GPModel) -> str:
     """One line on how a fit ended: status, iterations, and for VHGPR the λ residual."""
     rep = model.fit_report
     text = f"{'converged' if rep.get('converged') else 'NOT converged'}, " \
@@ -139,10 +156,15 @@ def train_bundle_set(
     """Train encoder, fill and soil models from ``data_dir``; write ``out_root/name/version``."""
     cfg = config or TrainConfig()
     say = log or (lambda _msg: None)
-    if cfg.model_kind not in ("vhgpr", "homoscedastic"):
+    if cfg.model_kind not in MODEL_KINDS:
         raise InputError(
-            f"model kind must be vhgpr or homoscedastic, got {cfg.model_kind!r}", field="model"
+            f"model kind must be one of {', '.join(MODEL_KINDS)}, got {cfg.model_kind!r}",
+            field="model"
         )
+    if isinstance(cfg.inducing_points, bool) or not isinstance(cfg.inducing_points, int) \
+            or cfg.inducing_points < 1:
+        raise InputError(f"inducing points must be a positive integer, got "
+                         f"{cfg.inducing_points!r}", field="inducing_points")
     if cfg.fill_inputs not in FILL_INPUTS:
         raise InputError(f"fill inputs must be one of {FILL_INPUTS}, got {cfg.fill_inputs!r}",
                          field="fill_inputs")
@@ -191,12 +213,10 @@ def train_bundle_set(
     Xd_t, Yd_t = subsample(Xd, Yd, cfg.soil_points)
     Xf_e, yf_e = subsample(Xf_h, yf_h, cfg.max_eval_points)
     Xd_e, Yd_e = subsample(Xd_h, Yd_h, cfg.max_eval_points)
-    model_cls = VHGPR if cfg.model_kind == "vhgpr" else HomoscedasticGP
     soil_names = [f"pc{j + 1}" for j in range(cfg.n_components)]
 
     t = time.perf_counter()
-    fill = model_cls(seed=cfg.seed, restarts=cfg.restarts,
-                     input_names=soil_names + proprio_names + ACTION_NAMES)
+    fill = _make_model(cfg, cfg.seed, soil_names + proprio_names + ACTION_NAMES)
     fill.fit(Xf_t, yf_t)
     m_fill = _metrics(fill, Xf_e, yf_e, yf_t)
     m_fill.update(n_train=int(Xf_t.shape[0]), fit_seconds=time.perf_counter() - t,
@@ -206,13 +226,11 @@ def train_bundle_set(
         f"({m_fill['fit_seconds']:.1f} s; {_fit_line(fill)})"
     )
     warnings = [f"fill model: {w}" for w in fill.fit_warnings()]
-    soil_models: list[VHGPR | HomoscedasticGP] = []
+    soil_models: list[GPModel] = []
     m_soil: list[dict[str, float]] = []
     for j in range(cfg.n_components):
         t = time.perf_counter()
-        mdl = model_cls(
-            seed=cfg.seed + 1 + j, restarts=cfg.restarts, input_names=[*soil_names, "v"]
-        )
+        mdl = _make_model(cfg, cfg.seed + 1 + j, [*soil_names, "v"])
         mdl.fit(Xd_t, Yd_t[:, j])
         mj = _metrics(mdl, Xd_e, Yd_e[:, j] if Yd_e.size else np.empty(0), Yd_t[:, j])
         mj.update(n_train=int(Xd_t.shape[0]), fit_seconds=time.perf_counter() - t,
@@ -315,7 +333,9 @@ def metrics_table(metrics: dict[str, Any]) -> str:
     "model_kind",
     default="vhgpr",
     show_default=True,
-    type=click.Choice(["vhgpr", "homoscedastic"]),
+    type=click.Choice(list(MODEL_KINDS)),
+    help="vhgpr: exact (fits to a few thousand points); sparse-vhgpr: inducing-point VHGPR "
+    "for large data (raise --fill-points / --soil-points to use it).",
 )
 @click.option(
     "--fill-inputs",
@@ -327,6 +347,11 @@ def metrics_table(metrics: dict[str, Any]) -> str:
 )
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--restarts", default=0, show_default=True, type=click.IntRange(min=0))
+@click.option("--inducing", "inducing_points", default=100, show_default=True,
+              type=click.IntRange(min=1),
+              help="sparse-vhgpr: inducing inputs per latent function of each model")
+@click.option("--sparse-steps", default=SparseSettings.max_steps, show_default=True,
+              type=click.IntRange(min=1), help="sparse-vhgpr: Adam steps of each fit")
 def train(
     data_dir: str,
     out_root: str,
@@ -339,6 +364,8 @@ def train(
     fill_inputs: str,
     seed: int,
     restarts: int,
+    inducing_points: int,
+    sparse_steps: int,
 ) -> None:
     """Fit the encoder, fill model and soil models from collected trials; write a bundle set."""
     cfg = TrainConfig(
@@ -350,6 +377,8 @@ def train(
         fill_inputs=fill_inputs,
         seed=seed,
         restarts=restarts,
+        inducing_points=inducing_points,
+        sparse_steps=sparse_steps,
     )
     path = train_bundle_set(
         data_dir, out_root, name=name, config=cfg, log=lambda m: click.echo(m, err=True)
