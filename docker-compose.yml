@@ -57,7 +57,10 @@ services:
       - models:/models
     restart: unless-stopped
 
-  # The edge client on the simulated rig (sim robot + sim camera), against the service.
+  # The edge client on the simulated rig (sim robot + sim camera), against the service. It waits
+  # for the service's /readyz itself (--wait-ready, EDGE_WAIT_READY s): `depends_on` below
+  # orders the start where the engine honours `service_healthy` (docker compose), and
+  # podman-compose, which ignores it, starts both at once.
   edge:
     profiles: ["sim"]
     build: *edge-build
@@ -71,6 +74,7 @@ services:
               "--service", "http://service:8000",
               "--target", "${EDGE_TARGET:-0.65}", "--trials", "${EDGE_TRIALS:-3}",
               "--seed", "${EDGE_SEED:-0}", "--fallback", "${EDGE_FALLBACK:-stop}",
+              "--wait-ready", "${EDGE_WAIT_READY:-120}",
               "--log", "/data/sim-trials.sqlite", "--no-progress"]
     volumes:
       - edge-data:/data
@@ -117,6 +121,7 @@ services:
               "--service", "http://service:8000",
               "--target", "${EDGE_TARGET:-0.65}", "--trials", "${EDGE_URSIM_TRIALS:-1}",
               "--seed", "${EDGE_SEED:-0}", "--fallback", "${EDGE_FALLBACK:-stop}",
+              "--wait-ready", "${EDGE_WAIT_READY:-120}",
               "--log", "/data/ursim-trials.sqlite", "--no-progress"]
     volumes:
       - edge-data:/data

@@ -8,8 +8,10 @@
 #
 # The engine (--engine, env BUCKETFILL_ENGINE; default auto):
 #   docker   `docker build`; auto picks it when a Docker engine answers (`docker info`).
-#   buildah  `buildah bud --isolation chroot --layers=false` (Debian's buildah, no daemon;
-#            scripts/setup.sh installs it); auto picks it when no Docker engine answers.
+#   buildah  `buildah bud --isolation chroot --layers=false --format docker` (Debian's
+#            buildah, no daemon; scripts/setup.sh installs it; the Docker image format keeps
+#            the service's HEALTHCHECK, which the OCI format drops); auto picks it when no
+#            Docker engine answers.
 #            Its RUN steps see three host files, mounted read-only, so that a machine whose
 #            package registries sit behind a proxy can build (a Docker engine uses its own
 #            network settings instead):
@@ -50,12 +52,15 @@
 # Options:
 #   --engine auto|docker|buildah     --base auto|pull|bootstrap
 #   --only service|edge              build one of the two images
+#   --parallel                       build both at once (each log printed whole at the end);
+#                                    quicker on a machine with a core to spare
 #   --build-arg NAME=VALUE           repeatable, see above
 #   --service-tag TAG / --edge-tag TAG   (env BUCKETFILL_SERVICE_IMAGE / BUCKETFILL_EDGE_IMAGE;
 #                                         defaults bucketfill-service:latest, bucketfill-edge:latest)
 #   -h, --help
 # Each build's wall time and the image's size are printed at the end. Exit status: 0 built,
-# 2 bad usage or a missing tool (one line on stderr), else the failing build's.
+# 2 bad usage or a missing tool (one line on stderr), else the failing build's (1 with
+# --parallel).
 set -euo pipefail
 
 here=$(cd "$(dirname "$0")/.." && pwd)
@@ -75,6 +80,7 @@ RECIPE_LABEL=org.bucketfill.base-recipe
 engine=${BUCKETFILL_ENGINE:-auto}
 base_mode=${BUCKETFILL_BASE:-auto}
 only=""
+parallel=0
 service_tag=${BUCKETFILL_SERVICE_IMAGE:-bucketfill-service:latest}
 edge_tag=${BUCKETFILL_EDGE_IMAGE:-bucketfill-edge:latest}
 declare -A args=()
@@ -96,6 +102,7 @@ while [ "$#" -gt 0 ]; do
             base_mode=$2; shift 2 ;;
     --only) [ "$#" -ge 2 ] || die "--only needs a value (service|edge)"
             only=$2; shift 2 ;;
+    --parallel) parallel=1; shift ;;
     --service-tag) [ "$#" -ge 2 ] && [ -n "$2" ] || die "--service-tag needs a tag"
                    service_tag=$2; shift 2 ;;
     --edge-tag) [ "$#" -ge 2 ] && [ -n "$2" ] || die "--edge-tag needs a tag"
@@ -203,8 +210,8 @@ build() {  # build CONTEXT DOCKERFILE TAG [extra engine arguments...]
   if [ "$engine" = docker ]; then
     docker build -f "$file" -t "$tag" "$@" "$ctx"
   else
-    buildah bud --isolation chroot --layers=false "${buildah_mounts[@]}" -f "$file" -t "$tag" \
-      "$@" "$ctx"
+    buildah bud --isolation chroot --layers=false --format docker "${buildah_mounts[@]}" \
+      -f "$file" -t "$tag" "$@" "$ctx"
   fi
 }
 
@@ -258,8 +265,8 @@ bootstrap_base() {
     docker build -f "$ctx/Containerfile" -t "$BOOTSTRAP_TAG" --label "$RECIPE_LABEL=$digest" \
       "$ctx" >&2
   else
-    buildah bud --isolation chroot --layers=false -f "$ctx/Containerfile" -t "$BOOTSTRAP_TAG" \
-      --label "$RECIPE_LABEL=$digest" "$ctx" >&2
+    buildah bud --isolation chroot --layers=false --format docker -f "$ctx/Containerfile" \
+      -t "$BOOTSTRAP_TAG" --label "$RECIPE_LABEL=$digest" "$ctx" >&2
   fi
   rm -f "$ctx/rootfs.tar"
   say "base: built $BOOTSTRAP_TAG (recipe $digest)"
@@ -296,24 +303,49 @@ for n in "${!args[@]}"; do
   [ "$n" = PYTHON_IMAGE ] && edge_args+=(--build-arg "$n=${args[$n]}")
 done
 
-report=()
-timed_build() {  # timed_build NAME DOCKERFILE TAG [engine arguments...]
+timed_build() {  # timed_build NAME DOCKERFILE TAG [engine arguments...]: the report line
   local name=$1 file=$2 tag=$3 t0 t1 size
   shift 3
   say "$name: building $tag from $file"
   t0=$(date +%s)
-  build . "$file" "$tag" "$@"
+  build . "$file" "$tag" "$@" || return
   t1=$(date +%s)
   size=$(image_size "$tag")
-  report+=("$name $tag: built in $((t1 - t0)) s, $( [ "$size" = "?" ] && echo "size ?" \
-           || awk -v b="$size" 'BEGIN { printf "%.2f GB", b / 1e9 }')")
+  if [ "$size" != "?" ]; then size=$(awk -v b="$size" 'BEGIN { printf "%.2f GB", b / 1e9 }'); fi
+  echo "$name $tag: built in $((t1 - t0)) s, $size" > "$work/$name.report"
 }
 
-if [ "$only" != edge ]; then
-  timed_build service docker/service.Dockerfile "$service_tag" --target service \
-    "${build_args[@]}"
+names=()
+[ "$only" != edge ] && names+=(service)
+[ "$only" != service ] && names+=(edge)
+run_one() {
+  case $1 in
+    service) timed_build service docker/service.Dockerfile "$service_tag" --target service \
+               "${build_args[@]}" ;;
+    edge) timed_build edge docker/edge.Dockerfile "$edge_tag" "${edge_args[@]}" ;;
+  esac
+}
+
+t_all=$(date +%s)
+if [ "$parallel" = 1 ] && [ ${#names[@]} -gt 1 ]; then
+  # both at once: much of a build waits on one core (unpacking, committing, deleting its
+  # working container) or on the network; each log is printed whole once both are done
+  declare -A pids=()
+  for name in "${names[@]}"; do
+    run_one "$name" > "$work/$name.log" 2>&1 &
+    pids[$name]=$!
+  done
+  failed=""
+  for name in "${names[@]}"; do
+    if ! wait "${pids[$name]}"; then failed="$failed $name"; fi
+  done
+  for name in "${names[@]}"; do
+    echo "----- $name build log" >&2
+    cat "$work/$name.log" >&2
+  done
+  [ -z "$failed" ] || { echo "error: the build of${failed} failed (its log is above)" >&2; exit 1; }
+else
+  for name in "${names[@]}"; do run_one "$name"; done
 fi
-if [ "$only" != service ]; then
-  timed_build edge docker/edge.Dockerfile "$edge_tag" "${edge_args[@]}"
-fi
-for line in "${report[@]}"; do say "$line"; done
+for name in "${names[@]}"; do say "$(cat "$work/$name.report")"; done
+say "all built in $(( $(date +%s) - t_all )) s"
