@@ -16,13 +16,16 @@ run:
 - times ``ControllerBundle.decide_transition`` in this process (one torch thread);
 - starts ``bucketfill serve`` (real uvicorn, the way users start it) on a free loopback port
   with that path and its default settings otherwise, and times the same requests from a
-  separate load process at concurrency 1, 4 and 8 (threads, one keep-alive connection each):
-  p50 / p95 / p99 latency of the decisions (200 answers), decisions per second, errors (any
-  other answer, by code; ``n`` counts both);
+  separate load process at concurrency 1, 4 and 8 (threads, one keep-alive connection each;
+  a client refused with 503 waits its ``Retry-After``): p50 / p95 / p99 latency of the
+  decisions (200 answers), decisions per second, errors (any other answer, by code; ``n``
+  counts both);
 - counts on the ``STATES`` soil states how often the path decides as the reference does.
 
 Ratios are against the reference measured in the same run. The OpenAPI example request
-(remaining stroke 0.06 m, samples 16) is an extra row at concurrency 1 on the last server.
+(remaining stroke 0.06 m, samples 16) is an extra row at concurrency 1 on the last server, and
+so are the light endpoints (a one-item predict, optimise-scoop) in process and over HTTP, with
+the HTTP overhead at the median.
 
 Goals (issue 12, 2 cores): full stroke over HTTP p99 <= 33 ms at concurrency 1 (a camera
 frame); at concurrency 8 >= 30 decisions/s, p99 <= 300 ms, no errors.
@@ -264,14 +267,15 @@ def rss_mb(pid: int) -> float:
 # --------------------------------------------------------------------------- the load process
 def _load(url: str, path: str, bodies: list[bytes], n: int, concurrency: int,
           max_seconds: float, out: Any) -> None:
-    """Send ``n`` requests (cycling through ``bodies``) from ``concurrency`` threads, one
-    keep-alive connection each, stopping early after ``max_seconds``; put (latencies s, wall
-    s, error codes)."""
+    """Send requests (cycling through ``bodies``) from ``concurrency`` threads, one keep-alive
+    connection each, until ``n`` decisions (200 answers) or ``max_seconds``; a client refused
+    with 503 and ``Retry-After`` waits that long, as the contract asks. Put (latencies of the
+    decisions s, wall s, error codes)."""
     host, port = url.removeprefix("http://").split(":")
     latencies: list[float] = []
     errors: list[str] = []
     lock = threading.Lock()
-    counter = iter(range(n))
+    sent = [0]
     stop_at = [0.0]
 
     def worker(i: int) -> None:
@@ -280,13 +284,17 @@ def _load(url: str, path: str, bodies: list[bytes], n: int, concurrency: int,
         barrier.wait()
         while time.perf_counter() < stop_at[0]:
             with lock:
-                j = next(counter, None)
-            if j is None:
-                break
+                if len(latencies) >= n:
+                    break
+                j = sent[0]
+                sent[0] += 1
             t0 = time.perf_counter()
+            retry = None
             try:
-                status, data, _ = request(url, "POST", path, bodies[j % len(bodies)], conn=conn)
+                status, data, headers = request(url, "POST", path, bodies[j % len(bodies)],
+                                                conn=conn)
                 code = None if status == 200 else error_code(status, data)
+                retry = headers.get("retry-after") if status == 503 else None
             except OSError as exc:
                 code = type(exc).__name__
                 conn.close()
@@ -297,6 +305,8 @@ def _load(url: str, path: str, bodies: list[bytes], n: int, concurrency: int,
                     latencies.append(dt)
                 else:
                     errors.append(code)
+            if retry is not None:
+                time.sleep(min(float(retry), max(stop_at[0] - time.perf_counter(), 0.0)))
         conn.close()
 
     barrier = threading.Barrier(concurrency + 1)
@@ -352,6 +362,43 @@ def measure_inprocess(call: Callable[[int], object], n: int, max_seconds: float
             "errors": []}
 
 
+LIGHT = ("predict (1 fill + 1 soil item)", "optimise-scoop")
+
+
+def light_rows(bundle: Any, url: str, n: int, max_seconds: float
+               ) -> list[tuple[str, str, int, dict[str, Any]]]:
+    """The light endpoints at concurrency 1, in process and over HTTP (their HTTP overhead)."""
+    body = decision_bodies(bundle, 1)[0]
+    s = np.asarray(body["soil_state"])[None]
+    arm = ({"depth": body["penetration_depth"], "dragged": body["dragged_length"]}
+           if "penetration_depth" in body else {})
+    arm_fields: dict[str, Any] = {k: body[k] for k in ("penetration_depth", "dragged_length")
+                                  if k in body}
+    u = np.asarray(bundle.action_bounds, dtype=float).mean(axis=1)
+    d = float(bundle.drag_step)
+    predict: dict[str, Any] = {
+        "fill": [{"soil_state": body["soil_state"], "action": u.tolist(), **arm_fields}],
+        "soil": [{"soil_state": body["soil_state"], "drag_length": d}]}
+    scoop: dict[str, Any] = {"soil_state": body["soil_state"], "target_fill": TARGET_FILL,
+                             **arm_fields}
+
+    def predict_call(i: int) -> object:
+        return bundle.predict_fill(s, u[None], **arm), bundle.predict_soil(s, np.array([d]))
+
+    def scoop_call(i: int) -> object:
+        return bundle.optimise_scoop(s, TARGET_FILL, **arm)
+
+    calls: dict[str, tuple[str, dict[str, Any], Callable[[int], object]]] = {
+        LIGHT[0]: ("/v1/predict", predict, predict_call),
+        LIGHT[1]: ("/v1/optimise-scoop", scoop, scoop_call),
+    }
+    rows = []
+    for name, (path, req, call) in calls.items():
+        rows.append((name, "in process", 1, measure_inprocess(call, n, max_seconds)))
+        rows.append((name, "HTTP", 1, measure_http(url, path, [req], n, 1, max_seconds)))
+    return rows
+
+
 def load_average() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
@@ -370,7 +417,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model-dir", type=Path, default=None)
     parser.add_argument("--fresh", action="store_true", help="rebuild the cached bundle set")
-    parser.add_argument("--requests", type=int, default=120, help="requests per row at most")
+    parser.add_argument("--requests", type=int, default=120,
+                        help="decisions (200 answers) per row at most")
     parser.add_argument("--max-seconds", type=float, default=30.0,
                         help="seconds per row at most (the row then has fewer requests)")
     parser.add_argument("--paths", default=None,
@@ -422,6 +470,7 @@ def main(argv: list[str] | None = None) -> int:
                     rows.append((f"{path.label}, OpenAPI example", "HTTP", 1, measure_http(
                         url, "/v1/decide-transition", [example], args.requests, 1,
                         args.max_seconds)))
+                rows += light_rows(bundle, url, args.requests, args.max_seconds)
         finally:
             stop_server(proc)
         print(f"  {path.label}: measured; load average {load_average()}", flush=True)
@@ -432,11 +481,16 @@ def main(argv: list[str] | None = None) -> int:
           "same place and concurrency")
     print(f"{'path':<36} {'where':<10} {'conc':>4} {'n':>4} {'p50 ms':>8} {'p95 ms':>8} "
           f"{'p99 ms':>8} {'dec/s':>7} {'ratio':>6}  errors")
+    labels = {p.label for p in paths}
     for label, where, c, r in rows:
-        base = ref.get((where, c)) if "example" not in label else None
+        base = ref.get((where, c)) if label in labels else None
         ratio = f"{base['p50'] / r['p50']:6.2f}" if base else "     -"
         print(f"{label:<36} {where:<10} {c:>4} {r['n']:>4} {r['p50']:>8.1f} {r['p95']:>8.1f} "
               f"{r['p99']:>8.1f} {r['rate']:>7.1f} {ratio}  {_errors_text(r['errors'])}")
+    by_row = {(label, where): r for label, where, c, r in rows if c == 1}
+    for name in LIGHT:
+        over = by_row[(name, "HTTP")]["p50"] - by_row[(name, "in process")]["p50"]
+        print(f"HTTP overhead at the median, {name}: {over:.1f} ms")
     print(f"\nsame decision as {ref_path.label} on the {STATES} soil states:")
     for path in paths:
         same = sum(a == b for a, b in zip(decisions[path.label], decisions[ref_path.label],
