@@ -278,7 +278,7 @@ pull_base() {
 }
 
 if [ -n "${args[PYTHON_IMAGE]+set}" ]; then
-  say "base: $PYTHON_IMAGE as given"
+  say "base: ${args[PYTHON_IMAGE]} as given"
 else
   case $base_mode in
     pull) pull_base || die "--base pull: could not pull $DEFAULT_BASE" ;;
