@@ -425,6 +425,11 @@ class SparseVHGPR(_GPModel):
             raise InputError(f"{n} training points cannot be shared by {world} processes",
                              field="X")
         info: dict[str, Any] = {"world_size": world, "num_inducing": self.num_inducing_used}
+        if min(self.training.batch_size, n) < self.settings.single_thread_below:
+            # minibatch steps are small products: on the shared 2 cores a second torch thread
+            # made them 10x slower (1.3 s against 0.12 s per step at B = 1024, M = 100, load 8);
+            # the caller's thread count is restored by fit()
+            torch.set_num_threads(1)
         if rank == 0:  # the other ranks receive rank 0's parameters from DDP
             info.update(self._initialise(xn, yn))
         info.update(self._train(xn, yn, world, rank))
