@@ -86,6 +86,10 @@ class ControlSettings:
     max_step: float = 0.5
     """Longest Newton step in normalised action coordinates (the box is [0, 1]³)."""
     line_search: tuple[float, ...] = (1.0, 0.35, 0.1)
+    line_search_rule: Literal["best", "first"] = "best"
+    """"best": every step size of ``line_search`` in one batched evaluation, the lowest value
+    taken; "first": backtracking, the first that decreases the cost (one evaluation per
+    problem where the full Newton step is accepted, as it is near a minimum)."""
     hessian: Literal["analytic", "fd", "autograd"] = "analytic"
     """Gradient and Hessian of the Newton step: in closed form from the fill model's
     ``latent_jet`` (one product with a cached matrix per action coordinate, no backward pass;
@@ -102,6 +106,10 @@ class ControlSettings:
     """Standard-deviation factor of the moment-matched Gaussian proposal q."""
     seed: int = 0
     """Seed of the importance-sampling draws (common random numbers across drag options)."""
+    warm_start: Literal["option", "predicted"] = "option"
+    """Where each drag option's samples start: at the option's optimum ``u*`` ("option"), or
+    at ``u*`` moved to first order with the sample's soil state ("predicted", see
+    ``_predicted_starts``; fewer Newton iterations to the same optimum)."""
     sampler: Literal["importance", "quadrature"] = "importance"
     """How ``C_d`` integrates over the soil state after a drag: ``k`` importance samples from
     the widened proposal (the method's estimator), or a deterministic Gauss–Hermite product
@@ -176,14 +184,21 @@ def scoop_cost_jet(
     model: Any, S: torch.Tensor, U: torch.Tensor, y_d: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``C_s`` (b,) with its gradient (b, 3) and Hessian (b, 3, 3) in the action ``U``, in
-    closed form from ``model.latent_jet`` (the fill model's inputs are ``[S, U]``).
+    closed form from ``model.latent_jet`` (the fill model's inputs are ``[S, U]``); see
+    :func:`cost_from_jet`."""
+    n_x = S.shape[1]
+    return cost_from_jet(model.latent_jet(torch.cat([S, U], dim=-1),
+                                          cols=range(n_x, n_x + U.shape[1])), y_d)
+
+
+def cost_from_jet(jet: Any, y_d: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``C_s``, its gradient and Hessian from a :class:`~bucketfill.models.jet.LatentJet`.
 
     With ``e = exp(μ + σ²/2)`` and ``t = ∇μ + ½∇σ²``: ``C = c² + e + (a − y_d)²``,
     ``∇C = ∇c² + e t + 2 (a − y_d) ∇a``, ``∇²C = ∇²c² + e (t tᵀ + ∇²μ + ½∇²σ²) + 2 ∇a ∇aᵀ
-    + 2 (a − y_d) ∇²a``.
+    + 2 (a − y_d) ∇²a`` (without the variances' curvature terms when the jet was computed
+    without them).
     """
-    n_x = S.shape[1]
-    jet = model.latent_jet(torch.cat([S, U], dim=-1), cols=range(n_x, n_x + U.shape[1]))
     e = torch.exp(jet.mu + 0.5 * jet.s2)
     t = jet.dmu + 0.5 * jet.ds2
     r = jet.a - y_d
@@ -214,9 +229,10 @@ class BoxResult:
     last finite point); None in results built before this field existed."""
 
 
-Derivatives = Callable[[torch.Tensor, torch.Tensor],
-                       tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
-"""``derivs(z, idx) -> (f (r,), gradient (r, p), Hessian (r, p, p))`` of the problems ``idx``."""
+Derivatives = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+"""``derivs(z, idx, full=True) -> (f (r,), gradient (r, p), Hessian (r, p, p))`` of the problems
+``idx``; ``full=False`` may leave out Hessian terms that cost more than the value (the line
+search of :func:`_minimise_dense` asks for those only where a further step needs them)."""
 
 
 def minimise_on_unit_box(
@@ -225,6 +241,7 @@ def minimise_on_unit_box(
     settings: ControlSettings,
     should_stop: StopCheck | None = None,
     derivs: Derivatives | None = None,
+    derivs_search: bool = False,
 ) -> BoxResult:
     """Minimise ``b`` independent smooth functions of ``p`` variables over ``[0, 1]^p``.
 
@@ -234,7 +251,10 @@ def minimise_on_unit_box(
     forward differences of autograd gradients unless ``settings.hessian == "autograd"``) on the free
     variables (those not held at a bound by the gradient), then the best of a few step sizes
     in one batched evaluation. Problems stop independently. ``derivs`` (optional) gives the
-    value, gradient and Hessian in closed form; ``fn`` then serves only the line search.
+    value, gradient and Hessian in closed form; ``fn`` then serves only the line search, or
+    not at all with ``derivs_search``: the line search then backtracks with ``derivs`` itself
+    (the first step size that decreases the cost) and an accepted point's derivatives serve the
+    next iteration (worth it where ``derivs`` costs about what ``fn`` does).
     ``should_stop`` (optional) is asked before each of an iteration's two batched evaluations;
     when it answers True the call raises :class:`~bucketfill.core.errors.WorkCancelled`.
     """
@@ -248,6 +268,8 @@ def minimise_on_unit_box(
     alphas = torch.tensor(settings.line_search, dtype=z.dtype)
     n_alpha = alphas.numel()
     eye = torch.eye(p, dtype=z.dtype)
+    if derivs is not None and derivs_search:
+        return _minimise_dense(derivs, z, settings, should_stop)
     for _ in range(settings.max_iter):
         idx = all_idx[~done]
         if idx.numel() == 0:
@@ -316,15 +338,133 @@ def minimise_on_unit_box(
         step = step * torch.clamp(settings.max_step / norm.clamp_min(1e-300), max=1.0)
         cand = (zd[:, None, :] + alphas[None, :, None] * step[:, None, :]).clamp(0.0, 1.0)
         _check_stop(should_stop)  # again before the line search, the other batched evaluation
-        with torch.no_grad():
-            fc = fn(cand.reshape(-1, p), idx.repeat_interleave(n_alpha)).reshape(-1, n_alpha)
-        fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, math.inf))
-        best_f, best_k = fc.min(dim=1)
+        if settings.line_search_rule == "first":
+            best_f, new_z = _first_decrease(fn, idx, cand, f[idx] - settings.ftol, should_stop)
+        else:
+            with torch.no_grad():
+                fc = fn(cand.reshape(-1, p), idx.repeat_interleave(n_alpha)).reshape(-1, n_alpha)
+            fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, math.inf))
+            best_f, best_k = fc.min(dim=1)
+            new_z = cand[torch.arange(idx.numel()), best_k]
         improved = best_f < f[idx] - settings.ftol
-        new_z = cand[torch.arange(idx.numel()), best_k]
         z[idx] = torch.where(improved[:, None], new_z, zd)
         f[idx] = torch.where(improved, best_f, f[idx])
         done[idx] = ~improved
+    return BoxResult(z=z, f=f, iterations=iters, converged=done & ~failed, failed=failed)
+
+
+def _first_decrease(
+    fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], idx: torch.Tensor,
+    cand: torch.Tensor, below: torch.Tensor, should_stop: StopCheck | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Backtracking: for each problem, the first candidate step (in the order of
+    ``settings.line_search``) whose value is below ``below``; the problems that one step size
+    satisfies are not evaluated at the next. Returns (value, point); a problem that no step
+    satisfies gets its last candidate's (not below ``below``, so it is not taken)."""
+    r, n_alpha, _ = cand.shape
+    best_f = torch.full((r,), math.inf, dtype=cand.dtype)
+    new_z = cand[:, -1].clone()
+    todo = torch.arange(r)
+    for k in range(n_alpha):
+        if k:
+            _check_stop(should_stop)
+        with torch.no_grad():
+            fk = fn(cand[todo, k], idx[todo])
+        fk = torch.where(torch.isfinite(fk), fk, torch.full_like(fk, math.inf))
+        ok = fk < below[todo]
+        if k == n_alpha - 1:
+            ok = torch.ones_like(ok)
+        take = todo[ok]
+        best_f[take] = fk[ok]
+        new_z[take] = cand[take, k]
+        todo = todo[~ok]
+        if todo.numel() == 0:
+            break
+    return best_f, new_z
+
+
+def _newton_step(g: torch.Tensor, H: torch.Tensor, free: torch.Tensor,
+                 settings: ControlSettings) -> torch.Tensor:
+    """The saddle-free Newton step (r, p) on the free variables (``free`` 1.0 / 0.0), its length
+    capped at ``settings.max_step``; ``H`` symmetric, ``g`` zero on the held variables."""
+    p = g.shape[1]
+    eye = torch.eye(p, dtype=g.dtype)
+    Hf = H * (free[:, :, None] * free[:, None, :]) + eye * (1.0 - free)[:, :, None]
+    try:
+        evals, evecs = torch.linalg.eigh(Hf)
+    except torch.linalg.LinAlgError:  # eigh did not converge: gradient steps this time
+        evals = torch.ones(Hf.shape[:2], dtype=Hf.dtype)
+        evecs = eye.expand_as(Hf).clone()
+    scale = evals.abs().amax(dim=1, keepdim=True).clamp_min(1e-12)
+    evals = evals.abs().clamp_min(1e-6 * scale)
+    step = -(evecs @ ((evecs.transpose(1, 2) @ g[:, :, None]) / evals[:, :, None]))[..., 0]
+    step = step * free
+    norm = step.norm(dim=1, keepdim=True)
+    return step * torch.clamp(settings.max_step / norm.clamp_min(1e-300), max=1.0)
+
+
+def _minimise_dense(derivs: Derivatives, z: torch.Tensor, settings: ControlSettings,
+                    should_stop: StopCheck | None) -> BoxResult:
+    """:func:`minimise_on_unit_box` where ``derivs`` costs about one evaluation: the same
+    saddle-free Newton steps and stopping tests, with a backtracking line search evaluated by
+    ``derivs`` itself, so that an accepted point's derivatives serve the next iteration (one
+    evaluation per iteration near a minimum). The running problems are gathered once per
+    iteration and computed as one dense batch."""
+    b, p = z.shape
+    all_idx = torch.arange(b)
+    f, g, H = derivs(z, all_idx)
+    f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf))
+    exact = torch.ones(b, dtype=torch.bool)  # H complete (not only the line search's part)
+    iters = torch.zeros(b, dtype=torch.long)
+    done = torch.zeros(b, dtype=torch.bool)
+    failed = torch.zeros(b, dtype=torch.bool)
+    for _ in range(settings.max_iter):
+        idx = all_idx[~done]
+        if idx.numel() == 0:
+            break
+        _check_stop(should_stop)
+        zi, fi, gi = z[idx], f[idx], g[idx]
+        held = ((zi <= 1e-12) & (gi > 0)) | ((zi >= 1.0 - 1e-12) & (gi < 0))
+        free = (~held).to(z.dtype)
+        gf = gi * free
+        iters[idx] += 1
+        conv = gf.abs().amax(dim=1) < settings.gtol
+        redo = idx[~conv & ~exact[idx]]  # a step is due: the Hessian in full where it is not
+        if redo.numel():
+            _, _, H[redo] = derivs(z[redo], redo)
+            exact[redo] = True
+        Hi = H[idx]
+        Hi = 0.5 * (Hi + Hi.transpose(1, 2))
+        sane = torch.isfinite(Hi).flatten(1).all(dim=1) & torch.isfinite(gf).all(dim=1)
+        stop = conv | ~sane
+        failed[idx] = ~conv & ~sane
+        go = ~stop
+        if not bool(go.any()):
+            done[idx] = True
+            continue
+        # problems that stop take a zero step (finite stand-ins keep eigh well defined)
+        eye = torch.eye(p, dtype=z.dtype)
+        Hs = torch.where(go[:, None, None], Hi, eye)
+        gs = torch.where(go[:, None], gf, torch.zeros_like(gf))
+        step = _newton_step(gs, Hs, free, settings)
+        pending = go.clone()
+        nz, nf, ng, nH = zi.clone(), fi.clone(), gi.clone(), Hi.clone()
+        for k, alpha in enumerate(settings.line_search):
+            if k:
+                _check_stop(should_stop)
+            sub = torch.nonzero(pending)[:, 0]
+            cand = (zi[sub] + alpha * step[sub]).clamp(0.0, 1.0)
+            fc, gc, Hc = derivs(cand, idx[sub], full=False)
+            fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, math.inf))
+            ok = fc < fi[sub] - settings.ftol
+            acc = sub[ok]
+            nz[acc], nf[acc], ng[acc], nH[acc] = cand[ok], fc[ok], gc[ok], Hc[ok]
+            pending[acc] = False
+            if not bool(pending.any()):
+                break
+        z[idx], f[idx], g[idx], H[idx] = nz, nf, ng, nH
+        exact[idx] = exact[idx] & pending  # an accepted point's Hessian lacks the full terms
+        done[idx] = stop | pending  # converged, failed, or no step size decreased the cost
     return BoxResult(z=z, f=f, iterations=iters, converged=done & ~failed, failed=failed)
 
 
@@ -359,6 +499,24 @@ def _starts(
     idx = np.concatenate(chosen, axis=1)
     starts = U_tr[idx]
     return np.clip(starts, bounds[:, 0], bounds[:, 1])
+
+
+def _jet_derivatives(
+    model: Any, S_rep: torch.Tensor, y_d: float, lo: torch.Tensor, width: torch.Tensor, n: int,
+) -> Derivatives:
+    """``derivs`` for :func:`minimise_on_unit_box` over the actions of the ``n`` fixed states
+    ``S_rep``, in normalised box coordinates, from the fill model's bound jet."""
+    n_x = S_rep.shape[1]
+    bound = model.bind_jet(torch.cat([S_rep, torch.zeros((n, 3), dtype=S_rep.dtype)], -1),
+                           cols=range(n_x, n_x + 3))
+    w2 = width[:, None] * width[None, :]
+
+    def derivs(z: torch.Tensor, idx: torch.Tensor, full: bool = True
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        cost, grad, hess = cost_from_jet(bound.at(idx, lo + z * width, curvature=full), y_d)
+        return cost, grad * width, hess * w2
+
+    return derivs
 
 
 def optimise_scoop(
@@ -398,16 +556,11 @@ def optimise_scoop(
         return scoop_cost(model, S_rep[idx], U, y_d)[0]
 
     derivs: Derivatives | None = None
-    if settings.hessian == "analytic" and callable(getattr(model, "latent_jet", None)):
-        w2 = width[:, None] * width[None, :]
-
-        def derivs(z: torch.Tensor, idx: torch.Tensor
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            cost, grad, hess = scoop_cost_jet(model, S_rep[idx], lo + z * width, y_d)
-            return cost, grad * width, hess * w2
-
+    if settings.hessian == "analytic" and callable(getattr(model, "bind_jet", None)):
+        derivs = _jet_derivatives(model, S_rep, y_d, lo, width, b * m)
     z0 = (torch.as_tensor(U0.reshape(-1, 3)) - lo) / span
-    res = minimise_on_unit_box(fn, z0, settings, should_stop=should_stop, derivs=derivs)
+    res = minimise_on_unit_box(fn, z0, settings, should_stop=should_stop, derivs=derivs,
+                               derivs_search=derivs is not None)
     _check_stop(should_stop)
     f = res.f.reshape(b, m)
     f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf))
@@ -521,6 +674,41 @@ def _weighted_cost(log_w: torch.Tensor, costs: torch.Tensor) -> float:
     return float((w * torch.where(finite, costs, torch.zeros_like(costs))).sum())
 
 
+def _predicted_starts(
+    fill_model: Any, x_opt: np.ndarray, heads: Sequence[ScoopResult], samples: np.ndarray,
+    k: int, y_d: float, bounds: np.ndarray, n_s: int,
+) -> np.ndarray:
+    """Warm starts (n_v · k, 3) for the samples: each option's optimum ``u*`` moved to first
+    order with the soil state (implicit function theorem on ``∇_u C = 0``): ``Δu = −H_uu⁻¹
+    H_us Δs`` on the variables not held at a bound, from the cost's Hessian at the option's
+    mean state (one jet of 12 rows), clipped to the box. An option whose free block is not
+    positive definite keeps ``u*``."""
+    n_v, d = x_opt.shape
+    U = np.stack([h.action for h in heads])
+    X = torch.as_tensor(np.hstack([x_opt, U]))
+    cols = list(range(n_s)) + list(range(d, d + 3))
+    _, grad, hess = cost_from_jet(fill_model.latent_jet(X, cols), y_d)
+    g_u, H_uu, H_us = grad[:, n_s:], hess[:, n_s:, n_s:], hess[:, n_s:, :n_s]
+    lo, hi = torch.as_tensor(bounds[:, 0]), torch.as_tensor(bounds[:, 1])
+    Ut = torch.as_tensor(U)
+    span = (hi - lo).clamp_min(1e-12)
+    at_lo = (Ut - lo) <= 1e-9 * span
+    at_hi = (hi - Ut) <= 1e-9 * span
+    held = (at_lo & (g_u > 0)) | (at_hi & (g_u < 0)) | (hi - lo <= 0)
+    free = (~held).to(torch.float64)
+    eye = torch.eye(3, dtype=torch.float64)
+    H_f = H_uu * free[:, :, None] * free[:, None, :] + eye * (1.0 - free)[:, :, None]
+    H_f = 0.5 * (H_f + H_f.transpose(1, 2))
+    pd = torch.linalg.eigvalsh(H_f).amin(dim=1) > 0
+    dS = torch.as_tensor(samples[:, :n_s]).reshape(n_v, k, n_s) - X[:, None, :n_s]
+    rhs = -(H_us @ dS.transpose(1, 2)) * free[:, :, None]  # (n_v, 3, k)
+    H_f = torch.where(pd[:, None, None], H_f, eye)
+    du = torch.linalg.solve(H_f, rhs).transpose(1, 2) * free[:, None, :]  # (n_v, k, 3)
+    du = torch.where(pd[:, None, None], du, torch.zeros_like(du))
+    out = (Ut[:, None, :] + du).reshape(-1, 3)
+    return torch.maximum(torch.minimum(out, hi), lo).numpy()
+
+
 def decide_transition(
     fill_model: FillModel,
     soil_models: Sequence[SoilModel],
@@ -629,6 +817,10 @@ def decide_transition(
     if n_v:
         _check_stop(should_stop)
         warm = np.repeat(np.stack([h.action for h in heads[1:]]), k, axis=0)[:, None, :]
+        if settings.warm_start == "predicted" and callable(getattr(fill_model, "latent_jet",
+                                                                   None)):
+            warm = _predicted_starts(fill_model, x_opt, heads[1:], samples, k, y_d, bounds,
+                                     n_s)[:, None, :]
         sample_settings = replace(settings, max_iter=settings.sample_max_iter)
         results = optimise_scoop(fill_model, samples, y_d, bounds, settings=sample_settings,
                                  starts=warm, should_stop=should_stop)

@@ -35,7 +35,7 @@ from threadpoolctl import threadpool_limits
 from bucketfill.core.errors import BundleError, InputError, ModelFitError
 
 from .bundle import read_bundle, write_bundle
-from .jet import LatentJet, SEJet, se_jet
+from .jet import BoundSEJets, JetKernel, LatentJet, SEJet
 from .likelihood import (
     LOG_2PI,
     SignalGP,
@@ -454,14 +454,27 @@ class _GPModel:
             s2=lat.s2,
         )
 
-    def latent_jet(self, X: torch.Tensor, cols: Sequence[int]) -> LatentJet:
+    def latent_jet(self, X: torch.Tensor, cols: Sequence[int],
+                   curvature: bool = True) -> LatentJet:
         """Latent moments at raw X (m, d) with their gradients and Hessians in the input
         columns ``cols`` (p of them), in closed form (:mod:`bucketfill.models.jet`).
 
         The values equal :meth:`latent`'s to round-off; the derivatives are those of
         :meth:`latent` (the clamp of a round-off-negative variance included). Raw units; the
         derivatives are with respect to the raw inputs. Not differentiable itself.
+        ``curvature=False`` leaves the variances' ``−2 Jᵀ A J`` Hessian terms out (``qc2`` and
+        ``qs2`` None; see :class:`~bucketfill.models.jet.LatentJet`): the cost drops from
+        p + 1 products with the cached n × n inverses per row to one.
         """
+        bound = self.bind_jet(X, cols)
+        x = _check_tensor(X, "X", self.n_inputs, 2)
+        return bound.at(None, x[:, bound.cols], curvature)
+
+    def bind_jet(self, X: torch.Tensor, cols: Sequence[int]) -> BoundLatentJet:
+        """A :class:`BoundLatentJet` for inputs that keep X's (m, d) raw values outside
+        ``cols`` (the values in ``cols`` are not used): the kernel factors of the fixed columns
+        are computed here, once, and :meth:`BoundLatentJet.at` gives :meth:`latent_jet` at new
+        values of ``cols``."""
         self._require_fitted()
         x = _check_tensor(X, "X", self.n_inputs, 2)
         idx = [int(c) for c in cols]
@@ -470,35 +483,13 @@ class _GPModel:
                              f"got {list(cols)!r}", field="cols")
         ci = torch.as_tensor(idx)
         with torch.no_grad():
-            xn = (x - self._x_mean_t) / self._x_std_t
-            f, g, mu0 = self._jet_normalised(xn, ci)
-            sd = self._x_std_t[ci]
-            g1, g2 = sd[None, :], sd[None, :, None] * sd[None, None, :]
-            ys, yv = self._y_std, self._y_std**2
-            assert f.var is not None and f.var_grad is not None and f.var_hess is not None
-            if g is None:
-                zeros = torch.zeros_like(f.mean)
-                mu, s2 = zeros + mu0, zeros
-                dmu = ds2 = torch.zeros_like(f.mean_grad)
-                hmu = hs2 = torch.zeros_like(f.mean_hess)
-            else:
-                assert g.var is not None and g.var_grad is not None and g.var_hess is not None
-                mu, s2 = g.mean + mu0, g.var
-                dmu, ds2, hmu, hs2 = g.mean_grad, g.var_grad, g.mean_hess, g.var_hess
-            return LatentJet(
-                a=f.mean * ys + self._y_mean, c2=f.var * yv,
-                mu=mu + self._log_y_var, s2=s2,
-                da=f.mean_grad * ys / g1, dc2=f.var_grad * yv / g1,
-                dmu=dmu / g1, ds2=ds2 / g1,
-                ha=f.mean_hess * ys / g2, hc2=f.var_hess * yv / g2,
-                hmu=hmu / g2, hs2=hs2 / g2,
-            )
+            kernels, mu0 = self._jet_kernels()
+            xn = (x.detach() - self._x_mean_t) / self._x_std_t
+            return BoundLatentJet(self, BoundSEJets(kernels, xn, ci), mu0)
 
-    def _jet_normalised(
-        self, xn: torch.Tensor, cols: torch.Tensor
-    ) -> tuple[SEJet, SEJet | None, float | torch.Tensor]:
-        """(the jet of f's mean and variance, that of g's or None when g is a constant, the
-        constant added to g's mean), normalised units."""
+    def _jet_kernels(self) -> tuple[list[JetKernel], float | torch.Tensor]:
+        """f's kernel term, then g's (absent when g is a constant), and the constant added to
+        g's mean; normalised units; the inverses cached per fitted model."""
         raise NotImplementedError
 
     def log_density(self, X: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -799,18 +790,14 @@ class HomoscedasticGP(_GPModel):
             if math.isnan(self.bound_):
                 self.bound_ = float(self._mll(xn, yn)) - n * math.log(self._y_std)
 
-    def _jet_normalised(
-        self, xn: torch.Tensor, cols: torch.Tensor
-    ) -> tuple[SEJet, SEJet | None, float | torch.Tensor]:
+    def _jet_kernels(self) -> tuple[list[JetKernel], float | torch.Tensor]:
         if getattr(self, "_jet_chol", None) is not self._chol:
             self._jet_inv = torch.cholesky_inverse(self._chol)  # (K_f + σ²I)^{-1}, cached
             self._jet_chol = self._chol
         kern = self.gp.covar_module
-        k = dense_kernel(kern, xn, self._xn)
-        ls = kern.base_kernel.lengthscale.detach().reshape(-1)[cols]
-        f = se_jet(k, xn[:, cols], self._xn[:, cols], ls, self._alpha, self._signal_var,
-                   self._jet_inv)
-        return f, None, self._log_noise
+        f = JetKernel(self._xn, kern.base_kernel.lengthscale.detach().reshape(-1),
+                      self._signal_var, self._alpha, self._jet_inv)
+        return [f], self._log_noise
 
     def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
         k_star = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)
@@ -994,9 +981,7 @@ class VHGPR(_GPModel):
             self._terms = terms
             self.bound_ = float(terms.bound) - n * math.log(self._y_std)
 
-    def _jet_normalised(
-        self, xn: torch.Tensor, cols: torch.Tensor
-    ) -> tuple[SEJet, SEJet | None, float | torch.Tensor]:
+    def _jet_kernels(self) -> tuple[list[JetKernel], float | torch.Tensor]:
         if getattr(self, "_jet_chol", None) is not self._chol_f:
             # (K_f + R)^{-1} and (K_g + Λ^{-1})^{-1} = Λ^½ B^{-1} Λ^½, cached per fitted model
             self._jet_inv_f = torch.cholesky_inverse(self._chol_f)
@@ -1004,14 +989,11 @@ class VHGPR(_GPModel):
             self._jet_inv_g = lam[:, None] * torch.cholesky_inverse(self._chol_b) * lam[None, :]
             self._jet_chol = self._chol_f
         kf, kg = self.gp.covar_module, self.likelihood.noise_kernel
-        xc, Xc = xn[:, cols], self._xn[:, cols]
-        k_f = dense_kernel(kf, xn, self._xn)
-        k_g = dense_kernel(kg, xn, self._xn)
-        f = se_jet(k_f, xc, Xc, kf.base_kernel.lengthscale.detach().reshape(-1)[cols],
-                   self._alpha, self._signal_var, self._jet_inv_f)
-        g = se_jet(k_g, xc, Xc, kg.base_kernel.lengthscale.detach().reshape(-1)[cols],
-                   self._beta, self._noise_signal_var, self._jet_inv_g)
-        return f, g, self._mu0
+        f = JetKernel(self._xn, kf.base_kernel.lengthscale.detach().reshape(-1),
+                      self._signal_var, self._alpha, self._jet_inv_f)
+        g = JetKernel(self._xn, kg.base_kernel.lengthscale.detach().reshape(-1),
+                      self._noise_signal_var, self._beta, self._jet_inv_g)
+        return [f, g], self._mu0
 
     def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
         k_f = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)
@@ -1085,3 +1067,52 @@ class VHGPR(_GPModel):
                                                    upper=False).pow(2).sum(dim=0)
         target = 0.5 - 0.5 * terms.r * (a_inv_diag - self._alpha.pow(2))
         return (self.likelihood.lam.detach() - target).numpy().copy()
+
+
+class BoundLatentJet:
+    """:meth:`_GPModel.latent_jet` for a batch of inputs whose columns outside ``cols`` are
+    fixed (see :meth:`_GPModel.bind_jet`); raw units in and out."""
+
+    def __init__(self, model: _GPModel, jets: BoundSEJets, mu0: float | torch.Tensor) -> None:
+        self.model = model
+        self._jets = jets
+        self._mu0 = mu0
+        self.cols = jets.cols
+        self._mean_c = model._x_mean_t[self.cols]
+        self._std_c = model._x_std_t[self.cols]
+
+    def at(self, rows: torch.Tensor | None, values: torch.Tensor,
+           curvature: bool = True) -> LatentJet:
+        """The jet of the batch rows ``rows`` (long (r,); None: all) at raw ``values`` (r, p)
+        of the columns."""
+        m = self.model
+        with torch.no_grad():
+            xc = (values - self._mean_c) / self._std_c
+            parts = self._jets.jets(rows, xc, curvature)
+            f: SEJet = parts[0]
+            sd = self._std_c
+            g1, g2 = sd[None, :], sd[None, :, None] * sd[None, None, :]
+            ys, yv = m._y_std, m._y_std**2
+            assert f.var is not None and f.var_grad is not None and f.var_hess is not None
+            qs2: torch.Tensor | None
+            if len(parts) == 1:
+                zeros = torch.zeros_like(f.mean)
+                mu, s2 = zeros + self._mu0, zeros
+                dmu = ds2 = torch.zeros_like(f.mean_grad)
+                hmu = hs2 = torch.zeros_like(f.mean_hess)
+                qs2 = hs2 if curvature else None
+            else:
+                g = parts[1]
+                assert g.var is not None and g.var_grad is not None and g.var_hess is not None
+                mu, s2 = g.mean + self._mu0, g.var
+                dmu, ds2, hmu, hs2 = g.mean_grad, g.var_grad, g.mean_hess, g.var_hess
+                qs2 = None if g.var_curv is None else g.var_curv / g2
+            qc2 = None if f.var_curv is None else f.var_curv * yv / g2
+            return LatentJet(
+                a=f.mean * ys + m._y_mean, c2=f.var * yv,
+                mu=mu + m._log_y_var, s2=s2,
+                da=f.mean_grad * ys / g1, dc2=f.var_grad * yv / g1,
+                dmu=dmu / g1, ds2=ds2 / g1,
+                ha=f.mean_hess * ys / g2, hc2=f.var_hess * yv / g2,
+                hmu=hmu / g2, hs2=hs2 / g2, qc2=qc2, qs2=qs2,
+            )

@@ -107,3 +107,46 @@ def test_analytic_newton_reaches_the_same_optimum_as_finite_differences(model):
             # the same local minimum: equal costs to the optimiser's resolution
             assert a.cost == pytest.approx(b.cost, rel=1e-6, abs=1e-9)
             np.testing.assert_allclose(a.action, b.action, atol=2e-4 * BOUNDS[:, 1].max())
+
+
+@pytest.fixture(scope="module")
+def soil_models():
+    rng = np.random.default_rng(7)
+    m = 150
+    S0 = rng.uniform(0, 1.2, size=(m, 2))
+    v = 0.025 * rng.integers(1, 9, m)
+    Xi = np.column_stack([S0, v])
+    return [VHGPR(seed=1).fit(Xi, S0[:, 0] + 5.0 * v + (0.02 + 0.1 * v) * rng.normal(size=m)),
+            VHGPR(seed=2).fit(Xi, S0[:, 1] + 0.03 * rng.normal(size=m))]
+
+
+def test_predicted_warm_starts_track_the_optimum_to_first_order(model):
+    from bucketfill.models.control import _predicted_starts
+
+    s_bar = np.array([[0.7, 0.6]])
+    y_d = 0.65
+    head = optimise_scoop(model, s_bar, y_d, BOUNDS)[0]
+    for h in (0.02, 0.01):
+        s = s_bar + h * np.array([[1.0, -0.5]])
+        truth = optimise_scoop(model, s, y_d, BOUNDS, starts=head.action[None, None])[0].action
+        pred = _predicted_starts(model, s_bar, [head], s, 1, y_d, BOUNDS, 2)[0]
+        err_pred = np.abs(pred - truth).max()
+        err_plain = np.abs(head.action - truth).max()
+        # first order: the prediction's error is a small fraction of the optimum's move
+        assert err_pred <= 0.2 * err_plain + 1e-9, (h, err_pred, err_plain)
+
+
+def test_predicted_warm_starts_give_the_same_decision_and_costs(model, soil_models):
+    from bucketfill.models.control import decide_transition
+
+    for s0, y_d in ((0.3, 0.65), (0.8, 0.95), (1.2, 0.4)):
+        s = np.array([s0, 0.5])
+        runs = {w: decide_transition(model, soil_models, s, y_d, 0.2, 0.025, BOUNDS,
+                                     settings=ControlSettings(warm_start=w))
+                for w in ("option", "predicted")}
+        a, b = runs["option"], runs["predicted"]
+        assert a.decision == b.decision
+        assert a.scoop_cost == pytest.approx(b.scoop_cost, rel=1e-9)
+        for oa, ob in zip(a.drag_options, b.drag_options, strict=True):
+            # the same optima to the optimiser's resolution: far inside the Monte Carlo error
+            assert abs(oa.cost - ob.cost) <= 1e-3 * oa.stderr + 1e-9 * abs(oa.cost)
