@@ -274,7 +274,11 @@ bootstrap_base() {
 
 pull_base() {
   if [ "$engine" = docker ]; then docker pull --quiet "$DEFAULT_BASE" >&2
-  else buildah pull --quiet "docker.io/library/$DEFAULT_BASE" >&2; fi
+  else
+    # fully qualified: buildah may refuse a short name where no search registry is set
+    buildah pull --quiet "docker.io/library/$DEFAULT_BASE" >&2 \
+      && args[PYTHON_IMAGE]=docker.io/library/$DEFAULT_BASE
+  fi
 }
 
 if [ -n "${args[PYTHON_IMAGE]+set}" ]; then

@@ -156,3 +156,15 @@ def test_help_documents_every_build_argument(tmp_path: Path) -> None:
     for name in ("PYTHON_IMAGE", "TORCH_VERSION", "TORCH_INDEX_URL", "BUNDLE_TRIALS",
                  "BUNDLE_FILL_POINTS", "BUNDLE_SOIL_POINTS", "BUNDLE_SEED"):
         assert f"  {name} " in proc.stdout
+
+
+def test_buildah_builds_on_the_pulled_base_by_its_full_name(tmp_path: Path) -> None:
+    proc, calls = _run(["--base", "auto"], tmp_path, tools=("docker", "buildah", "podman"),
+                       DOCKER_INFO_RC="1", WHEELS_DIR="")
+    assert proc.returncode == 0, proc.stderr
+    assert ["buildah", "pull", "--quiet", "docker.io/library/python:3.11-slim-bookworm"] in calls
+    assert "[build_images] base: pulled python:3.11-slim-bookworm" in proc.stderr
+    service, edge = _builds(calls)
+    for build in (service, edge):
+        assert "PYTHON_IMAGE=docker.io/library/python:3.11-slim-bookworm" in build
+        assert not any(a.startswith("TORCH_INDEX_URL=") for a in build)  # no local wheels
