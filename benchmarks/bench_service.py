@@ -141,40 +141,52 @@ def decide_in_process(bundle: Any, body: dict[str, Any]) -> Any:
 
 @dataclass(frozen=True)
 class DecisionPath:
-    """One way the service can decide: ``ControlSettings`` fields and the server's settings."""
+    """One way the service can decide: ``ControlSettings`` fields, each set in the server by
+    its ``BUCKETFILL_DECISION_<FIELD>`` setting."""
 
-    sampler: str
-    hessian: str
+    fields: tuple[tuple[str, str], ...]
+
+    @classmethod
+    def of(cls, **fields: str) -> DecisionPath:
+        return cls(tuple(fields.items()))
 
     @property
     def label(self) -> str:
-        return f"{self.sampler}, {self.hessian}"
+        return ", ".join(v for _, v in self.fields)
 
     def control(self) -> Any:
         from bucketfill.models.control import ControlSettings
 
-        return ControlSettings(sampler=self.sampler, hessian=self.hessian)  # type: ignore[arg-type]
+        return ControlSettings(**dict(self.fields))  # type: ignore[arg-type]
 
     def env(self) -> dict[str, str]:
-        return {"BUCKETFILL_DECISION_SAMPLER": self.sampler,
-                "BUCKETFILL_DECISION_HESSIAN": self.hessian}
+        return {f"BUCKETFILL_DECISION_{k.upper()}": v for k, v in self.fields}
 
 
-REFERENCE = DecisionPath("importance", "fd")
+REFERENCE = DecisionPath.of(sampler="importance", hessian="fd")
 """The path the issue timed: importance sampling, forward-difference Hessians."""
 
 
 def decision_paths() -> list[DecisionPath]:
-    """The reference first, then every sampler with the default Hessian (the fast path)."""
+    """The reference first, then every sampler with the default Hessian (closed form), crossed
+    with every value of each further choice the service exposes (a ``ControlSettings`` field
+    of a ``Literal`` type with a ``decision_<field>`` service setting, e.g. a fast path)."""
+    import itertools
+
     from bucketfill.models.control import ControlSettings
+    from bucketfill.service.settings import ServiceSettings
 
     hints = typing.get_type_hints(ControlSettings)
-    default_hessian = ControlSettings().hessian
+    extra = [name for name in hints
+             if name not in ("sampler", "hessian") and f"decision_{name}" in
+             ServiceSettings.model_fields and typing.get_args(hints[name])]
     paths = [REFERENCE]
     for sampler in typing.get_args(hints["sampler"]):
-        path = DecisionPath(sampler, default_hessian)
-        if path not in paths:
-            paths.append(path)
+        for values in itertools.product(*(typing.get_args(hints[n]) for n in extra)):
+            path = DecisionPath.of(sampler=sampler, hessian=ControlSettings().hessian,
+                                   **dict(zip(extra, values, strict=True)))
+            if path not in paths:
+                paths.append(path)
     return paths
 
 
@@ -431,8 +443,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     model_dir = args.model_dir or default_bundle_root(args.fresh)
-    paths = ([DecisionPath(*p.split(":")) for p in args.paths.split(",")] if args.paths
-             else decision_paths())
+    paths = ([DecisionPath(tuple(zip(("sampler", "hessian"), p.split(":"), strict=True)))
+              for p in args.paths.split(",")] if args.paths else decision_paths())
     ref_path = paths[0]
     print(f"cores={os.cpu_count()}, torch threads=1 (in process and in the server), "
           f"load average {load_average()}")

@@ -74,10 +74,10 @@ def _drop_security(schema: dict[str, Any]) -> None:
 
 
 def control_settings(settings: ServiceSettings) -> ControlSettings:
-    """The controller settings every served bundle decides with (``decision_sampler``,
-    ``decision_hessian``; the rest at their defaults)."""
-    return ControlSettings(sampler=settings.decision_sampler,  # type: ignore[arg-type]
-                           hessian=settings.decision_hessian)  # type: ignore[arg-type]
+    """The controller settings every served bundle decides with: each ``decision_<field>``
+    setting (``decision_sampler``, ``decision_hessian``) sets ``ControlSettings.<field>``, the
+    rest keep their defaults."""
+    return ControlSettings(**settings.decision_fields())
 
 
 def bundle_loader(settings: ServiceSettings) -> Callable[[Path], ControllerBundle]:

@@ -9,7 +9,7 @@ service's "Settings").
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, ValidationError, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -132,10 +132,14 @@ class ServiceSettings(BaseSettings):
         "beyond them gets 503 overloaded and the connection is closed.",
     )
 
-    @field_validator("decision_sampler", "decision_hessian")
+    @field_validator("*")
     @classmethod
-    def _known_option(cls, value: str, info: ValidationInfo) -> str:
-        options = control_options(str(info.field_name).removeprefix("decision_"))
+    def _known_option(cls, value: Any, info: ValidationInfo) -> Any:
+        """A ``decision_<field>`` setting takes the values of ``ControlSettings.<field>``."""
+        name = str(info.field_name)
+        if not name.startswith("decision_"):
+            return value
+        options = control_options(name.removeprefix("decision_"))
         if value not in options:
             raise ValueError(f"must be one of {', '.join(options)}, got {value!r}")
         return value
@@ -159,6 +163,11 @@ class ServiceSettings(BaseSettings):
             if not token or token != token.strip() or len(token) < 8:
                 raise ValueError("every auth token must be at least 8 non-blank characters")
         return value
+
+    def decision_fields(self) -> dict[str, Any]:
+        """The ``ControlSettings`` fields the ``decision_<field>`` settings set."""
+        return {name.removeprefix("decision_"): getattr(self, name)
+                for name in type(self).model_fields if name.startswith("decision_")}
 
     @property
     def auth_enabled(self) -> bool:

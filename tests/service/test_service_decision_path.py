@@ -12,7 +12,7 @@ from service_fixtures import NAME, VERSION, arm_state, bundle_arm
 from bucketfill.core.errors import InputError
 from bucketfill.models.bundleset import ControllerBundle
 from bucketfill.models.control import ControlSettings
-from bucketfill.service.app import create_app
+from bucketfill.service.app import control_settings, create_app
 from bucketfill.service.settings import ServiceSettings, decision_samplers, load_settings
 
 
@@ -81,6 +81,18 @@ def test_service_defaults_are_the_controller_defaults(tmp_path: Path):
     settings = load_settings(model_dir=tmp_path)
     assert settings.decision_sampler == ControlSettings().sampler
     assert settings.decision_hessian == ControlSettings().hessian
+    fields = settings.decision_fields()
+    assert set(fields) >= {"sampler", "hessian"}
+    defaults = ControlSettings()
+    assert fields == {name: getattr(defaults, name) for name in fields}
+
+
+def test_decision_settings_reach_the_controller_settings(tmp_path: Path):
+    settings = load_settings(model_dir=tmp_path, decision_sampler="quadrature",
+                             decision_hessian="fd")
+    control = control_settings(settings)
+    assert (control.sampler, control.hessian) == ("quadrature", "fd")
+    assert control.samples == ControlSettings().samples  # the rest at their defaults
 
 
 def test_unknown_decision_hessian_is_refused_naming_the_setting(tmp_path: Path):
