@@ -473,8 +473,14 @@ class HeteroscedasticGaussianLikelihood(gpytorch.likelihoods.Likelihood):
         """E_q[log N(y | f, e^g)] (..., n): closed form over f, Gauss–Hermite over g."""
         m_f, v_f, m_g, v_g = self._moments(function_dist)
         self._check_observations(observations, m_f)
+        return self.expected_log_prob_from_moments(observations, m_f, v_f, m_g, v_g)
+
+    def expected_log_prob_from_moments(self, y: torch.Tensor, m_f: torch.Tensor,
+                                       v_f: torch.Tensor, m_g: torch.Tensor,
+                                       v_g: torch.Tensor) -> torch.Tensor:
+        """:meth:`expected_log_prob` from the marginal moments of f and g (each (..., n))."""
         g = self._g_nodes(m_g, v_g)  # (..., n, J)
-        sq = ((observations - m_f).pow(2) + v_f)[..., None]
+        sq = ((y - m_f).pow(2) + v_f)[..., None]
         log_n = -0.5 * (LOG_2PI + g + sq * torch.exp(-g))
         return (log_n * torch.exp(self.gh_log_weights.to(m_f))).sum(-1)
 
