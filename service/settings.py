@@ -125,6 +125,13 @@ class ServiceSettings(BaseSettings):
         "form from the fill model (the fast path), 'fd', forward differences of autograd "
         "gradients (the earlier path), or 'autograd', exact second-order autograd.",
     )
+    decision_warm_start: str = Field(
+        "option",
+        description="Where the look-ahead samples of /v1/decide-transition start their scoop "
+        "optimisation (ControlSettings.warm_start): 'option', at their drag option's optimum, "
+        "or 'predicted', at that optimum moved to first order with the sample's soil state "
+        "(fewer Newton iterations to the same optimum).",
+    )
     max_connections: int = Field(
         512,
         ge=1,

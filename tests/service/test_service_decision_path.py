@@ -92,6 +92,8 @@ def test_decision_settings_reach_the_controller_settings(tmp_path: Path):
                              decision_hessian="fd")
     control = control_settings(settings)
     assert (control.sampler, control.hessian) == ("quadrature", "fd")
+    fast = control_settings(load_settings(model_dir=tmp_path, decision_warm_start="predicted"))
+    assert fast.warm_start == "predicted"
     assert control.samples == ControlSettings().samples  # the rest at their defaults
 
 
