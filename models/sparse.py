@@ -54,7 +54,7 @@ from gpytorch.constraints import Positive
 from bucketfill.core.errors import InputError, ModelFitError
 
 from .gp import VHGPR, LatentMoments, _GPModel, _kernel_bounded
-from .jet import SEJet, se_jet
+from .jet import JetKernel
 from .likelihood import HeteroscedasticGaussianLikelihood, robust_cholesky, se_kernel_matrix
 from .settings import NumericalSettings
 
@@ -563,19 +563,12 @@ class SparseVHGPR(_GPModel):
         mu, s2 = self._moments(1, xn)
         return LatentMoments(a=a, c2=c2, mu=mu + self._mu0, s2=s2)
 
-    def _jet_normalised(
-        self, xn: torch.Tensor, cols: torch.Tensor, curvature: bool = True
-    ) -> tuple[SEJet, SEJet | None, float | torch.Tensor]:
-        """The closed-form jet (:mod:`bucketfill.models.jet`) of both latent functions: the
-        mean Σ_j α_j k_j(x) and the variance (σ0² + jitter) − kᵀ(−W)k over the M inducing
-        inputs (``curvature``: see :meth:`latent_jet`)."""
-        out = []
-        extra: dict[str, Any] = {} if curvature else {"curvature": False}
-        for c in self._cache:
-            k = se_kernel_matrix(xn, c["z"], c["ls"], c["os"])
-            out.append(se_jet(k, xn[:, cols], c["z"][:, cols], c["ls"].reshape(-1)[cols],
-                              c["alpha"], c["prior_var"], -c["w"], **extra))
-        return out[0], out[1], self._mu0
+    def _jet_kernels(self) -> tuple[list[JetKernel], float | torch.Tensor]:
+        """The kernel terms of the closed-form jet (:mod:`bucketfill.models.jet`), f's then
+        g's: over the M inducing inputs, the mean Σ_j α_j k_j(x) and the variance
+        (σ0² + jitter) − kᵀ(−W)k."""
+        return [JetKernel(c["z"], c["ls"].reshape(-1), c["prior_var"], c["alpha"], -c["w"])
+                for c in self._cache], self._mu0
 
     # ---- reports and bundles
 
