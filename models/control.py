@@ -102,11 +102,13 @@ class ControlSettings:
     sample_max_iter: int = 4
     """Newton iterations for the samples, warm-started from their option's optimum."""
     max_samples: int = 2048
+    sample_chunk: int = 1024
+    """Look-ahead samples optimised per batched call (bounds the memory of one decision)."""
     proposal_widening: float = 1.5
     """Standard-deviation factor of the moment-matched Gaussian proposal q."""
     seed: int = 0
     """Seed of the importance-sampling draws (common random numbers across drag options)."""
-    warm_start: Literal["option", "predicted"] = "option"
+    warm_start: Literal["option", "predicted"] = "predicted"
     """Where each drag option's samples start: at the option's optimum ``u*`` ("option"), or
     at ``u*`` moved to first order with the sample's soil state ("predicted", see
     ``_predicted_starts``; fewer Newton iterations to the same optimum)."""
@@ -709,6 +711,117 @@ def _predicted_starts(
     return torch.maximum(torch.minimum(out, hi), lo).numpy()
 
 
+def _check_decision_inputs(proprio: Any, k: int | None, n_s: int, settings: ControlSettings
+                           ) -> tuple[np.ndarray, int, bool]:
+    """The arm's state (1, 0 or 2), the samples per option and whether the look-ahead is the
+    quadrature, from the arguments of :func:`decide_transition` (``InputError`` naming a bad
+    one)."""
+    p_now = np.empty((1, 0))
+    if proprio is not None:
+        p_now = _as_2d("proprio", proprio, 2)
+        if p_now.shape[0] != 1 or np.any(p_now < 0):
+            raise InputError("proprio must be one [depth, dragged] pair of lengths >= 0 (m)",
+                             field="proprio")
+    k = settings.samples if k is None else int(k)
+    if not 1 <= k <= settings.max_samples:
+        raise InputError(
+            f"samples must be in [1, {settings.max_samples}], got {k}", field="samples"
+        )
+    quadrature = settings.sampler == "quadrature"
+    if quadrature:
+        if settings.quadrature_nodes not in (5, 7, 9):
+            raise InputError(f"quadrature_nodes must be 5, 7 or 9, got "
+                             f"{settings.quadrature_nodes}", field="quadrature_nodes")
+        k = settings.quadrature_nodes**n_s
+    elif settings.sampler != "importance":
+        raise InputError(f"unknown sampler {settings.sampler!r}", field="sampler")
+    return p_now, k, quadrature
+
+
+def _lookahead(
+    soil_models: Sequence[SoilModel], s_now: np.ndarray, lengths: np.ndarray, k: int,
+    settings: ControlSettings,
+) -> tuple[np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The soil states after each drag option: samples (n_v · k, n_s), each option's predicted
+    mean (n_v, n_s), the samples' log weights (n_v, k) and, for the quadrature, the log weights
+    of its embedded rule (else empty). Importance draws are common across the options."""
+    n_s, n_v = s_now.shape[1], lengths.size
+    if not n_v:
+        return (np.empty((0, n_s)), torch.empty((0, n_s), dtype=torch.float64),
+                torch.empty(0, dtype=torch.float64), torch.empty(0, dtype=torch.float64))
+    Xi = torch.as_tensor(np.column_stack([np.repeat(s_now, n_v, axis=0), lengths]))
+    with torch.no_grad():
+        lats = [mdl.latent(Xi) for mdl in soil_models]  # one evaluation per option
+        mean = torch.stack([lat.a for lat in lats], dim=-1)  # (n_v, n_s)
+        var = torch.stack([lat.variance for lat in lats], -1)
+        if settings.sampler == "quadrature":
+            nodes, log_w, log_w3 = _quadrature_nodes(
+                soil_models, lats, mean, var, settings.quadrature_nodes
+            )
+            return nodes.reshape(-1, n_s).numpy(), mean, log_w, log_w3
+        sd_q = settings.proposal_widening * var.sqrt()
+        gen = torch.Generator().manual_seed(settings.seed)
+        eps = torch.randn((k, n_s), generator=gen, dtype=torch.float64)
+        draws = mean[:, None, :] + sd_q[:, None, :] * eps[None, :, :]  # (n_v, k, n_s)
+        log_q = _gaussian_log_density(eps, sd_q)
+        flat = draws.reshape(-1, n_s)
+        log_p = _soil_log_density(soil_models, lats, flat, k).reshape(n_v, k)
+    return flat.numpy(), mean, log_p - log_q, torch.empty(0, dtype=torch.float64)
+
+
+def _sample_costs(
+    fill_model: FillModel, x_opt: np.ndarray, heads: Sequence[ScoopResult],
+    samples: np.ndarray, k: int, y_d: float, bounds: np.ndarray, n_s: int,
+    settings: ControlSettings, should_stop: StopCheck | None,
+) -> torch.Tensor:
+    """The optimal scoop cost (n_v, k) of every look-ahead sample, each warm-started from its
+    option's optimum ``heads`` (moved with its soil state for ``warm_start="predicted"``)."""
+    n_v = x_opt.shape[0]
+    warm = np.repeat(np.stack([h.action for h in heads]), k, axis=0)[:, None, :]
+    if settings.warm_start == "predicted" and callable(getattr(fill_model, "latent_jet", None)):
+        warm = _predicted_starts(fill_model, x_opt, heads, samples, k, y_d, bounds,
+                                 n_s)[:, None, :]
+    sample_settings = replace(settings, max_iter=settings.sample_max_iter)
+    # in chunks: the problems are independent, and a chunk bounds the memory of one
+    # batched evaluation (the largest request the limits allow has 64 × 256 samples)
+    chunk = settings.sample_chunk
+    results = [r for i in range(0, samples.shape[0], chunk)
+               for r in optimise_scoop(fill_model, samples[i:i + chunk], y_d, bounds,
+                                       settings=sample_settings, starts=warm[i:i + chunk],
+                                       should_stop=should_stop)]
+    return torch.tensor([r.cost for r in results], dtype=torch.float64).reshape(n_v, k)
+
+
+def _option_estimates(lengths: np.ndarray, costs: torch.Tensor, log_w: torch.Tensor,
+                      log_w3: torch.Tensor, k: int, quadrature: bool) -> list[DragOption]:
+    """``C_d`` of each option from its samples' costs and log weights: the self-normalised
+    estimate with its standard error (importance sampling), or the rule's value with the
+    difference to its embedded rule as the error (quadrature); the effective sample size."""
+    options: list[DragOption] = []
+    for i in range(lengths.size):
+        lw = log_w[i]
+        finite = torch.isfinite(lw) & torch.isfinite(costs[i])
+        if quadrature:
+            est = _weighted_cost(lw, costs[i])
+            low = _weighted_cost(log_w3[i], costs[i])
+            w = torch.softmax(torch.where(finite, lw, torch.full_like(lw, -math.inf)), dim=0)
+            ess = float(1.0 / (w**2).sum()) if bool(finite.any()) else 0.0
+            err = abs(est - low) if math.isfinite(est) and math.isfinite(low) else math.inf
+            options.append(DragOption(float(lengths[i]), est, err, k, ess))
+            continue
+        if not bool(finite.any()):
+            options.append(DragOption(float(lengths[i]), math.inf, math.inf, k, 0.0))
+            continue
+        lw = torch.where(finite, lw, torch.full_like(lw, -math.inf))
+        w = torch.softmax(lw, dim=0)
+        c = torch.where(finite, costs[i], torch.zeros_like(costs[i]))
+        est = float((w * c).sum())
+        se = float(torch.sqrt((w**2 * (c - est) ** 2).sum()))
+        ess = float(1.0 / (w**2).sum())
+        options.append(DragOption(float(lengths[i]), est, se, k, ess))
+    return options
+
+
 def decide_transition(
     fill_model: FillModel,
     soil_models: Sequence[SoilModel],
@@ -750,57 +863,11 @@ def decide_transition(
     s_now = _as_2d("soil_state", s, n_s)
     if s_now.shape[0] != 1:
         raise InputError("decide_transition takes one soil state", field="soil_state")
-    p_now = np.empty((1, 0))
-    if proprio is not None:
-        p_now = _as_2d("proprio", proprio, 2)
-        if p_now.shape[0] != 1 or np.any(p_now < 0):
-            raise InputError("proprio must be one [depth, dragged] pair of lengths >= 0 (m)",
-                             field="proprio")
-    k = settings.samples if k is None else int(k)
-    if not 1 <= k <= settings.max_samples:
-        raise InputError(
-            f"samples must be in [1, {settings.max_samples}], got {k}", field="samples"
-        )
-    quadrature = settings.sampler == "quadrature"
-    if quadrature:
-        if settings.quadrature_nodes not in (5, 7, 9):
-            raise InputError(f"quadrature_nodes must be 5, 7 or 9, got "
-                             f"{settings.quadrature_nodes}", field="quadrature_nodes")
-        k = settings.quadrature_nodes**n_s
-    elif settings.sampler != "importance":
-        raise InputError(f"unknown sampler {settings.sampler!r}", field="sampler")
+    p_now, k, quadrature = _check_decision_inputs(proprio, k, n_s, settings)
     lengths = drag_options(remaining_stroke, drag_step)
     n_v = lengths.size
     _check_stop(should_stop)
-    samples = np.empty((0, n_s))
-    log_w = torch.empty(0, dtype=torch.float64)
-    log_w3 = torch.empty(0, dtype=torch.float64)
-    mean = torch.empty((0, n_s), dtype=torch.float64)
-    if n_v and quadrature:
-        Xi = torch.as_tensor(np.column_stack([np.repeat(s_now, n_v, axis=0), lengths]))
-        with torch.no_grad():
-            lats = [mdl.latent(Xi) for mdl in soil_models]
-            mean = torch.stack([lat.a for lat in lats], dim=-1)
-            var = torch.stack([lat.variance for lat in lats], -1)
-            nodes, log_w, log_w3 = _quadrature_nodes(
-                soil_models, lats, mean, var, settings.quadrature_nodes
-            )
-        samples = nodes.reshape(-1, n_s).numpy()
-    elif n_v:
-        Xi = torch.as_tensor(np.column_stack([np.repeat(s_now, n_v, axis=0), lengths]))
-        with torch.no_grad():
-            lats = [mdl.latent(Xi) for mdl in soil_models]  # one evaluation per option
-            mean = torch.stack([lat.a for lat in lats], dim=-1)  # (n_v, n_s)
-            var = torch.stack([lat.variance for lat in lats], -1)
-            sd_q = settings.proposal_widening * var.sqrt()
-            gen = torch.Generator().manual_seed(settings.seed)
-            eps = torch.randn((k, n_s), generator=gen, dtype=torch.float64)
-            draws = mean[:, None, :] + sd_q[:, None, :] * eps[None, :, :]  # (n_v, k, n_s)
-            log_q = _gaussian_log_density(eps, sd_q)
-            flat = draws.reshape(-1, n_s)
-            log_p = _soil_log_density(soil_models, lats, flat, k).reshape(n_v, k)
-            log_w = log_p - log_q
-        samples = flat.numpy()
+    samples, mean, log_w, log_w3 = _lookahead(soil_models, s_now, lengths, k, settings)
     # the arm's own state after each option: same depth, dragged + v (exact)
     p_opt = np.repeat(p_now, n_v, axis=0)
     if p_now.shape[1]:
@@ -813,43 +880,12 @@ def decide_transition(
     heads = optimise_scoop(fill_model, np.vstack([x_now, x_opt]) if n_v else x_now,
                            y_d, bounds, settings=settings, should_stop=should_stop)
     now = heads[0]
-    costs = torch.empty((n_v, k), dtype=torch.float64)
+    options: list[DragOption] = []
     if n_v:
         _check_stop(should_stop)
-        warm = np.repeat(np.stack([h.action for h in heads[1:]]), k, axis=0)[:, None, :]
-        if settings.warm_start == "predicted" and callable(getattr(fill_model, "latent_jet",
-                                                                   None)):
-            warm = _predicted_starts(fill_model, x_opt, heads[1:], samples, k, y_d, bounds,
-                                     n_s)[:, None, :]
-        sample_settings = replace(settings, max_iter=settings.sample_max_iter)
-        results = optimise_scoop(fill_model, samples, y_d, bounds, settings=sample_settings,
-                                 starts=warm, should_stop=should_stop)
-        costs = torch.tensor([r.cost for r in results], dtype=torch.float64).reshape(n_v, k)
-    options: list[DragOption] = []
-    if n_v and quadrature:
-        for i in range(n_v):
-            est = _weighted_cost(log_w[i], costs[i])
-            low = _weighted_cost(log_w3[i], costs[i])
-            finite = torch.isfinite(log_w[i]) & torch.isfinite(costs[i])
-            w = torch.softmax(torch.where(finite, log_w[i], torch.full_like(log_w[i], -math.inf)),
-                              dim=0)
-            ess = float(1.0 / (w**2).sum()) if bool(finite.any()) else 0.0
-            err = abs(est - low) if math.isfinite(est) and math.isfinite(low) else math.inf
-            options.append(DragOption(float(lengths[i]), est, err, k, ess))
-    elif n_v:
-        for i in range(n_v):
-            lw = log_w[i]
-            finite = torch.isfinite(lw) & torch.isfinite(costs[i])
-            if not bool(finite.any()):
-                options.append(DragOption(float(lengths[i]), math.inf, math.inf, k, 0.0))
-                continue
-            lw = torch.where(finite, lw, torch.full_like(lw, -math.inf))
-            w = torch.softmax(lw, dim=0)
-            c = torch.where(finite, costs[i], torch.zeros_like(costs[i]))
-            est = float((w * c).sum())
-            se = float(torch.sqrt((w**2 * (c - est) ** 2).sum()))
-            ess = float(1.0 / (w**2).sum())
-            options.append(DragOption(float(lengths[i]), est, se, k, ess))
+        costs = _sample_costs(fill_model, x_opt, heads[1:], samples, k, y_d, bounds, n_s,
+                              settings, should_stop)
+        options = _option_estimates(lengths, costs, log_w, log_w3, k, quadrature)
     best_drag = min((o.cost for o in options), default=math.inf)
     decision: Literal["scoop", "drag"] = "drag" if best_drag < now.cost else "scoop"
     return TransitionDecision(

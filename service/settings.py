@@ -126,7 +126,7 @@ class ServiceSettings(BaseSettings):
         "gradients (the earlier path), or 'autograd', exact second-order autograd.",
     )
     decision_warm_start: str = Field(
-        "option",
+        "predicted",
         description="Where the look-ahead samples of /v1/decide-transition start their scoop "
         "optimisation (ControlSettings.warm_start): 'option', at their drag option's optimum, "
         "or 'predicted', at that optimum moved to first order with the sample's soil state "

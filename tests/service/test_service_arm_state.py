@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 from fastapi.testclient import TestClient
 from service_fixtures import arm_state, bundle_arm
 
@@ -236,7 +237,14 @@ def test_seed_model_optimises_without_the_arm_state_and_ignores_it(
     seed_client: TestClient, seed_bundle: ControllerBundle
 ):
     s = _soil(seed_bundle)
-    ref = seed_bundle.optimise_scoop(np.array([s]), 0.6)[0]
+    # the reference on the service's one torch thread: the iteration count at which the
+    # optimiser's convergence test passes depends on the summation order of its products
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        ref = seed_bundle.optimise_scoop(np.array([s]), 0.6)[0]
+    finally:
+        torch.set_num_threads(threads)
     for arm in ({}, {"penetration_depth": 0.04, "dragged_length": 0.09}):
         data = _post(seed_client, "/v1/optimise-scoop", {"soil_state": s, **arm,
                                                          "target_fill": 0.6})
