@@ -144,18 +144,8 @@ def new_version() -> str:
     return datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
 
 
-def train_bundle_set(
-    data_dir: str | Path,
-    out_root: str | Path,
-    *,
-    name: str = "bucketfill",
-    version: str | None = None,
-    config: TrainConfig | None = None,
-    log: Callable[[str], None] | None = None,
-) -> Path:
-    """Train encoder, fill and soil models from ``data_dir``; write ``out_root/name/version``."""
-    cfg = config or TrainConfig()
-    say = log or (lambda _msg: None)
+def _check_config(cfg: TrainConfig) -> None:
+    """``InputError`` naming the first bad field of ``cfg``."""
     if cfg.model_kind not in MODEL_KINDS:
         raise InputError(
             f"model kind must be one of {', '.join(MODEL_KINDS)}, got {cfg.model_kind!r}",
@@ -172,6 +162,60 @@ def train_bundle_set(
         raise InputError(f"holdout must be in [0, 1), got {cfg.holdout}", field="holdout")
     if cfg.fill_points < 2 or cfg.soil_points < 2:
         raise InputError("fill_points and soil_points must be >= 2", field="fill_points")
+
+
+def _split_trials(records: list[Any], holdout: float, rng: np.random.Generator
+                  ) -> tuple[list[Any], list[Any]]:
+    """(training trials, held-out trials): a seeded share ``holdout`` of the trials held out."""
+    ids = np.array([r.trial_id for r in records])
+    perm = rng.permutation(len(records))
+    hold_ids = set(ids[perm[:round(holdout * len(records))]].tolist())
+    return ([r for r in records if r.trial_id not in hold_ids],
+            [r for r in records if r.trial_id in hold_ids])
+
+
+def _subsample(X: np.ndarray, Y: np.ndarray, n: int, rng: np.random.Generator
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``n`` rows of (X, Y), drawn without replacement in their order."""
+    if X.shape[0] <= n:
+        return X, Y
+    idx = np.sort(rng.choice(X.shape[0], size=n, replace=False))
+    return X[idx], Y[idx]
+
+
+def _fit_and_score(label: str, model: GPModel, X: np.ndarray, y: np.ndarray, X_e: np.ndarray,
+                   y_e: np.ndarray, say: Callable[[str], None]
+                   ) -> tuple[dict[str, Any], list[str]]:
+    """Fit ``model`` to (X, y), score it on the held-out (X_e, y_e); its metrics (with the
+    fit report) and its fit warnings, prefixed with ``label``."""
+    t = time.perf_counter()
+    model.fit(X, y)
+    m = _metrics(model, X_e, y_e, y)
+    m.update(n_train=int(X.shape[0]), fit_seconds=time.perf_counter() - t, fit=model.fit_report)
+    say(f"{label}: n={X.shape[0]} NMSE={m['nmse']:.3f} NLPD={m['nlpd']:.3f} "
+        f"({m['fit_seconds']:.1f} s; {_fit_line(model)})")
+    return m, [f"{label}: {w}" for w in model.fit_warnings()]
+
+
+def train_bundle_set(
+    data_dir: str | Path,
+    out_root: str | Path,
+    *,
+    name: str = "bucketfill",
+    version: str | None = None,
+    config: TrainConfig | None = None,
+    log: Callable[[str], None] | None = None,
+) -> Path:
+    """Train encoder, fill and soil models from ``data_dir``; write ``out_root/name/version``.
+
+    Steps: check the configuration; read the trials and hold a seeded share out; fit the
+    encoder on the training trials' depth maps; build the fill and drag pairs
+    (:func:`fill_xy`, :func:`drag_xy`) and subsample them; fit and score the fill model and one
+    soil model per component; write the bundle set with its metrics and provenance.
+    """
+    cfg = config or TrainConfig()
+    say = log or (lambda _msg: None)
+    _check_config(cfg)
     ds = open_trials(str(data_dir))
     records = list(ds)
     if len(records) < 4:
@@ -180,15 +224,10 @@ def train_bundle_set(
         )
     manifest_in = ds.manifest
     rng = np.random.default_rng(cfg.seed)
-    ids = np.array([r.trial_id for r in records])
-    perm = rng.permutation(len(records))
-    n_hold = round(cfg.holdout * len(records))
-    hold_ids = set(ids[perm[:n_hold]].tolist())
-    train_recs = [r for r in records if r.trial_id not in hold_ids]
-    hold_recs = [r for r in records if r.trial_id in hold_ids]
+    train_recs, hold_recs = _split_trials(records, cfg.holdout, rng)
     t0 = time.perf_counter()
 
-    # 1. encoder on every depth map of the training trials
+    # the encoder on every depth map of the training trials
     all_maps = np.concatenate([r.maps for r in train_recs], axis=0)
     encoder = PCAEncoder(n_components=cfg.n_components).fit(all_maps)
     evr = [float(v) for v in encoder.explained_variance_ratio_]
@@ -202,49 +241,24 @@ def train_bundle_set(
     Xf_h, yf_h = fill_xy(hold_recs, encoder, cfg.fill_inputs)
     Xd, Yd = drag_xy(train_recs, encoder)
     Xd_h, Yd_h = drag_xy(hold_recs, encoder)
-
-    def subsample(X: np.ndarray, Y: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-        if X.shape[0] <= n:
-            return X, Y
-        idx = np.sort(rng.choice(X.shape[0], size=n, replace=False))
-        return X[idx], Y[idx]
-
-    Xf_t, yf_t = subsample(Xf, yf, cfg.fill_points)
-    Xd_t, Yd_t = subsample(Xd, Yd, cfg.soil_points)
-    Xf_e, yf_e = subsample(Xf_h, yf_h, cfg.max_eval_points)
-    Xd_e, Yd_e = subsample(Xd_h, Yd_h, cfg.max_eval_points)
+    Xf_t, yf_t = _subsample(Xf, yf, cfg.fill_points, rng)
+    Xd_t, Yd_t = _subsample(Xd, Yd, cfg.soil_points, rng)
+    Xf_e, yf_e = _subsample(Xf_h, yf_h, cfg.max_eval_points, rng)
+    Xd_e, Yd_e = _subsample(Xd_h, Yd_h, cfg.max_eval_points, rng)
     soil_names = [f"pc{j + 1}" for j in range(cfg.n_components)]
 
-    t = time.perf_counter()
     fill = _make_model(cfg, cfg.seed, soil_names + proprio_names + ACTION_NAMES)
-    fill.fit(Xf_t, yf_t)
-    m_fill = _metrics(fill, Xf_e, yf_e, yf_t)
-    m_fill.update(n_train=int(Xf_t.shape[0]), fit_seconds=time.perf_counter() - t,
-                  fit=fill.fit_report)
-    say(
-        f"fill model: n={Xf_t.shape[0]} NMSE={m_fill['nmse']:.3f} NLPD={m_fill['nlpd']:.3f} "
-        f"({m_fill['fit_seconds']:.1f} s; {_fit_line(fill)})"
-    )
-    warnings = [f"fill model: {w}" for w in fill.fit_warnings()]
+    m_fill, warnings = _fit_and_score("fill model", fill, Xf_t, yf_t, Xf_e, yf_e, say)
     soil_models: list[GPModel] = []
-    m_soil: list[dict[str, float]] = []
+    m_soil: list[dict[str, Any]] = []
     for j in range(cfg.n_components):
-        t = time.perf_counter()
         mdl = _make_model(cfg, cfg.seed + 1 + j, [*soil_names, "v"])
-        mdl.fit(Xd_t, Yd_t[:, j])
-        mj = _metrics(mdl, Xd_e, Yd_e[:, j] if Yd_e.size else np.empty(0), Yd_t[:, j])
-        mj.update(n_train=int(Xd_t.shape[0]), fit_seconds=time.perf_counter() - t,
-                  fit=mdl.fit_report)
-        say(
-            f"soil model {soil_names[j]}: n={Xd_t.shape[0]} NMSE={mj['nmse']:.3f} "
-            f"NLPD={mj['nlpd']:.3f} ({mj['fit_seconds']:.1f} s; {_fit_line(mdl)})"
-        )
-        warnings += [f"soil model {soil_names[j]}: {w}" for w in mdl.fit_warnings()]
+        mj, w_j = _fit_and_score(f"soil model {soil_names[j]}", mdl, Xd_t, Yd_t[:, j], Xd_e,
+                                 Yd_e[:, j] if Yd_e.size else np.empty(0), say)
+        warnings += w_j
         soil_models.append(mdl)
         m_soil.append(mj)
 
-    bounds = ds.scoop_box
-    maps_shape = list(all_maps.shape[1:])
     metrics = {
         "encoder": {"explained_variance_ratio": evr, "n_maps": len(all_maps)},
         "fill": m_fill,
@@ -260,9 +274,9 @@ def train_bundle_set(
         "fill_inputs": cfg.fill_inputs,
         "soil_names": soil_names,
         "action_names": ACTION_NAMES,
-        "action_bounds": bounds.tolist(),
+        "action_bounds": ds.scoop_box.tolist(),
         "drag_step": ds.drag_step,
-        "depth_map_shape": maps_shape,
+        "depth_map_shape": list(all_maps.shape[1:]),
         "world": {k: manifest_in[k] for k in manifest_in if k not in ("trials",)},
         "metrics": metrics,
         "training": {
