@@ -38,12 +38,16 @@ from .bundle import read_bundle, write_bundle
 from .jet import BoundSEJets, JetKernel, LatentJet, SEJet
 from .likelihood import (
     LOG_2PI,
+    FixedPointState,
     SignalGP,
     VHGPRLikelihood,
     VHGPRMarginalLogLikelihood,
     _GaussianLogLik,
     dense_kernel,
+    profile_gradients,
+    rescaled_start,
     robust_cholesky,
+    solve_lambda,
 )
 from .settings import NumericalSettings
 
@@ -166,14 +170,19 @@ def _raw_box(param: torch.nn.Parameter, constraint: Positive, bounds: tuple[floa
 
 def _minimise(
     boxes: Sequence[_Box], loss_fn: Callable[[], torch.Tensor], maxiter: int,
-    settings: NumericalSettings, n_points: int = 1,
+    settings: NumericalSettings, n_points: int = 1, first_step: float = 1.0,
+    plateau_test: tuple[int, float] | None = None,
 ) -> dict[str, Any]:
     """Minimise ``loss_fn`` over the given parameters with scipy L-BFGS-B (torch gradients).
 
     Keeps the best finite point seen; a non-finite loss is reported to the line search as a large
     value so that it backtracks. Stops when scipy's own tests pass (``ftol``, ``gtol``) or when
     the loss has plateaued: over the last ``settings.plateau_iterations`` iterations it fell by
-    less than ``settings.plateau_tol`` per training point (``n_points``). Returns a dict with
+    less than ``settings.plateau_tol`` per training point (``n_points``; ``plateau_test`` =
+    (iterations, tolerance per point) replaces the two settings). L-BFGS-B's first
+    trial step has length ``first_step`` in the parameters' units (the optimiser runs on the
+    parameters divided by it; later steps are scaled by the curvature L-BFGS-B measures, and
+    ``gtol`` stays a tolerance on the gradient in the parameters' units). Returns a dict with
     the final loss, iterations, evaluations, scipy's message and ``status``: ``"converged"``
     (scipy's tests), ``"plateau"`` (the plateau test) or ``"max_iter"`` (stopped by the cap).
     Raises ``ModelFitError`` when no finite loss was ever reached.
@@ -186,6 +195,7 @@ def _minimise(
     high = torch.cat([b.high.reshape(-1) for b in boxes]).numpy()
     x0 = np.clip(x0, low, high)
     best: dict[str, Any] = {"loss": math.inf, "x": None, "error": None}
+    unit = float(first_step)
 
     def assign(x: np.ndarray) -> None:
         offset = 0
@@ -193,6 +203,10 @@ def _minimise(
             for p, shape, size in zip(params, shapes, sizes, strict=True):
                 p.copy_(torch.from_numpy(x[offset:offset + size].copy()).reshape(shape))
                 offset += size
+
+    def scaled(z: np.ndarray) -> tuple[float, np.ndarray]:
+        value, g = fun(z * unit)
+        return value, g * unit
 
     def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
         assign(x)
@@ -219,8 +233,8 @@ def _minimise(
             best["loss"], best["x"] = value, x.copy()
         return value, g
 
-    window = settings.plateau_iterations
-    tol = settings.plateau_tol * max(1, n_points)
+    window, per_point = plateau_test or (settings.plateau_iterations, settings.plateau_tol)
+    tol = per_point * max(1, n_points)
     trace: list[float] = []
     plateau = {"hit": False}
 
@@ -231,8 +245,9 @@ def _minimise(
             raise StopIteration
 
     result = scipy.optimize.minimize(
-        fun, x0, jac=True, method="L-BFGS-B", bounds=list(zip(low, high, strict=True)),
-        options={"maxiter": maxiter, "ftol": settings.ftol, "gtol": settings.gtol,
+        scaled, x0 / unit, jac=True, method="L-BFGS-B",
+        bounds=list(zip(low / unit, high / unit, strict=True)),
+        options={"maxiter": maxiter, "ftol": settings.ftol, "gtol": settings.gtol * unit,
                  "maxcor": 20},
         callback=callback,
     )
@@ -424,6 +439,10 @@ class _GPModel:
         if rep.get("noise_collapsed"):
             out.append("the noise GP collapsed (its outputscale is on its lower bound): the "
                        "model is effectively homoscedastic")
+        if rep.get("lambda_unconverged_solves"):
+            out.append(f"{rep['lambda_unconverged_solves']} solves of λ stopped before their "
+                       "tolerance, so the hyperparameters were fitted to an inexact bound; "
+                       "raise lambda_newton_maxiter in NumericalSettings")
         return out
 
     def _freeze(self) -> None:
@@ -833,8 +852,11 @@ class VHGPR(_GPModel):
 
     Training (settings give the iteration caps): a homoscedastic GP initialises k_f,
     μ0 = its log noise variance, λ_i = ½ (so μ starts at μ0) and k_g from its residuals (see
-    ``_initialise_from``); L-BFGS-B then maximises the bound F
-    over Λ alone with the hyperparameters held, then over everything jointly. With
+    ``_initialise_from``); the bound F is then maximised over Λ alone with the
+    hyperparameters held, then over everything jointly. With ``settings.lambda_solver``
+    ``"newton"`` (default) the first stage is Newton's method on λ's stationarity condition
+    and the second L-BFGS-B over the hyperparameters with λ solved again at each of their
+    values (``_newton_stages``); with ``"lbfgs"`` both are L-BFGS-B, λ among its variables. With
     ``restarts`` > 0, further runs start from randomly scaled lengthscales (seeded) and the
     largest F is kept. ``bound_`` is F in raw units (F_normalised − N log s_y).
     """
@@ -893,19 +915,77 @@ class VHGPR(_GPModel):
             self.likelihood.mu0.copy_(torch.log(noise).clamp(*s.mu0_bounds))
             self.likelihood.raw_log_lambda.fill_(math.log(0.5))
 
-    def _boxes(self, lambda_only: bool) -> list[_Box]:
+    def _boxes(self, lambda_only: bool, hyper_only: bool = False) -> list[_Box]:
+        """L-BFGS-B's variables: log λ alone (``lambda_only``), the hyperparameters alone
+        (``hyper_only``: μ0 and both kernels') or both."""
         s = self.settings
         lam = _box(self.likelihood.raw_log_lambda, math.log(s.lambda_bounds[0]),
                    math.log(s.lambda_bounds[1]))
         if lambda_only:
             return [lam]
         return [
-            lam,
+            *([] if hyper_only else [lam]),
             _box(self.likelihood.mu0, *s.mu0_bounds),
             *_kernel_boxes(self.gp.covar_module, s.lengthscale_bounds, s.outputscale_bounds),
             *_kernel_boxes(self.likelihood.noise_kernel, s.lengthscale_bounds,
                            s.noise_outputscale_bounds),
         ]
+
+    def _newton_stages(self, xn: torch.Tensor, yn: torch.Tensor, maxiter: int
+                       ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """The fit with λ at its optimum (``settings.lambda_solver == "newton"``).
+
+        λ is solved by Newton's method (:func:`~bucketfill.models.likelihood.solve_lambda`)
+        with the starting hyperparameters held, then L-BFGS-B (``maxiter`` iterations) moves
+        μ0 and both kernels' hyperparameters alone: every evaluation solves λ again, warm from
+        the λ of the best point so far, and takes the gradient of F in closed form there
+        (:func:`~bucketfill.models.likelihood.profile_gradients`), which at λ's optimum is the
+        gradient of max_λ F. Leaves the model at the best hyperparameters with λ solved for
+        them. Returns (the λ stage: Newton steps and F evaluations summed over every solve,
+        the status and residual of the last solve; the hyperparameter stage of ``_minimise``).
+        """
+        s = self.settings
+        lik, kf_mod, kg_mod = self.likelihood, self.gp.covar_module, self.likelihood.noise_kernel
+        n = xn.shape[0]
+        tally = {"solves": 0, "iterations": 0, "evaluations": 0, "unconverged": 0}
+
+        def solve(lam0: torch.Tensor, k_f: torch.Tensor, k_g: torch.Tensor,
+                  tol: float | None = None) -> tuple[FixedPointState, dict[str, Any]]:
+            state, info = solve_lambda(k_f, k_g, lam0, lik.mu0.detach(), yn, s, tol)
+            tally["solves"] += 1
+            tally["iterations"] += info["steps"]
+            tally["evaluations"] += info["evaluations"]
+            tally["unconverged"] += info["status"] != "converged"
+            return state, info
+
+        with torch.no_grad():
+            state, first = solve(lik.lam.detach(), dense_kernel(kf_mod, xn, xn),
+                                 dense_kernel(kg_mod, xn, xn))
+        best: dict[str, Any] = {"loss": -float(state.bound), "lam": state.lam, "mu": state.mu}
+
+        def loss() -> torch.Tensor:
+            k_f = dense_kernel(kf_mod, xn, xn)
+            k_g = dense_kernel(kg_mod, xn, xn)
+            start = rescaled_start(best["lam"], best["mu"], k_g.detach(), lik.mu0.detach())
+            st, _ = solve(start, k_f.detach(), k_g.detach())
+            grad_kf, grad_kg, grad_mu0 = profile_gradients(st)
+            value = float(-st.bound)
+            if value < best["loss"]:
+                best.update(loss=value, lam=st.lam, mu=st.mu)
+            linear = (grad_kf * k_f).sum() + (grad_kg * k_g).sum() + grad_mu0 * lik.mu0
+            return -st.bound - (linear - linear.detach())
+
+        hyper = _minimise(self._boxes(False, hyper_only=True), loss, maxiter, s, n_points=n,
+                          first_step=s.hyper_first_step,
+                          plateau_test=(s.hyper_plateau_iterations, s.hyper_plateau_tol))
+        with torch.no_grad():
+            state, last = solve(best["lam"], dense_kernel(kf_mod, xn, xn),
+                                dense_kernel(kg_mod, xn, xn), s.lambda_final_tol)
+            lik.raw_log_lambda.copy_(state.lam.log())
+        hyper["loss"] = -float(state.bound)
+        lam_stage = {"loss": -float(state.bound), "status": last["status"],
+                     "residual": last["residual"], "first_solve": first, **tally}
+        return lam_stage, hyper
 
     def _fit_normalised(self, xn: torch.Tensor, yn: torch.Tensor) -> dict[str, Any]:
         s = self.settings
@@ -932,12 +1012,15 @@ class VHGPR(_GPModel):
                     for _ in range(2)
                 )
             self._initialise_from(homo, xn, yn, scale, scale_g)
+            maxiter = s.joint_maxiter if attempt == 0 else s.restart_maxiter
             try:
-                stage1 = _minimise(self._boxes(True), loss, s.lambda_maxiter, s,
-                                   n_points=xn.shape[0])
-                stage2 = _minimise(self._boxes(False), loss,
-                                   s.joint_maxiter if attempt == 0 else s.restart_maxiter, s,
-                                   n_points=xn.shape[0])
+                if s.lambda_solver == "newton":
+                    stage1, stage2 = self._newton_stages(xn, yn, maxiter)
+                else:
+                    stage1 = _minimise(self._boxes(True), loss, s.lambda_maxiter, s,
+                                       n_points=xn.shape[0])
+                    stage2 = _minimise(self._boxes(False), loss, maxiter, s,
+                                       n_points=xn.shape[0])
             except ModelFitError as exc:
                 runs.append({"attempt": attempt, "error": str(exc)})
                 continue
@@ -1032,11 +1115,21 @@ class VHGPR(_GPModel):
     def _stage_statuses(self, info: dict[str, Any]) -> dict[str, dict[str, Any]]:
         runs = [r for r in info.get("runs", []) if "joint_stage" in r]
         best = max(runs, key=lambda r: r["bound_normalised"])
-        return {name: {"status": best[key]["status"], "iterations": best[key]["iterations"]}
-                for name, key in (("lambda", "lambda_stage"), ("joint", "joint_stage"))}
+        out = {name: {"status": best[key]["status"], "iterations": best[key]["iterations"]}
+               for name, key in (("lambda", "lambda_stage"), ("joint", "joint_stage"))}
+        if "solves" in best["lambda_stage"]:
+            out["lambda"].update(solver="newton", solves=best["lambda_stage"]["solves"],
+                                 unconverged=best["lambda_stage"]["unconverged"])
+        return out
 
     def _convergence_report(self, info: dict[str, Any]) -> dict[str, Any]:
         rep = super()._convergence_report(info)
+        if rep["stages"].get("lambda", {}).get("solver") == "newton":
+            # λ is solved afresh at the kept hyperparameters: its solve must have converged
+            # too ("flat": stationary to round-off)
+            rep["converged"] = rep["converged"] and \
+                rep["stages"]["lambda"]["status"] in ("converged", "flat")
+            rep["lambda_unconverged_solves"] = rep["stages"]["lambda"]["unconverged"]
         res = self.fixed_point_residual()
         rep["lambda_residual_max"] = float(np.abs(res).max())
         rep["lambda_residual_rms"] = float(np.sqrt(np.mean(res**2)))

@@ -286,6 +286,327 @@ def vhgpr_bound_terms(
                       sigma_diag=sigma_diag, r=r, beta=beta)
 
 
+# --------------------------------------------------------------------------- λ at its optimum
+#
+# With the hyperparameters held, the stationary points of F in λ are the fixed points of
+# METHOD §2's condition λ_i = ½ − ½ R_ii([A^{-1}]_ii − α_i²) (A = K_f + R, α = A^{-1} y).
+# Writing a_i = ∂ log N(y | 0, A)/∂ log R_ii = ½ R_ii (α_i² − [A^{-1}]_ii), the condition is
+# a = β, and the gradient in λ is
+#
+#     ∇_λ F = P (a − β),    P = ∂ log R/∂λ = K_g + ½ Σ∘Σ   (positive definite),
+#
+# so plain fixed-point sweeps λ ← ½ + a are gradient steps preconditioned by P^{-1}; they
+# diverge along K_g's large eigenvectors, where a moves with λ. Newton's method in λ solves
+# (I − D P) δ = a − β with D = ∂a/∂ log R (the Hessian of the log likelihood in log R):
+#
+#     D = diag(a) + ½ (r rᵀ) ∘ A^{-1} ∘ (A^{-1} − 2 α αᵀ),
+#
+# by GMRES (D P has few large eigenvalues: a few dozen products). Along the directions K_g
+# cannot see, δ = a − β, a fixed-point sweep, which lands on the fixed point at once.
+#
+# At such a point the derivatives of F in K_f, K_g and μ0 with λ held are those of F with λ at
+# its optimum (the envelope theorem), and they need no N³ product:
+#
+#     ∂F/∂K_f = ½ (α αᵀ − A^{-1}),   ∂F/∂μ0 = Σ_i a_i,
+#     ∂F/∂K_g = sym(a βᵀ) − ½ β βᵀ + M − ΛΣM − MΣΛ − ½ ΛΣΛ − ½ ΛΣ diag(a − β) ΣΛ,
+#
+# M = diag(−½ a − ¼) (from dΣ = (I − ΣΛ) dK_g (I − ΛΣ)); the last term, the only N³ one,
+# vanishes at a = β, where the whole reduces to ½ (β βᵀ − (K_g + Λ^{-1})^{-1}).
+
+
+@dataclass
+class FixedPointState:
+    """F at (hyperparameters, λ) with what λ's Newton step and the closed-form gradients
+    need; normalised units, torch float64, no autograd graph.
+
+    Attributes: bound (F, a 0-d tensor, the value :func:`vhgpr_bound_terms` gives), lam (N,),
+    beta = λ − ½, mu (N,) = K_g β + μ0, a (N,) = ∂ log N(y | 0, A)/∂ log R_ii (0 where
+    log R_ii is on the overflow clip), r (N,) = diag R, alpha = A^{-1} y, a_inv = A^{-1}
+    (N, N), b_inv = B^{-1} (N, N), clipped (N,) bool.
+    """
+
+    bound: torch.Tensor
+    lam: torch.Tensor
+    beta: torch.Tensor
+    mu: torch.Tensor
+    a: torch.Tensor
+    r: torch.Tensor
+    alpha: torch.Tensor
+    a_inv: torch.Tensor
+    b_inv: torch.Tensor
+    clipped: torch.Tensor
+
+    @property
+    def residual(self) -> torch.Tensor:
+        """a − β (N,): λ_i minus the fixed point ½ + a_i, negated; zero where F is stationary."""
+        return self.a - self.beta
+
+    def sigma(self) -> torch.Tensor:
+        """Σ = Λ^{-½} (I − B^{-1}) Λ^{-½} (N, N), the covariance of q(g)."""
+        sqrt_lam = self.lam.sqrt()
+        out = self.b_inv.neg()
+        torch.diagonal(out).add_(1.0)
+        return out.div_(sqrt_lam[:, None]).div_(sqrt_lam[None, :])
+
+    def lambda_gradient(self, k_g: torch.Tensor, sigma: torch.Tensor | None = None
+                        ) -> torch.Tensor:
+        """∇_λ F = (K_g + ½ Σ∘Σ)(a − β) (N,)."""
+        s = self.sigma() if sigma is None else sigma
+        res = self.residual
+        return k_g @ res + 0.5 * (s * s) @ res
+
+
+def vhgpr_fixed_point_state(
+    k_f: torch.Tensor,
+    k_g: torch.Tensor,
+    lam: torch.Tensor,
+    mu0: torch.Tensor,
+    y: torch.Tensor,
+    settings: NumericalSettings,
+) -> FixedPointState:
+    """F and its pieces at λ (N,) for fixed covariances k_f, k_g (N, N), μ0 and y (N,).
+
+    The same arithmetic as :func:`vhgpr_bound_terms` (jitter included), without a graph; one
+    Cholesky factorisation and inverse each of B and of A = K_f + R. Raises ``ModelFitError``
+    when a factorisation fails.
+    """
+    with torch.no_grad():
+        n = y.shape[0]
+        sqrt_lam = lam.sqrt()
+        b = k_g * sqrt_lam[:, None]
+        b.mul_(sqrt_lam[None, :])
+        chol_b, _ = _cholesky_in_place(b, torch.diagonal(b) + 1.0, settings,
+                                       "B = I + Λ^½ K_g Λ^½")
+        b_inv = torch.cholesky_inverse(chol_b)
+        b_inv_diag = torch.diagonal(b_inv)
+        beta = lam - 0.5
+        kg_beta = k_g @ beta
+        sigma_diag = (1.0 - b_inv_diag) / lam
+        exponent = kg_beta + mu0 - 0.5 * sigma_diag
+        clip = settings.log_noise_clip
+        clipped = exponent.abs() > clip
+        r = torch.exp(exponent.clamp(-clip, clip))
+        chol_a, _ = _cholesky_in_place(k_f.clone(), torch.diagonal(k_f) + r, settings, "K_f + R")
+        a_inv = torch.cholesky_inverse(chol_a)
+        alpha = a_inv @ y
+        log_lik = (-0.5 * (y * alpha).sum() - torch.log(torch.diagonal(chol_a)).sum()
+                   - 0.5 * n * LOG_2PI)
+        kl = 0.5 * (b_inv_diag.sum() + (beta * kg_beta).sum() - n
+                    + 2.0 * torch.log(torch.diagonal(chol_b)).sum())
+        bound = log_lik - 0.25 * sigma_diag.sum() - kl
+        a = torch.where(clipped, 0.0, 0.5 * r * (alpha.pow(2) - torch.diagonal(a_inv)))
+    return FixedPointState(bound=bound, lam=lam, beta=beta, mu=kg_beta + mu0, a=a, r=r,
+                           alpha=alpha, a_inv=a_inv, b_inv=b_inv, clipped=clipped)
+
+
+def rescaled_start(lam: torch.Tensor, mu: torch.Tensor, k_g: torch.Tensor, mu0: torch.Tensor
+                   ) -> torch.Tensor:
+    """A starting λ (N,) for new covariances k_g and μ0 from a solution λ, μ = K_g β + μ0 of
+    other ones: β scaled by the s > 0 that brings K_g,new s β + μ0,new closest to the old μ
+    (least squares; exact when only k_g's outputscale changed). λ itself would move μ with
+    every change of k_g and start the solve far from its optimum."""
+    with torch.no_grad():
+        beta = lam - 0.5
+        u = k_g @ beta
+        denom = float(u @ u)
+        if not math.isfinite(denom) or denom <= 0.0:
+            return lam
+        s = float(u @ (mu - mu0)) / denom
+        if not math.isfinite(s) or s <= 0.0:
+            return lam
+        return torch.maximum(0.5 + s * beta, 0.25 * lam)  # λ_i > 0 where β_i < 0 and s > 1
+
+
+def _gmres(matvec: Any, b: torch.Tensor, rtol: float, maxiter: int) -> torch.Tensor | None:
+    """x with ‖matvec(x) − b‖ ≤ rtol ‖b‖ by GMRES from x = 0 (Arnoldi with twice-applied
+    Gram–Schmidt, no restart); None when ``maxiter`` steps do not get there."""
+    norm_b = float(b.norm())
+    if norm_b == 0.0:
+        return torch.zeros_like(b)
+    basis = [b / norm_b]
+    hess = torch.zeros(maxiter + 1, maxiter, dtype=b.dtype)
+    rhs = torch.zeros(maxiter + 1, dtype=b.dtype)
+    rhs[0] = norm_b
+    for k in range(maxiter):
+        w = matvec(basis[k])
+        v = torch.stack(basis)
+        for _ in range(2):
+            h = v @ w
+            w = w - v.T @ h
+            hess[:k + 1, k] += h
+        hess[k + 1, k] = w.norm()
+        coef = torch.linalg.lstsq(hess[:k + 2, :k + 1], rhs[:k + 2, None]).solution[:, 0]
+        resid = float((hess[:k + 2, :k + 1] @ coef - rhs[:k + 2]).norm())
+        if resid <= rtol * norm_b or float(hess[k + 1, k]) <= 1e-14 * norm_b:
+            return v.T @ coef if resid <= rtol * norm_b * 10 else None
+        basis.append(w / hess[k + 1, k])
+    return None
+
+
+def newton_matrices(state: FixedPointState, k_g: torch.Tensor,
+                    sigma: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(D, P) (N, N) at ``state``: D = ∂a/∂ log R, P = K_g + ½ Σ∘Σ = ∂ log R/∂λ."""
+    with torch.no_grad():
+        s = state.sigma() if sigma is None else sigma
+        p = s * s
+        p.mul_(0.5).add_(k_g)
+        r = torch.where(state.clipped, 0.0, state.r)
+        d = state.a_inv - 2.0 * state.alpha[:, None] * state.alpha[None, :]
+        d.mul_(state.a_inv).mul_(0.5 * r[:, None]).mul_(r[None, :])
+        torch.diagonal(d).add_(state.a)
+        return d, p
+
+
+def lambda_newton_direction(state: FixedPointState, k_g: torch.Tensor,
+                            sigma: torch.Tensor | None = None, shift: float = 0.0,
+                            matrices: tuple[torch.Tensor, torch.Tensor] | None = None,
+                            rtol: float = 1e-10, maxiter: int = 200) -> torch.Tensor:
+    """The step δ (N,) of ((1 + shift) I − D P) δ = a − β: Newton's for the stationarity
+    condition a(λ) = β(λ) at ``shift`` 0 (see the comment above :class:`FixedPointState`),
+    tending to the fixed-point sweep (a − β)/(1 + shift) as the shift grows (Levenberg–
+    Marquardt damping; an ascent direction once 1 + shift exceeds D P's largest eigenvalue).
+    By GMRES, densely if GMRES stalls."""
+    with torch.no_grad():
+        d, p = newton_matrices(state, k_g, sigma) if matrices is None else matrices
+        res = state.residual
+        n = res.shape[0]
+        diag = 1.0 + shift
+        delta = _gmres(lambda v: diag * v - d @ (p @ v), res, rtol, min(maxiter, n))
+        if delta is None:
+            system = -(d @ p)
+            torch.diagonal(system).add_(diag)
+            delta = torch.linalg.solve(system, res)
+        return delta
+
+
+def profile_gradients(state: FixedPointState, include_residual_term: bool = False
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(∂F/∂K_f (N, N), ∂F/∂K_g (N, N), ∂F/∂μ0) with λ held, in closed form.
+
+    Without ``include_residual_term`` the N³ term −½ ΛΣ diag(a − β) ΣΛ, zero at a stationary
+    point in λ, is left out: at λ's optimum these are then the gradients of F with λ at its
+    optimum, in O(N²) given the state.
+    """
+    with torch.no_grad():
+        alpha, lam, a, beta = state.alpha, state.lam, state.a, state.beta
+        grad_kf = torch.outer(alpha, alpha).sub_(state.a_inv).mul_(0.5)
+        s = state.sigma()
+        m = -0.5 * a - 0.25
+        grad_kg = (torch.outer(lam, m) + torch.outer(m, lam)).add_(torch.outer(lam, lam),
+                                                                    alpha=0.5)
+        grad_kg.mul_(s).neg_()
+        grad_kg.add_(torch.outer(a, beta).add_(torch.outer(beta, a)), alpha=0.5)
+        grad_kg.add_(torch.outer(beta, beta), alpha=-0.5)
+        torch.diagonal(grad_kg).add_(m)
+        if include_residual_term:
+            ls = lam[:, None] * s
+            grad_kg.sub_(0.5 * (ls * state.residual[None, :]) @ ls.T)
+        return grad_kf, grad_kg, a.sum()
+
+
+def solve_lambda(
+    k_f: torch.Tensor,
+    k_g: torch.Tensor,
+    lam0: torch.Tensor,
+    mu0: torch.Tensor,
+    y: torch.Tensor,
+    settings: NumericalSettings,
+    tol: float | None = None,
+) -> tuple[FixedPointState, dict[str, Any]]:
+    """λ at its optimum for fixed covariances, by damped Newton's method from ``lam0`` (N,).
+
+    Each step takes :func:`lambda_newton_direction` at a Levenberg–Marquardt shift ν (0 for a
+    pure Newton step), shortened so that no log R_ii moves by more than 8 to first order and
+    no λ_i falls below a quarter, projected onto ``settings.lambda_bounds``, and keeps it when
+    F rises by at least 1e-4 of the rise its gradient predicts; otherwise ν grows (×4, from 1)
+    and the step is tried again, so far from the optimum the steps turn into damped
+    fixed-point sweeps; after a kept step ν returns to 0 if the step halved the residual,
+    else falls ×4. Stops when max_i |λ_i − clip(½ + a_i)| ≤ ``tol`` (default
+    ``settings.lambda_tol``; ``"converged"``); when F no longer changes beyond round-off
+    (1e-11 of |F| + N) and a step does not halve that residual (``"flat"``: λ is stationary
+    to round-off); when no step raises F (``"stalled"``); or after
+    ``settings.lambda_newton_maxiter`` steps (``"max_iter"``). Returns the state at the last λ
+    and {status, steps, evaluations (of F), residual}. Raises ``InputError`` on arrays of the
+    wrong shape, non-finite values or a λ not positive, ``ModelFitError`` when F cannot be
+    evaluated at ``lam0`` or is not finite there.
+    """
+    n = y.shape[0] if y.ndim == 1 else -1
+    for name, arr, shape in (("y", y, (n,)), ("k_f", k_f, (n, n)), ("k_g", k_g, (n, n)),
+                             ("lam0", lam0, (n,)), ("mu0", mu0, ())):
+        if tuple(arr.shape) != shape or not bool(torch.isfinite(arr).all()):
+            raise InputError(f"{name} must be finite with shape {shape} (N = {n} targets), got "
+                             f"shape {tuple(arr.shape)}", field=name)
+    if not bool((lam0 > 0).all()):
+        raise InputError("lam0 must be positive", field="lam0")
+    lo, hi = settings.lambda_bounds
+    tol = settings.lambda_tol if tol is None else float(tol)
+    with torch.no_grad():
+        lam = lam0.clamp(lo, hi)
+        state = vhgpr_fixed_point_state(k_f, k_g, lam, mu0, y, settings)
+        if not math.isfinite(float(state.bound)):
+            raise ModelFitError("the bound F is non-finite at the starting λ")
+        evaluations, status, steps, shift, reach = 1, "max_iter", 0, 0.0, 8.0
+
+        def gap(st: FixedPointState) -> float:
+            return float(((st.lam + st.residual).clamp(lo, hi) - st.lam).abs().max())
+
+        current = gap(state)
+        for steps in range(settings.lambda_newton_maxiter + 1):
+            if current <= tol:
+                status = "converged"
+                break
+            if steps == settings.lambda_newton_maxiter:
+                break
+            sigma = state.sigma()
+            grad = state.lambda_gradient(k_g, sigma)
+            matrices = newton_matrices(state, k_g, sigma)
+            f0 = float(state.bound)
+            flat = 1e-11 * (abs(f0) + y.shape[0])
+            accepted = None
+            for _ in range(25):
+                delta = lambda_newton_direction(state, k_g, sigma, shift, matrices,
+                                                rtol=min(1e-2, max(1e-10, 1e-2 * current)))
+                finite = bool(torch.isfinite(delta).all())
+                if finite:
+                    # a trust region: no noise variance R_ii moves by more than the factor
+                    # e^reach (to first order, Δ log R = P δ), no λ_i falls below a quarter
+                    move = float((matrices[1] @ delta).abs().max())
+                    if move > reach:
+                        delta = delta * (reach / move)
+                trial = torch.maximum(lam + delta, lam / 4.0).clamp(lo, hi) if finite else lam
+                rise = float(grad @ (trial - lam)) if finite else -math.inf
+                if rise >= -flat:
+                    try:
+                        new: FixedPointState | None = vhgpr_fixed_point_state(
+                            k_f, k_g, trial, mu0, y, settings)
+                    except ModelFitError:
+                        new = None
+                    evaluations += 1
+                    value = float(new.bound) if new is not None else math.nan
+                    if math.isfinite(value) and (
+                            (rise > flat and value >= f0 + 1e-4 * rise)
+                            or (rise <= flat and value >= f0 - flat)):
+                        accepted = new
+                        break
+                    if rise <= flat:
+                        break
+                shift = max(4.0 * shift, 1.0)
+            if accepted is None:
+                status = "stalled"
+                break
+            new_gap = gap(accepted)
+            flat_step = abs(float(accepted.bound) - f0) <= flat and new_gap > 0.5 * current
+            # back to Newton's step once a damped one has halved the residual
+            shift = 0.0 if shift < 4e-3 or new_gap <= 0.5 * current else shift / 4.0
+            state, lam, current = accepted, accepted.lam, new_gap
+            if flat_step:
+                status = "converged" if current <= tol else "flat"
+                steps += 1
+                break
+    return state, {"status": status, "steps": steps, "evaluations": evaluations,
+                   "residual": current}
+
+
 class VHGPRLikelihood(gpytorch.likelihoods.Likelihood):
     """The heteroscedastic likelihood y_i = f(x_i) + ε_i, ε_i ~ N(0, exp(g(x_i))).
 

@@ -19,6 +19,9 @@ from typing import Any
 
 from bucketfill.core.errors import InputError
 
+LAMBDA_SOLVERS = ("newton", "lbfgs")
+"""The values of :attr:`NumericalSettings.lambda_solver`."""
+
 
 @dataclass(frozen=True)
 class NumericalSettings:
@@ -32,9 +35,36 @@ class NumericalSettings:
         quadrature_nodes: Gauss–Hermite nodes for the predictive density over g*.
         homoscedastic_maxiter: L-BFGS-B iterations for the homoscedastic GP (also VHGPR's
             initialisation).
+        lambda_solver: how VHGPR's fit treats the variational parameters λ. ``"newton"``
+            (default): λ is held at its optimum for every value of the hyperparameters, by
+            Newton's method on METHOD §2's stationarity condition
+            (:func:`bucketfill.models.likelihood.solve_lambda`), and L-BFGS-B moves the
+            hyperparameters alone with the closed-form gradients of F there (the envelope
+            theorem). ``"lbfgs"``: λ are L-BFGS-B variables, a Λ-only stage then a joint stage
+            (the earlier method, kept for comparison): λ is badly conditioned (not identified
+            along K_g's null space), so at N = 1000 that took ~450 iterations where the
+            Newton path takes a few dozen, to a bound as high or higher.
+        lambda_tol: a Newton solve of λ during the fit stops when max_i |λ_i − clip(λ_i*)|
+            ≤ this, λ* the fixed point ½ − ½ R_ii([A^{-1}]_ii − α_i²). Convergence is
+            quadratic (a step from 1e-3 lands near 1e-6); F is then within ~1e-9 nats of its
+            maximum in λ, its gradient in the hyperparameters within ~1e-5 relative.
+        lambda_final_tol: the same for the last solve, at the hyperparameters the fit keeps
+            (the λ the model keeps and ``fit_report`` checks); round-off keeps the residual
+            above ~1e-10 at N = 1000, where a step that does not change F ends the solve.
+        lambda_newton_maxiter: Newton steps per solve of λ (a warm-started solve takes 1–3;
+            the first one, from λ = ½, 5–10).
+        hyper_plateau_iterations, hyper_plateau_tol: with ``"newton"``, the plateau test of
+            the hyperparameter stage (as ``plateau_iterations`` / ``plateau_tol``): over 5
+            iterations F rose by less than 1e-5 nats per point. Each iteration costs a λ
+            solve, and the last ones of a fit at N = 1000 moved F by a few 1e-4 nats in all.
+        hyper_first_step: with ``"newton"``, the length of L-BFGS-B's first trial step in
+            the hyperparameters (raw units: softplus-inverse lengthscales and outputscales,
+            μ0). L-BFGS-B's own first step is a unit one, which changes k_g by a factor of
+            ~e and put λ's optimum so far away that its solve cost as much as ten others.
         lambda_maxiter: L-BFGS-B iterations of VHGPR's first stage (Λ alone, hyperparameters
-            held).
-        joint_maxiter: L-BFGS-B iterations of VHGPR's second stage (everything jointly).
+            held); ``"lbfgs"`` only (the Newton path's first stage is a Newton solve).
+        joint_maxiter: L-BFGS-B iterations of VHGPR's second stage (everything jointly; with
+            ``"newton"`` the hyperparameters, λ at its optimum).
         restart_maxiter: joint iterations for each extra random restart.
         ftol, gtol: L-BFGS-B relative-reduction and projected-gradient tolerances.
         plateau_iterations, plateau_tol: a fit stage also stops (status ``"plateau"``) when its
@@ -76,6 +106,13 @@ class NumericalSettings:
     max_jitter: float = 1e-3
     quadrature_nodes: int = 32
     homoscedastic_maxiter: int = 500
+    lambda_solver: str = "newton"
+    lambda_tol: float = 1e-5
+    lambda_final_tol: float = 1e-8
+    lambda_newton_maxiter: int = 50
+    hyper_first_step: float = 0.1
+    hyper_plateau_iterations: int = 5
+    hyper_plateau_tol: float = 1e-5
     lambda_maxiter: int = 200
     joint_maxiter: int = 1000
     restart_maxiter: int = 500
@@ -98,7 +135,11 @@ class NumericalSettings:
     mc_samples: int = 200_000
 
     def __post_init__(self) -> None:
+        if self.lambda_solver not in LAMBDA_SOLVERS:
+            raise InputError(f"lambda_solver must be one of {LAMBDA_SOLVERS}, got "
+                             f"{self.lambda_solver!r}", field="lambda_solver")
         positive = ("jitter", "max_jitter", "ftol", "gtol", "plateau_tol", "restart_log_spread",
+                    "lambda_tol", "lambda_final_tol", "hyper_first_step", "hyper_plateau_tol",
                     "min_variance",
                     "log_noise_clip", "noise_init_min_outputscale",
                     "noise_init_residual_floor")
@@ -110,6 +151,7 @@ class NumericalSettings:
         if self.max_jitter < self.jitter:
             raise InputError("max_jitter must be >= jitter", field="max_jitter")
         counts = ("quadrature_nodes", "homoscedastic_maxiter", "lambda_maxiter",
+                  "lambda_newton_maxiter", "hyper_plateau_iterations",
                   "plateau_iterations", "joint_maxiter", "restart_maxiter", "mc_samples",
                   "single_thread_below")
         for name in counts:

@@ -164,4 +164,20 @@ def test_fit_with_non_finite_bound_raises_model_fit_error(monkeypatch) -> None:
     monkeypatch.setattr(VHGPRMarginalLogLikelihood, "forward",
                         lambda self, x, y, **kw: torch.tensor(float("nan"), requires_grad=True))
     with pytest.raises(ModelFitError, match="non-finite"):
+        VHGPR(settings=NumericalSettings(lambda_solver="lbfgs")).fit(x, y)
+
+
+def test_newton_fit_with_non_finite_bound_raises_model_fit_error(monkeypatch) -> None:
+    from bucketfill.models import likelihood
+
+    x, y = _heteroscedastic(20, 0)
+    real = likelihood.vhgpr_fixed_point_state
+
+    def nan_bound(*args, **kwargs):
+        state = real(*args, **kwargs)
+        state.bound = state.bound * float("nan")
+        return state
+
+    monkeypatch.setattr(likelihood, "vhgpr_fixed_point_state", nan_bound)
+    with pytest.raises(ModelFitError, match="non-finite"):
         VHGPR().fit(x, y)
