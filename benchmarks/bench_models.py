@@ -16,22 +16,41 @@ caller's setting (``NumericalSettings.single_thread_below``); prediction and ``l
 with 1 and 2 torch threads. Prints times, ratios and the goals; the machine is shared, so the
 numbers are noisy.
 
-Run: ``python benchmarks/run.py models`` or ``python benchmarks/bench_models.py``.
+Then the two ways of fitting VHGPR side by side in the same run
+(``NumericalSettings.lambda_solver``: ``"lbfgs"``, λ among L-BFGS-B's variables, the earlier
+method; ``"newton"``, λ at its optimum by Newton's method for every value of the
+hyperparameters, the default) on: the two soil components of a collected data set (n = 1000,
+d = 3, built as ``bucketfill train`` builds them at its defaults: ``--data DIR``, or 400 trials
+collected with seed 0 into a temporary directory), mcycle (the first five 80/20 splits of
+``bench_mcycle``) and the synthetic heteroscedastic data above (n = 1000, d = 3 and n = 250,
+d = 5). Per fit: time, iterations (λ stage + hyperparameter or joint stage), the bound F per
+point and the held-out NLPD, the differences after − before and the load average; the goal
+is a soil fit in ≤ 30 s. The ``"lbfgs"`` fits at n = 1000 take minutes each: the whole
+benchmark runs ~15–30 minutes on the shared 2 cores (``--skip-compare`` leaves the comparison
+out, ``--compare-only`` runs it alone).
+
+Run: ``python benchmarks/run.py models`` or ``python benchmarks/bench_models.py [flags]``.
 """
 
 from __future__ import annotations
 
+import argparse
+import os
+import sys
+import tempfile
 import time
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import gpytorch
 import numpy as np
 import torch
 
-from bucketfill.models import VHGPR, HomoscedasticGP
+from bucketfill.models import VHGPR, HomoscedasticGP, NumericalSettings
 from bucketfill.models.metrics import evaluate
 
-GOALS = {"fit_250_5": 2.0, "fit_1000_3": 20.0, "predict_1e4": 0.05}
+GOALS = {"fit_250_5": 2.0, "fit_1000_3": 20.0, "predict_1e4": 0.05, "fit_soil_1000": 30.0}
 
 
 def _data(n: int, d: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -116,9 +135,131 @@ def _time_latent(model: VHGPR, d: int, backward: bool, repeats: int = 7) -> floa
     return float(best)
 
 
-def main() -> dict[str, float]:
+def _soil_sets(data_dir: str | None) -> Iterator[tuple[str, np.ndarray, np.ndarray,
+                                                     np.ndarray, np.ndarray, int]]:
+    """(name, X, y, X_held, y_held, seed) of each soil component, as ``bucketfill train``
+    builds them at its defaults (split, encoder, drag pairs, subsampling, model seeds)."""
+    from bucketfill.core.trialstore_pg import open_trials
+    from bucketfill.models.encoder import PCAEncoder
+    from bucketfill.models.training import TrainConfig, _split_trials, _subsample, drag_xy
+
+    with tempfile.TemporaryDirectory() as tmp:
+        if data_dir is None:
+            from bucketfill.sim.collector import collect
+
+            data_dir = str(Path(tmp) / "trials")
+            started = time.perf_counter()
+            collect(data_dir, trials=400, seed=0, progress=False)
+            print(f"collected 400 trials (seed 0) in {time.perf_counter() - started:.0f} s")
+        cfg = TrainConfig()
+        rng = np.random.default_rng(cfg.seed)
+        train_recs, hold_recs = _split_trials(list(open_trials(data_dir)), cfg.holdout, rng)
+        encoder = PCAEncoder(n_components=cfg.n_components).fit(
+            np.concatenate([r.maps for r in train_recs], axis=0))
+        # the same draws from rng as training (the fill sets are drawn first)
+        from bucketfill.models.training import fill_xy
+
+        xf, yf = fill_xy(train_recs, encoder, cfg.fill_inputs)
+        xf_h, yf_h = fill_xy(hold_recs, encoder, cfg.fill_inputs)
+        xd, yd = drag_xy(train_recs, encoder)
+        xd_h, yd_h = drag_xy(hold_recs, encoder)
+        _subsample(xf, yf, cfg.fill_points, rng)
+        xd_t, yd_t = _subsample(xd, yd, cfg.soil_points, rng)
+        _subsample(xf_h, yf_h, cfg.max_eval_points, rng)
+        xd_e, yd_e = _subsample(xd_h, yd_h, cfg.max_eval_points, rng)
+        for j in range(cfg.n_components):
+            yield f"soil pc{j + 1}", xd_t, yd_t[:, j], xd_e, yd_e[:, j], cfg.seed + 1 + j
+
+
+def _other_sets() -> Iterator[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]]:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_mcycle import N_TRAIN, mcycle
+
+    x, y = mcycle()
+    for split in range(5):
+        order = np.random.default_rng(split).permutation(len(y))
+        train, test = order[:N_TRAIN], order[N_TRAIN:]
+        yield f"mcycle split {split}", x[train], y[train], x[test], y[test], 0
+    for n, d in ((1000, 3), (250, 5)):
+        x, y = _data(n, d, 0)
+        xt, yt = _data(2000, d, 1)
+        yield f"synthetic {n}x{d}", x, y, xt, yt, 0
+
+
+def _fit_both(x: np.ndarray, y: np.ndarray, xt: np.ndarray, yt: np.ndarray, seed: int
+              ) -> dict[str, dict[str, Any]]:
+    out = {}
+    for solver in ("lbfgs", "newton"):
+        load = os.getloadavg()[0]
+        started = time.perf_counter()
+        model = VHGPR(seed=seed, settings=NumericalSettings(lambda_solver=solver)).fit(x, y)
+        seconds = time.perf_counter() - started
+        stages = model.fit_report["stages"]
+        out[solver] = {
+            "seconds": seconds, "load": 0.5 * (load + os.getloadavg()[0]),
+            "iterations": f"{stages['lambda']['iterations']}+{stages['joint']['iterations']}",
+            "bound_per_point": model.bound_ / len(y), "nlpd": evaluate(model, xt, yt)["nlpd"],
+            "converged": model.fit_report["converged"],
+        }
+    return out
+
+
+def compare_solvers(data_dir: str | None = None) -> dict[str, float]:
+    """The table of the ``"lbfgs"`` and ``"newton"`` fits; returns the newton/lbfgs figures."""
+    print("\nVHGPR fits, lambda_solver 'lbfgs' (before) against 'newton' (after), same run; "
+          "iterations = λ stage + joint (lbfgs) / Newton steps of every λ solve + "
+          "hyperparameter iterations (newton); F and NLPD per point (nats)")
+    head = (f"{'data set':<17} {'n':>5} {'solver':<6} {'fit s':>7} {'load':>5} "
+            f"{'iterations':>10} {'F/N':>10} {'NLPD':>9} {'conv':>4}")
+    print(head)
+    results: dict[str, float] = {}
+    worst_f, worst_nlpd = np.inf, -np.inf
+    sets = [*_soil_sets(data_dir), *_other_sets()]
+    for name, x, y, xt, yt, seed in sets:
+        fits = _fit_both(x, y, xt, yt, seed)
+        for solver, f in fits.items():
+            print(f"{name:<17} {len(y):5d} {solver:<6} {f['seconds']:7.1f} {f['load']:5.1f} "
+                  f"{f['iterations']:>10} {f['bound_per_point']:10.5f} {f['nlpd']:9.5f} "
+                  f"{'yes' if f['converged'] else 'NO':>4}", flush=True)
+        before, after = fits["lbfgs"], fits["newton"]
+        d_f = after["bound_per_point"] - before["bound_per_point"]
+        d_nlpd = after["nlpd"] - before["nlpd"]
+        worst_f, worst_nlpd = min(worst_f, d_f), max(worst_nlpd, d_nlpd)
+        goal = ""
+        if name.startswith("soil"):
+            met = after["seconds"] <= GOALS["fit_soil_1000"]
+            goal = f"; goal <= {GOALS['fit_soil_1000']:.0f} s: {'met' if met else 'MISSED'}"
+        print(f"{'':<17} after - before: F/N {d_f:+.5f}, NLPD {d_nlpd:+.5f}, time "
+              f"{after['seconds'] / before['seconds']:.3f}x{goal}", flush=True)
+        key = name.replace(" ", "_")
+        results[f"{key}_seconds"] = after["seconds"]
+        results[f"{key}_speedup"] = before["seconds"] / after["seconds"]
+    ok = worst_f >= -1e-3 and worst_nlpd <= 1e-3
+    print(f"worst over the data sets: F/N {worst_f:+.5f}, NLPD {worst_nlpd:+.5f} "
+          f"(no worse within 1e-3 nats per point: {'yes' if ok else 'NO'})")
+    return results
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    parser.add_argument("--data", help="a collected trial data set for the soil models "
+                        "(default: collect 400 trials, seed 0, into a temporary directory)")
+    parser.add_argument("--skip-compare", action="store_true",
+                        help="leave out the lbfgs/newton comparison")
+    parser.add_argument("--compare-only", action="store_true",
+                        help="run the lbfgs/newton comparison alone")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     print(f"torch {torch.__version__}, gpytorch {gpytorch.__version__}, "
           f"{torch.get_num_threads()} torch threads")
+    results: dict[str, float] = {}
+    if not args.compare_only:
+        results.update(_timings())
+    if not args.skip_compare:
+        results.update(compare_solvers(args.data))
+    return results
+
+
+def _timings() -> dict[str, float]:
     results: dict[str, float] = {}
     xs = None
     for n, d in ((250, 5), (1000, 3)):
@@ -134,10 +275,14 @@ def main() -> dict[str, float]:
         key = f"fit_{n}_{d}"
         results[key] = t_vh
         m_vh, m_homo = evaluate(vh, xt, yt), evaluate(homo, xt, yt)
-        iters = sum(r.get("joint_stage", {}).get("evaluations", 0)
+        # F evaluations: with the newton solver every one is inside a λ solve (the
+        # hyperparameter stage's evaluations each run one)
+        newton = vh.settings.lambda_solver == "newton"
+        iters = sum((0 if newton else r.get("joint_stage", {}).get("evaluations", 0))
                     + r.get("lambda_stage", {}).get("evaluations", 0)
                     for r in vh.fit_info_["runs"])
-        print(f"fit n={n:5d} d={d}: VHGPR {t_vh:7.2f} s ({iters} bound evaluations) | "
+        print(f"fit n={n:5d} d={d}: VHGPR {t_vh:7.2f} s ({iters} bound evaluations, "
+              f"load {os.getloadavg()[0]:.1f}) | "
               f"our homoscedastic {t_homo:6.2f} s | GPyTorch ExactGP {t_ref:6.2f} s | "
               f"VHGPR/ExactGP {t_vh / t_ref:6.1f}x | goal <= {GOALS[key]:.0f} s: "
               f"{'met' if t_vh <= GOALS[key] else 'MISSED'}")

@@ -46,8 +46,9 @@ class NumericalSettings:
             Newton path takes a few dozen, to a bound as high or higher.
         lambda_tol: a Newton solve of λ during the fit stops when max_i |λ_i − clip(λ_i*)|
             ≤ this, λ* the fixed point ½ − ½ R_ii([A^{-1}]_ii − α_i²). Convergence is
-            quadratic (a step from 1e-3 lands near 1e-6); F is then within ~1e-9 nats of its
-            maximum in λ, its gradient in the hyperparameters within ~1e-5 relative.
+            quadratic; at 1e-3 F is within ~1e-6 nats of its maximum in λ (the error falls
+            as the square of the residual). Measured at N = 1000 (soil pc1): 1e-3 against
+            1e-5 took 171 instead of 201 evaluations of F, to a bound 1e-4 nats higher.
         lambda_final_tol: the same for the last solve, at the hyperparameters the fit keeps
             (the λ the model keeps and ``fit_report`` checks); round-off keeps the residual
             above ~1e-10 at N = 1000, where a step that does not change F ends the solve.
@@ -107,7 +108,7 @@ class NumericalSettings:
     quadrature_nodes: int = 32
     homoscedastic_maxiter: int = 500
     lambda_solver: str = "newton"
-    lambda_tol: float = 1e-5
+    lambda_tol: float = 1e-3
     lambda_final_tol: float = 1e-8
     lambda_newton_maxiter: int = 50
     hyper_first_step: float = 0.1

@@ -153,7 +153,7 @@ def test_plain_fixed_point_sweeps_diverge_where_newton_converges() -> None:
 
 def test_solve_lambda_from_far_away_converges_to_the_same_optimum() -> None:
     k_f, k_g, lam, mu0, y = _problem(6)
-    settings = NumericalSettings()
+    settings = NumericalSettings(lambda_tol=1e-9)
     near, _ = solve_lambda(k_f, k_g, lam, mu0, y, settings)
     far, info = solve_lambda(k_f, k_g, torch.full_like(lam, 20.0), mu0, y, settings)
     assert info["status"] == "converged"
@@ -209,8 +209,8 @@ def test_newton_fit_reports_a_converged_lambda_at_its_fixed_point() -> None:
     assert rep["stages"]["lambda"]["status"] == "converged"
     assert rep["stages"]["joint"]["status"] in ("converged", "plateau")
     # the model's own fixed-point check, from its cached factors
-    assert rep["lambda_residual_max"] <= model.settings.lambda_tol
-    assert rep["lambda_mean_shift"] < 1e-5
+    assert rep["lambda_residual_max"] <= 1e-6  # the last solve's tolerance is 1e-8
+    assert rep["lambda_mean_shift"] < 1e-6
     run = model.fit_info_["runs"][0]
     assert run["lambda_stage"]["solves"] == run["joint_stage"]["evaluations"] + 2
     assert run["lambda_stage"]["unconverged"] == 0

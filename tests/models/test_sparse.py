@@ -293,7 +293,9 @@ def test_latent_gradient_matches_finite_differences(fitted) -> None:
     lat = model.latent(xg)
     for name in ("a", "c2", "mu", "s2"):
         grad, = torch.autograd.grad(getattr(lat, name).sum(), xg, retain_graph=True)
-        h = 1e-4  # c2 = k** + k*ᵀ W k* cancels to ~1e-10, too coarse for smaller steps
+        # c2 = k** + k*ᵀ W k* (and s2) cancel to ~1e-10, so the difference's round-off is
+        # ~1e-10 / h: at h = 1e-4 it reached 2.6e-6 for a fit from another exact start
+        h = 1e-3
         for j in range(2):
             step = torch.zeros_like(x0)
             step[:, j] = h
