@@ -36,12 +36,15 @@ class NumericalSettings:
         homoscedastic_maxiter: L-BFGS-B iterations for the homoscedastic GP (also VHGPR's
             initialisation).
         lambda_solver: how VHGPR's fit treats the variational parameters λ. ``"newton"``
-            (default): λ is held at its optimum for every value of the hyperparameters, by
-            Newton's method on METHOD §2's stationarity condition
+            (opt-in until the decision it changes on the control tests' toy models is
+            understood: with it, the fitted toy models' bounds are higher but
+            ``test_decision_scoops_when_the_soil_state_is_already_ideal`` drags): λ is held
+            at its optimum for every value of the hyperparameters, by Newton's method on
+            METHOD §2's stationarity condition
             (:func:`bucketfill.models.likelihood.solve_lambda`), and L-BFGS-B moves the
             hyperparameters alone with the closed-form gradients of F there (the envelope
-            theorem). ``"lbfgs"``: λ are L-BFGS-B variables, a Λ-only stage then a joint stage
-            (the earlier method, kept for comparison): λ is badly conditioned (not identified
+            theorem). ``"lbfgs"`` (default): λ are L-BFGS-B variables, a Λ-only stage then a
+            joint stage (the earlier method): λ is badly conditioned (not identified
             along K_g's null space), so at N = 1000 that took ~450 iterations where the
             Newton path takes a few dozen, to a bound as high or higher.
         lambda_tol: a Newton solve of λ during the fit stops when max_i |λ_i − clip(λ_i*)|
@@ -107,7 +110,7 @@ class NumericalSettings:
     max_jitter: float = 1e-3
     quadrature_nodes: int = 32
     homoscedastic_maxiter: int = 500
-    lambda_solver: str = "newton"
+    lambda_solver: str = "lbfgs"
     lambda_tol: float = 1e-3
     lambda_final_tol: float = 1e-8
     lambda_newton_maxiter: int = 50

@@ -180,4 +180,4 @@ def test_newton_fit_with_non_finite_bound_raises_model_fit_error(monkeypatch) ->
 
     monkeypatch.setattr(likelihood, "vhgpr_fixed_point_state", nan_bound)
     with pytest.raises(ModelFitError, match="non-finite"):
-        VHGPR().fit(x, y)
+        VHGPR(settings=NumericalSettings(lambda_solver="newton")).fit(x, y)

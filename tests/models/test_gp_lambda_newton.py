@@ -22,6 +22,8 @@ from bucketfill.models.likelihood import (
     vhgpr_fixed_point_state,
 )
 
+NEWTON = NumericalSettings(lambda_solver="newton")
+"""The Newton path of λ (opt-in; see NumericalSettings.lambda_solver)."""
 
 def _problem(seed: int, n: int = 40, d: int = 2, ls_g: float = 0.8):
     """Covariances k_f, k_g (n, n), a random λ, μ0 and heteroscedastic targets y."""
@@ -192,7 +194,7 @@ def test_newton_fit_reaches_the_bound_of_a_long_reference_run() -> None:
     reference = VHGPR(settings=NumericalSettings(
         lambda_solver="lbfgs", lambda_maxiter=800, joint_maxiter=1500, plateau_tol=1e-12,
         ftol=1e-15, gtol=1e-9)).fit(x, y)
-    fit = VHGPR().fit(x, y)
+    fit = VHGPR(settings=NEWTON).fit(x, y)
     assert fit.bound_ >= reference.bound_ - 1e-5 * len(y)
     assert fit.fit_report["iterations"] < reference.fit_report["iterations"] / 5
     xt, yt = _hetero(400, 1)
@@ -203,7 +205,7 @@ def test_newton_fit_reaches_the_bound_of_a_long_reference_run() -> None:
 
 def test_newton_fit_reports_a_converged_lambda_at_its_fixed_point() -> None:
     x, y = _hetero(60, 2)
-    model = VHGPR().fit(x, y)
+    model = VHGPR(settings=NEWTON).fit(x, y)
     rep = model.fit_report
     assert rep["converged"] is True and not model.fit_warnings()
     assert rep["stages"]["lambda"]["status"] == "converged"
@@ -223,13 +225,14 @@ def test_newton_fit_reports_a_converged_lambda_at_its_fixed_point() -> None:
 
 def test_newton_fit_with_capped_lambda_solves_says_so() -> None:
     x, y = _hetero(40, 3)
-    model = VHGPR(settings=NumericalSettings(lambda_newton_maxiter=1)).fit(x, y)
+    model = VHGPR(settings=NumericalSettings(lambda_solver="newton",
+                                               lambda_newton_maxiter=1)).fit(x, y)
     rep = model.fit_report
     assert rep["lambda_unconverged_solves"] >= 1
     assert rep["lambda_unconverged_solves"] == rep["stages"]["lambda"]["unconverged"]
     assert any("solves of λ stopped before their tolerance" in w for w in model.fit_warnings())
     # a solve that cannot finish at the kept hyperparameters makes the fit unconverged
-    rep_first = VHGPR(settings=NumericalSettings(lambda_newton_maxiter=1,
+    rep_first = VHGPR(settings=NumericalSettings(lambda_solver="newton", lambda_newton_maxiter=1,
                                                  lambda_final_tol=1e-300)).fit(x, y).fit_report
     assert rep_first["stages"]["lambda"]["status"] in ("max_iter", "flat", "stalled")
     if rep_first["stages"]["lambda"]["status"] != "flat":
