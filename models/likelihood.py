@@ -403,8 +403,8 @@ def rescaled_start(lam: torch.Tensor, mu: torch.Tensor, k_g: torch.Tensor, mu0: 
                    ) -> torch.Tensor:
     """A starting λ (N,) for new covariances k_g and μ0 from a solution λ, μ = K_g β + μ0 of
     other ones: β scaled by the s > 0 that brings K_g,new s β + μ0,new closest to the old μ
-    (least squares; exact when only k_g's outputscale changed). λ itself would move μ with
-    every change of k_g and start the solve far from its optimum."""
+    (least squares; it keeps μ exactly when only k_g's outputscale changed). λ itself would
+    move μ with every change of k_g and start the solve further from its optimum."""
     with torch.no_grad():
         beta = lam - 0.5
         u = k_g @ beta
