@@ -243,7 +243,6 @@ def minimise_on_unit_box(
     settings: ControlSettings,
     should_stop: StopCheck | None = None,
     derivs: Derivatives | None = None,
-    derivs_search: bool = False,
 ) -> BoxResult:
     """Minimise ``b`` independent smooth functions of ``p`` variables over ``[0, 1]^p``.
 
@@ -253,10 +252,9 @@ def minimise_on_unit_box(
     forward differences of autograd gradients unless ``settings.hessian == "autograd"``) on the free
     variables (those not held at a bound by the gradient), then the best of a few step sizes
     in one batched evaluation. Problems stop independently. ``derivs`` (optional) gives the
-    value, gradient and Hessian in closed form; ``fn`` then serves only the line search, or
-    not at all with ``derivs_search``: the line search then backtracks with ``derivs`` itself
-    (the first step size that decreases the cost) and an accepted point's derivatives serve the
-    next iteration (worth it where ``derivs`` costs about what ``fn`` does).
+    value, gradient and Hessian in closed form; ``fn`` is then not used: the line search
+    backtracks with ``derivs`` itself (the first step size that decreases the cost) and an
+    accepted point's derivatives serve the next iteration (:func:`_minimise_dense`).
     ``should_stop`` (optional) is asked before each of an iteration's two batched evaluations;
     when it answers True the call raises :class:`~bucketfill.core.errors.WorkCancelled`.
     """
@@ -270,7 +268,7 @@ def minimise_on_unit_box(
     alphas = torch.tensor(settings.line_search, dtype=z.dtype)
     n_alpha = alphas.numel()
     eye = torch.eye(p, dtype=z.dtype)
-    if derivs is not None and derivs_search:
+    if derivs is not None:
         return _minimise_dense(derivs, z, settings, should_stop)
     for _ in range(settings.max_iter):
         idx = all_idx[~done]
@@ -279,9 +277,7 @@ def minimise_on_unit_box(
         _check_stop(should_stop)
         r = idx.numel()
         zd = z[idx]
-        if derivs is not None:
-            f0, g, H = derivs(zd, idx)
-        elif settings.hessian == "autograd":
+        if settings.hessian == "autograd":
             zi = zd.clone().requires_grad_(True)
             fi = fn(zi, idx)
             (g,) = torch.autograd.grad(fi.sum(), zi, create_graph=True)
@@ -561,8 +557,7 @@ def optimise_scoop(
     if settings.hessian == "analytic" and callable(getattr(model, "bind_jet", None)):
         derivs = _jet_derivatives(model, S_rep, y_d, lo, width, b * m)
     z0 = (torch.as_tensor(U0.reshape(-1, 3)) - lo) / span
-    res = minimise_on_unit_box(fn, z0, settings, should_stop=should_stop, derivs=derivs,
-                               derivs_search=derivs is not None)
+    res = minimise_on_unit_box(fn, z0, settings, should_stop=should_stop, derivs=derivs)
     _check_stop(should_stop)
     f = res.f.reshape(b, m)
     f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf))

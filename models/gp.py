@@ -486,8 +486,7 @@ class _GPModel:
         p + 1 products with the cached n × n inverses per row to one.
         """
         bound = self.bind_jet(X, cols)
-        x = _check_tensor(X, "X", self.n_inputs, 2)
-        return bound.at(None, x[:, bound.cols], curvature)
+        return bound.at(None, X[:, bound.cols].to(torch.float64), curvature)  # checked there
 
     def bind_jet(self, X: torch.Tensor, cols: Sequence[int]) -> BoundLatentJet:
         """A :class:`BoundLatentJet` for inputs that keep X's (m, d) raw values outside
