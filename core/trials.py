@@ -34,7 +34,7 @@ import hashlib
 import io
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -373,17 +373,28 @@ class TrialDataset:
 
     def to_scoop_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """D_s: maps before the scoop (n, H, W), scoop actions U (n, 3), fills y (n,)."""
-        maps, us, ys = [], [], []
-        for rec in self:
-            maps.append(rec.maps[-1])
-            us.append(rec.u)
-            ys.append(rec.fill_factor)
-        h, w = self.map_shape
-        return (np.asarray(maps).reshape(-1, h, w), np.asarray(us).reshape(-1, 3),
-                np.asarray(ys, dtype=float))
+        return scoop_data(self, self.map_shape)
 
     def all_maps(self) -> np.ndarray:
         """Every depth map of every trial (N, H, W), for fitting the encoder."""
-        h, w = self.map_shape
-        maps = [rec.maps for rec in self]
-        return np.concatenate(maps).reshape(-1, h, w) if maps else np.zeros((0, h, w))
+        return stacked_maps(self, self.map_shape)
+
+
+def scoop_data(records: Iterable[TrialRecord], map_shape: tuple[int, int]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """D_s of ``records``: maps before the scoop (n, H, W), scoop actions U (n, 3), fills y (n,)."""
+    maps, us, ys = [], [], []
+    for rec in records:
+        maps.append(rec.maps[-1])
+        us.append(rec.u)
+        ys.append(rec.fill_factor)
+    h, w = map_shape
+    return (np.asarray(maps).reshape(-1, h, w), np.asarray(us).reshape(-1, 3),
+            np.asarray(ys, dtype=float))
+
+
+def stacked_maps(records: Iterable[TrialRecord], map_shape: tuple[int, int]) -> np.ndarray:
+    """Every depth map of every trial in ``records`` (N, H, W), for fitting the encoder."""
+    h, w = map_shape
+    maps = [rec.maps for rec in records]
+    return np.concatenate(maps).reshape(-1, h, w) if maps else np.zeros((0, h, w))

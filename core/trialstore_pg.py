@@ -77,7 +77,14 @@ from typing import Any
 import numpy as np
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.trials import FORMAT, VERSION, TrialRecord, implausible_values
+from bucketfill.core.trials import (
+    FORMAT,
+    VERSION,
+    TrialRecord,
+    implausible_values,
+    scoop_data,
+    stacked_maps,
+)
 
 URL_SCHEMES = ("postgresql://", "postgres://")
 #: The manifest keys that every trial of one store shares (its rig kind) ...
@@ -760,20 +767,11 @@ class StoreDataset:
 
     def to_scoop_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """D_s: maps before the scoop (n, H, W), scoop actions U (n, 3), fills y (n,)."""
-        maps, us, ys = [], [], []
-        for rec in self:
-            maps.append(rec.maps[-1])
-            us.append(rec.u)
-            ys.append(rec.fill_factor)
-        h, w = self.map_shape
-        return (np.asarray(maps).reshape(-1, h, w), np.asarray(us).reshape(-1, 3),
-                np.asarray(ys, dtype=float))
+        return scoop_data(self, self.map_shape)
 
     def all_maps(self) -> np.ndarray:
         """Every depth map of every trial (N, H, W), for fitting the encoder."""
-        h, w = self.map_shape
-        maps = [rec.maps for rec in self]
-        return np.concatenate(maps).reshape(-1, h, w) if maps else np.zeros((0, h, w))
+        return stacked_maps(self, self.map_shape)
 
 
 def open_trials(source: str) -> Any:
