@@ -213,6 +213,34 @@ def learning_curves(out: str, seed: int, threads: int, progress: bool, data: str
     click.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
 
 
+@experiment.command("noise-ceiling")
+@common_options
+@data_options
+@click.option("--replays", type=int, default=16, show_default=True,
+              help="Replays of each held-out trial's scoop in copies of its rebuilt world.")
+@click.option("--max-trials", type=int, default=200, show_default=True,
+              help="Held-out trials replayed at most.")
+def noise_ceiling(out: str, seed: int, threads: int, progress: bool, data: str | None,
+                  trials: int, fill_points: int, soil_points: int, replays: int,
+                  max_trials: int) -> None:
+    """How much a heteroscedastic fill model can gain on the data: the held-out trials' true
+    fill sd from replays, the expected NLPD gain of knowing it, and VHGPR's realised gain over
+    the homoscedastic GP (the learning curves' split). --soil-points is not used here."""
+    from bucketfill.experiments.noise_ceiling import (
+        NoiseCeilingSettings,
+        ceiling_table,
+        run_noise_ceiling,
+    )
+
+    _threads(threads)
+    s = NoiseCeilingSettings(replays=replays, max_trials=max_trials, fill_points=fill_points,
+                             seed=seed, data=DataSettings(trials=trials, fill_points=fill_points,
+                                                          soil_points=soil_points, seed=seed))
+    res = run_noise_ceiling(_out(out), s, data=data, progress=progress, echo=_say)
+    click.echo(ceiling_table(res))
+    click.echo(f"report: {Path(out) / 'report.md'} ({res['run_s']:.0f} s)")
+
+
 @experiment.command("cost-trace")
 @common_options
 @data_options

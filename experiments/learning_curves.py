@@ -46,6 +46,16 @@ def scoop_xy(recs: list[TrialRecord], enc: PCAEncoder) -> tuple[np.ndarray, np.n
     return fill_xy(recs, enc, TrainConfig.fill_inputs)
 
 
+def split_trials(records: list[TrialRecord], seed: int, holdout: float
+                 ) -> tuple[np.random.Generator, list[TrialRecord], list[TrialRecord]]:
+    """The learning curves' split by trial: (the seeded generator, drawn on for the subsets
+    after the split; the training pool; the held-out share ``holdout``, at least one)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x1C]))
+    perm = rng.permutation(len(records))
+    n_hold = max(1, round(holdout * len(records)))
+    return rng, [records[i] for i in perm[n_hold:]], [records[i] for i in perm[:n_hold]]
+
+
 def _fit_score(kind: str, seed: int, X: np.ndarray, y: np.ndarray, Xe: np.ndarray,
                ye: np.ndarray) -> dict[str, Any]:
     t = time.perf_counter()
@@ -71,11 +81,7 @@ def run_learning_curves(out: str | Path, settings: LearningCurveSettings, *,
     t_all = time.perf_counter()
     data_path = ensure_data(out, data, s.data, progress=progress, echo=echo)
     records = list(TrialDataset(data_path))
-    rng = np.random.default_rng(np.random.SeedSequence([s.seed, 0x1C]))
-    perm = rng.permutation(len(records))
-    n_hold = max(1, round(s.holdout * len(records)))
-    hold = [records[i] for i in perm[:n_hold]]
-    pool = [records[i] for i in perm[n_hold:]]
+    rng, pool, hold = split_trials(records, s.seed, s.holdout)
     enc = PCAEncoder(n_components=s.components).fit(np.concatenate([r.maps for r in pool]))
     Xf, yf = scoop_xy(pool, enc)
     Xfe, yfe = scoop_xy(hold, enc)

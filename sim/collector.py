@@ -231,3 +231,37 @@ def hetero_study(repeats: int = 30, seed: int = 0, params: WorldParams | None = 
         pval = float(2 * min(stats.f.cdf(f, da, db), stats.f.sf(f, da, db)))
         tests.append((a, b, f, min(1.0, pval)))
     return HeteroResult(fills=fills, tests=tests, alpha=s.alpha)
+
+
+def world_before_scoop(record: TrialRecord, params: WorldParams,
+                       settings: CollectSettings | None = None) -> World:
+    """The world of a simulated trial ``record`` rebuilt up to the moment before its scoop:
+    the trial's world seed (from ``record.seed``, as :func:`plan_exploration` draws it), tared,
+    penetrated to ``record.drag_depth`` and dragged by ``record.drag_lengths``. Observing does
+    not touch the physics' random stream, so this is the state the recorded scoop ran in;
+    :func:`check_replay` confirms it against the record's true fill."""
+    s = settings or CollectSettings()
+    plan = plan_exploration(record.trial_id, None, params.rig_spec(s.spec), s, seed=record.seed)
+    world = World(seed=plan.world_seed, params=params)
+    world.tare()
+    world.penetrate(record.drag_depth)
+    for v in record.drag_lengths:
+        world.drag(float(v))
+    return world
+
+
+def check_replay(record: TrialRecord, world: World, tol: float = 1e-9) -> None:
+    """Raise ``InputError`` unless the recorded scoop, run in a copy of ``world`` with the
+    world's own random stream, gives the record's true fill (``meta["true_fill_factor"]``):
+    the record then comes from this simulator with these parameters."""
+    true_fill = record.meta.get("true_fill_factor")
+    if not isinstance(true_fill, int | float):
+        raise InputError(f"trial {record.trial_id} has no true fill in its meta: not a "
+                         "simulator trial", field="data")
+    w = world.copy()
+    w.scoop(np.asarray(record.u, dtype=float), settle=False)
+    if abs(w.fill_factor() - float(true_fill)) > tol:
+        raise InputError(
+            f"trial {record.trial_id} does not replay in this simulator (fill "
+            f"{w.fill_factor():.6f}, recorded {float(true_fill):.6f}): other world parameters "
+            "or another simulator version", field="data")
