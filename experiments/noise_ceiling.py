@@ -228,6 +228,7 @@ def run_noise_ceiling(out: str | Path, settings: NoiseCeilingSettings, *,
     result = {
         "settings": asdict(s), "data": str(data_path), "n_pool_trials": len(pool),
         "n_holdout_trials": n, "weighing_sd": math.sqrt(w2),
+        "lambda_solver": models["vhgpr"].settings.lambda_solver,
         "log_var_bias": bias,
         "true_sd": {"p10": float(np.percentile(sd_true, 10)),
                     "p50": float(np.percentile(sd_true, 50)),
