@@ -516,19 +516,23 @@ def solve_lambda(
     """λ at its optimum for fixed covariances, by damped Newton's method from ``lam0`` (N,).
 
     Each step takes :func:`lambda_newton_direction` at a Levenberg–Marquardt shift ν (0 for a
-    pure Newton step), shortened so that no log R_ii moves by more than 8 to first order and
-    no λ_i falls below a quarter, projected onto ``settings.lambda_bounds``, and keeps it when
-    F rises by at least 1e-4 of the rise its gradient predicts; otherwise ν grows (×4, from 1)
-    and the step is tried again, so far from the optimum the steps turn into damped
-    fixed-point sweeps; after a kept step ν returns to 0 if the step halved the residual,
-    else falls ×4. Stops when max_i |λ_i − clip(½ + a_i)| ≤ ``tol`` (default
+    pure Newton step; GMRES to the forcing tolerance ``settings.lambda_gmres_rtol`` × the
+    residual, within [``lambda_gmres_rtol_min``, ``lambda_gmres_rtol``]), shortened so that no
+    log R_ii moves by more than ``lambda_step_reach`` to first order and no λ_i falls below
+    ``lambda_step_floor`` of its value, projected onto ``lambda_bounds``, and keeps it when
+    F rises by at least ``lambda_sufficient_rise`` of the rise its gradient predicts;
+    otherwise ν grows (× ``lambda_damping_factor``, from 1) and the step is tried again (at
+    most ``lambda_damping_tries`` times), so far from the optimum the steps turn into damped
+    fixed-point sweeps; after a kept step ν returns to 0 if the step cut the residual to
+    ``lambda_contraction`` or less or ν is below ``lambda_damping_reset``, else falls by the
+    factor. Stops when max_i |λ_i − clip(½ + a_i)| ≤ ``tol`` (default
     ``settings.lambda_tol``; ``"converged"``); when F no longer changes beyond round-off
-    (1e-11 of |F| + N) and a step does not halve that residual (``"flat"``: λ is stationary
-    to round-off); when no step raises F (``"stalled"``); or after
-    ``settings.lambda_newton_maxiter`` steps (``"max_iter"``). Returns the state at the last λ
-    and {status, steps, evaluations (of F), residual}. Raises ``InputError`` on arrays of the
-    wrong shape, non-finite values or a λ not positive, ``ModelFitError`` when F cannot be
-    evaluated at ``lam0`` or is not finite there.
+    (``lambda_flat_rtol`` of |F| + N) and a step does not cut that residual so far
+    (``"flat"``: λ is stationary to round-off); when no step raises F (``"stalled"``); or
+    after ``settings.lambda_newton_maxiter`` steps (``"max_iter"``). Returns the state at the
+    last λ and {status, steps, evaluations (of F), residual}. Raises ``InputError`` on arrays
+    of the wrong shape, non-finite values or a λ not positive, ``ModelFitError`` when F cannot
+    be evaluated at ``lam0`` or is not finite there.
     """
     n = y.shape[0] if y.ndim == 1 else -1
     for name, arr, shape in (("y", y, (n,)), ("k_f", k_f, (n, n)), ("k_g", k_g, (n, n)),
@@ -545,7 +549,9 @@ def solve_lambda(
         state = vhgpr_fixed_point_state(k_f, k_g, lam, mu0, y, settings)
         if not math.isfinite(float(state.bound)):
             raise ModelFitError("the bound F is non-finite at the starting λ")
-        evaluations, status, steps, shift, reach = 1, "max_iter", 0, 0.0, 8.0
+        evaluations, status, steps, shift = 1, "max_iter", 0, 0.0
+        reach, grow = settings.lambda_step_reach, settings.lambda_damping_factor
+        contraction, gmres_rtol = settings.lambda_contraction, settings.lambda_gmres_rtol
 
         def gap(st: FixedPointState) -> float:
             return float(((st.lam + st.residual).clamp(lo, hi) - st.lam).abs().max())
@@ -561,19 +567,21 @@ def solve_lambda(
             grad = state.lambda_gradient(k_g, sigma)
             matrices = newton_matrices(state, k_g, sigma)
             f0 = float(state.bound)
-            flat = 1e-11 * (abs(f0) + y.shape[0])
+            flat = settings.lambda_flat_rtol * (abs(f0) + y.shape[0])
             accepted = None
-            for _ in range(25):
-                delta = lambda_newton_direction(state, k_g, sigma, shift, matrices,
-                                                rtol=min(1e-2, max(1e-10, 1e-2 * current)))
+            for _ in range(settings.lambda_damping_tries):
+                rtol = min(gmres_rtol, max(settings.lambda_gmres_rtol_min, gmres_rtol * current))
+                delta = lambda_newton_direction(state, k_g, sigma, shift, matrices, rtol=rtol,
+                                                maxiter=settings.lambda_gmres_maxiter)
                 finite = bool(torch.isfinite(delta).all())
                 if finite:
                     # a trust region: no noise variance R_ii moves by more than the factor
-                    # e^reach (to first order, Δ log R = P δ), no λ_i falls below a quarter
+                    # e^reach (to first order, Δ log R = P δ), no λ_i falls below the floor
                     move = float((matrices[1] @ delta).abs().max())
                     if move > reach:
                         delta = delta * (reach / move)
-                trial = torch.maximum(lam + delta, lam / 4.0).clamp(lo, hi) if finite else lam
+                trial = (torch.maximum(lam + delta, settings.lambda_step_floor * lam).clamp(lo, hi)
+                         if finite else lam)
                 rise = float(grad @ (trial - lam)) if finite else -math.inf
                 if rise >= -flat:
                     try:
@@ -584,20 +592,21 @@ def solve_lambda(
                     evaluations += 1
                     value = float(new.bound) if new is not None else math.nan
                     if math.isfinite(value) and (
-                            (rise > flat and value >= f0 + 1e-4 * rise)
+                            (rise > flat and value >= f0 + settings.lambda_sufficient_rise * rise)
                             or (rise <= flat and value >= f0 - flat)):
                         accepted = new
                         break
                     if rise <= flat:
                         break
-                shift = max(4.0 * shift, 1.0)
+                shift = max(grow * shift, 1.0)
             if accepted is None:
                 status = "stalled"
                 break
             new_gap = gap(accepted)
-            flat_step = abs(float(accepted.bound) - f0) <= flat and new_gap > 0.5 * current
-            # back to Newton's step once a damped one has halved the residual
-            shift = 0.0 if shift < 4e-3 or new_gap <= 0.5 * current else shift / 4.0
+            contracted = new_gap <= contraction * current
+            flat_step = abs(float(accepted.bound) - f0) <= flat and not contracted
+            # back to Newton's step once a damped one has contracted the residual
+            shift = 0.0 if shift < settings.lambda_damping_reset or contracted else shift / grow
             state, lam, current = accepted, accepted.lam, new_gap
             if flat_step:
                 status = "converged" if current <= tol else "flat"

@@ -57,6 +57,30 @@ class NumericalSettings:
             above ~1e-10 at N = 1000, where a step that does not change F ends the solve.
         lambda_newton_maxiter: Newton steps per solve of λ (a warm-started solve takes 1–3;
             the first one, from λ = ½, 5–10).
+        lambda_step_reach: a Newton step of λ is shortened so that no log R_ii moves by more
+            than this to first order (Δ log R = P δ; a trust region: R_ii changes by at most
+            the factor e^8 per step).
+        lambda_step_floor: no λ_i falls below this fraction of its value in one step (λ stays
+            positive; a quarter).
+        lambda_sufficient_rise: a step is kept when F rises by at least this fraction of the
+            rise its gradient predicts (Armijo's condition).
+        lambda_damping_tries: Levenberg–Marquardt shifts tried per step before the solve
+            stops as ``"stalled"``.
+        lambda_damping_factor: the shift ν grows by this factor (from 1) after a rejected
+            step and falls by it after a kept one that did not contract the residual.
+        lambda_damping_reset: a shift below this returns to 0 (Newton's step) after a kept
+            step.
+        lambda_contraction: a kept step that cuts the residual to this fraction or less
+            returns the shift to 0; a step that does not change F beyond round-off and does
+            not cut the residual so far ends the solve (``"flat"``).
+        lambda_flat_rtol: F counts as unchanged within this fraction of |F| + N (round-off).
+        lambda_gmres_rtol: GMRES solves each Newton system to the relative residual
+            ``lambda_gmres_rtol`` × max_i |λ_i − λ_i*| (an inexact Newton forcing term:
+            loose far from the optimum, tight near it), at most ``lambda_gmres_rtol`` and at
+            least ``lambda_gmres_rtol_min``.
+        lambda_gmres_rtol_min: the tightest GMRES tolerance of a Newton step.
+        lambda_gmres_maxiter: GMRES iterations per Newton system (at most N); a system that
+            does not reach its tolerance is solved densely.
         hyper_plateau_iterations, hyper_plateau_tol: with ``"newton"``, the plateau test of
             the hyperparameter stage (as ``plateau_iterations`` / ``plateau_tol``): over 5
             iterations F rose by less than 1e-5 nats per point. Each iteration costs a λ
@@ -114,6 +138,17 @@ class NumericalSettings:
     lambda_tol: float = 1e-3
     lambda_final_tol: float = 1e-8
     lambda_newton_maxiter: int = 50
+    lambda_step_reach: float = 8.0
+    lambda_step_floor: float = 0.25
+    lambda_sufficient_rise: float = 1e-4
+    lambda_damping_tries: int = 25
+    lambda_damping_factor: float = 4.0
+    lambda_damping_reset: float = 4e-3
+    lambda_contraction: float = 0.5
+    lambda_flat_rtol: float = 1e-11
+    lambda_gmres_rtol: float = 1e-2
+    lambda_gmres_rtol_min: float = 1e-10
+    lambda_gmres_maxiter: int = 200
     hyper_first_step: float = 0.1
     hyper_plateau_iterations: int = 5
     hyper_plateau_tol: float = 1e-5
@@ -144,6 +179,8 @@ class NumericalSettings:
                              f"{self.lambda_solver!r}", field="lambda_solver")
         positive = ("jitter", "max_jitter", "ftol", "gtol", "plateau_tol", "restart_log_spread",
                     "lambda_tol", "lambda_final_tol", "hyper_first_step", "hyper_plateau_tol",
+                    "lambda_step_reach", "lambda_damping_reset", "lambda_flat_rtol",
+                    "lambda_gmres_rtol_min",
                     "min_variance",
                     "log_noise_clip", "noise_init_min_outputscale",
                     "noise_init_residual_floor")
@@ -152,10 +189,24 @@ class NumericalSettings:
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be a finite positive number, got {value!r}",
                                  field=name)
+        fractions = ("lambda_step_floor", "lambda_sufficient_rise", "lambda_contraction",
+                     "lambda_gmres_rtol")
+        for name in fractions:
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and 0 < value < 1):
+                raise InputError(f"{name} must be a number in (0, 1), got {value!r}", field=name)
+        if not (isinstance(self.lambda_damping_factor, int | float)
+                and math.isfinite(self.lambda_damping_factor) and self.lambda_damping_factor > 1):
+            raise InputError("lambda_damping_factor must be a finite number > 1, got "
+                             f"{self.lambda_damping_factor!r}", field="lambda_damping_factor")
+        if self.lambda_gmres_rtol_min > self.lambda_gmres_rtol:
+            raise InputError("lambda_gmres_rtol_min must be <= lambda_gmres_rtol",
+                             field="lambda_gmres_rtol_min")
         if self.max_jitter < self.jitter:
             raise InputError("max_jitter must be >= jitter", field="max_jitter")
         counts = ("quadrature_nodes", "homoscedastic_maxiter", "lambda_maxiter",
                   "lambda_newton_maxiter", "hyper_plateau_iterations",
+                  "lambda_damping_tries", "lambda_gmres_maxiter",
                   "plateau_iterations", "joint_maxiter", "restart_maxiter", "mc_samples",
                   "single_thread_below")
         for name in counts:

@@ -246,3 +246,36 @@ def test_lambda_solver_setting_is_checked_and_travels() -> None:
         NumericalSettings(hyper_first_step=0.0)
     s = NumericalSettings(lambda_solver="lbfgs", lambda_tol=1e-7)
     assert NumericalSettings.from_dict(s.to_dict()) == s
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("lambda_step_reach", 0.0), ("lambda_step_reach", math.inf),
+    ("lambda_step_floor", 0.0), ("lambda_step_floor", 1.0),
+    ("lambda_sufficient_rise", 1.0), ("lambda_contraction", -0.5),
+    ("lambda_damping_tries", 0), ("lambda_damping_factor", 1.0),
+    ("lambda_damping_reset", 0.0), ("lambda_flat_rtol", math.nan),
+    ("lambda_gmres_rtol", 1.5), ("lambda_gmres_rtol_min", 0.1),
+    ("lambda_gmres_maxiter", 0),
+])
+def test_newton_solve_settings_are_checked(field: str, value: float) -> None:
+    with pytest.raises(InputError, match=field):
+        NumericalSettings(**{field: value})
+
+
+def test_newton_solve_follows_its_settings() -> None:
+    # the solve's constants come from the settings. From λ = 20 the default trust region
+    # (log R moves by <= 8 per step) converges in ~40 steps; at 2 the same 50 steps end far
+    # from the optimum (measured: residual 12, F -3e4 against -44). GMRES capped at one
+    # iteration falls back to the dense solve: the same optimum.
+    k_f, k_g, _, mu0, y = _problem(6)
+    start = torch.full_like(y, 20.0)
+    ref, info = solve_lambda(k_f, k_g, start, mu0, y, NumericalSettings(lambda_tol=1e-9))
+    assert info["status"] == "converged"
+    short, info_short = solve_lambda(k_f, k_g, start, mu0, y,
+                                     NumericalSettings(lambda_tol=1e-9, lambda_step_reach=2.0))
+    assert info_short["status"] == "max_iter" and info_short["steps"] == 50
+    assert float(short.bound) < float(ref.bound) - 100.0
+    capped, info_capped = solve_lambda(k_f, k_g, start, mu0, y,
+                                       NumericalSettings(lambda_tol=1e-9, lambda_gmres_maxiter=1))
+    assert info_capped["status"] == "converged"
+    assert float(capped.bound) == pytest.approx(float(ref.bound), abs=1e-8)
