@@ -29,7 +29,11 @@ Prediction costs O(M²) per test point whatever n: the latent moments are
     a* = k_f*ᵀ L_f^{-T} m_f,   c*² = k_f** + k_f*ᵀ L_f^{-T} (S_f − I) L_f^{-1} k_f*,
 
 (L the Cholesky factor of K_zz, q(v) = N(m, S) the whitened posterior) and likewise μ*, σ*² for
-g plus μ0. Raw units in and out, as :class:`~bucketfill.models.gp.VHGPR`: ``fit``, ``predict``,
+g plus μ0. Everything that does not depend on the test inputs is cached per fitted model
+(α = L^{-T} m, W = L^{-T}(S − I)L^{-1}, the kernels' scaled inducing inputs), so a batch of test
+inputs costs one product and one ``exp`` for both kernels together and one product with
+``[W | α]`` per function, in plain torch (no GPyTorch objects on this path; ``model.gp(x)``, the
+GPyTorch path, gives the same moments up to K_zz's conditioning, tested). Raw units in and out, as :class:`~bucketfill.models.gp.VHGPR`: ``fit``, ``predict``,
 ``log_predictive_density``, ``latent`` (torch, differentiable in X), ``log_density``,
 ``log_density_from_latent``, ``save``/``load`` (safetensors + JSON). The training data are kept
 (``train_X``, ``train_y``: the controller starts its search from them) but never used to predict.
@@ -43,7 +47,7 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import gpytorch
 import numpy as np
@@ -292,6 +296,17 @@ def _world() -> tuple[int, int]:
     if dist.is_available() and dist.is_initialized():
         return dist.get_world_size(), dist.get_rank()
     return 1, 0
+
+
+class _FastPlan(NamedTuple):
+    """What :meth:`SparseVHGPR._latent_normalised` reads (:meth:`SparseVHGPR._build_fast`):
+    ``zaug`` (2d + 1, 2M), ``cap`` (2M,), ``wa`` (2, M, M + 1), ``prior`` (2,), ``m`` = M."""
+
+    zaug: torch.Tensor
+    cap: torch.Tensor
+    wa: torch.Tensor
+    prior: torch.Tensor
+    m: int
 
 
 def _device(name: str) -> torch.device:
@@ -550,25 +565,81 @@ class SparseVHGPR(_GPModel):
                     "prior_var": os_[i] + jitter,
                 })
             self._mu0 = gp.mean_module.mu0.detach().clone()
+            self._build_fast()
+            self._jet_terms = []
+            for c in self._cache:  # see _jet_kernels
+                ratio = c["os"].reshape(()) / c["prior_var"].reshape(())
+                self._jet_terms.append(JetKernel(
+                    c["z"], c["ls"].reshape(-1), c["prior_var"].reshape(()),
+                    ratio * c["alpha"], -(ratio**2) * c["w"]))
 
-    def _moments(self, i: int, xn: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        c = self._cache[i]
-        k = se_kernel_matrix(xn, c["z"], c["ls"], c["os"])  # (m, M)
-        mean = k @ c["alpha"]
-        var = (c["prior_var"] + ((k @ c["w"]) * k).sum(dim=1)).clamp_min(0.0)
-        return mean, var
+    def _build_fast(self) -> None:
+        """The test-input-free part of both latent functions' predictions in one plan.
+
+        With w = 1/ℓ² of function i, the log kernel entry between a test input x and the
+        inducing input z_j is
+
+            log σ_i² − ½ Σ_k w_k (x_k − z_jk)²
+              = Σ_k (−½ w_k) x_k² + Σ_k (w_k z_jk) x_k + (log σ_i² − ½ Σ_k w_k z_jk²),
+
+        so ``[x², x, 1] @ zaug`` with ``zaug`` (2d + 1, 2M) gives the exponents of f's and g's
+        kernels (M columns each) in one product and one ``exp``, whatever the two sets of
+        inducing inputs are. ``wa`` (2, M, M + 1) is ``[W | α]`` per function, so one product
+        per function gives both k(x)ᵀα (the mean) and W k(x) (the variance's quadratic form);
+        ``cap`` the log outputscales the exponents are clamped to (a squared distance that
+        rounds below zero), ``prior`` σ0² + jitter."""
+        blocks, caps, was, priors = [], [], [], []
+        for c in self._cache:
+            w = c["ls"].reshape(-1).pow(-2)
+            z = c["z"]
+            log_os = torch.log(c["os"]).reshape(())
+            m = z.shape[0]
+            zaug = torch.cat([(-0.5 * w)[:, None].expand(-1, m), (z * w).T,
+                              (log_os - 0.5 * (z.pow(2) * w).sum(1))[None, :]], dim=0)
+            blocks.append(zaug)
+            caps.append(log_os.expand(m))
+            was.append(torch.cat([c["w"], c["alpha"][:, None]], dim=1))
+            priors.append(c["prior_var"].reshape(()))
+        self._fast = _FastPlan(zaug=torch.cat(blocks, dim=1).contiguous(),
+                               cap=torch.cat(caps).contiguous(), wa=torch.stack(was).contiguous(),
+                               prior=torch.stack(priors), m=int(self._cache[0]["z"].shape[0]))
 
     def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
-        a, c2 = self._moments(0, xn)
-        mu, s2 = self._moments(1, xn)
-        return LatentMoments(a=a, c2=c2, mu=mu + self._mu0, s2=s2)
+        """Both latent functions' moments at normalised xn (r, d): one product and one ``exp``
+        for both kernels, one product with ``[W | α]`` per function (:meth:`_build_fast`);
+        differentiable in xn (in-place passes only when no gradient is asked for)."""
+        fast = self._fast
+        m = fast.m
+        grad = torch.is_grad_enabled() and xn.requires_grad
+        ones = torch.ones(xn.shape[0], 1, dtype=xn.dtype, device=xn.device)
+        xaug = torch.cat([xn * xn, xn, ones], dim=1)
+        expo = xaug @ fast.zaug  # (r, 2M): f's exponents, then g's
+        if grad:
+            k = torch.exp(torch.minimum(expo, fast.cap))
+        else:
+            k = torch.minimum(expo, fast.cap, out=expo).exp_()
+        out: list[torch.Tensor] = []
+        for i in range(2):
+            k_i = k[:, i * m:(i + 1) * m]
+            p = k_i @ fast.wa[i]  # (r, M + 1): W k and kᵀα
+            mean = p[:, m]
+            quad = (p[:, :m] * k_i if grad else p[:, :m].mul_(k_i)).sum(dim=1)
+            out += [mean, (fast.prior[i] + quad).clamp_min(0.0)]
+        return LatentMoments(a=out[0], c2=out[1], mu=out[2] + self._mu0, s2=out[3])
 
     def _jet_kernels(self) -> tuple[list[JetKernel], float | torch.Tensor]:
-        """The kernel terms of the closed-form jet (:mod:`bucketfill.models.jet`), f's then
-        g's: over the M inducing inputs, the mean Σ_j α_j k_j(x) and the variance
-        (σ0² + jitter) − kᵀ(−W)k."""
-        return [JetKernel(c["z"], c["ls"].reshape(-1), c["prior_var"], c["alpha"], -c["w"])
-                for c in self._cache], self._mu0
+        """The kernel terms of the closed-form jet (:mod:`bucketfill.models.jet`; what
+        :meth:`bind_jet` and :meth:`latent_jet` evaluate), f's then g's, over the M inducing
+        inputs: the mean Σ_j α_j k_j(x) and the variance (σ0² + jitter) + kᵀWk.
+
+        A jet term has one outputscale p, both the kernel's scale and the prior variance, while
+        here the prior variance p = σ0² + jitter exceeds the kernel's σ0². The term is written
+        with the kernel scaled to p, k' = (p/σ0²) k, and the weights scaled back, α' = (σ0²/p) α
+        and A' = −(σ0²/p)² W, which gives the same mean k'ᵀα' = kᵀα and variance
+        p − k'ᵀA'k' = p + kᵀWk as :meth:`latent` (and their derivatives) to round-off. The
+        terms are built once per fitted model (:meth:`_build_cache`), so callers that cache
+        per kernel tensor see the same tensors until a refit or reload."""
+        return list(self._jet_terms), self._mu0
 
     # ---- reports and bundles
 

@@ -18,7 +18,7 @@ import torch
 from bucketfill.core.errors import BundleError, InputError
 from bucketfill.models import VHGPR, HeteroscedasticGaussianLikelihood, SparseVHGPR
 from bucketfill.models.bundle import MANIFEST_FILE, seal_manifest
-from bucketfill.models.likelihood import dense_kernel
+from bucketfill.models.likelihood import dense_kernel, se_kernel_matrix
 from bucketfill.models.sparse import ChainedSVGP, SparseSettings, _dense_moments_kl, _NegativeELBO
 
 FAST = SparseSettings(max_steps=150, init_points=60, batch_size=64)
@@ -286,6 +286,62 @@ def test_cached_latent_equals_gpytorchs_predictive_in_raw_units(fitted) -> None:
     torch.testing.assert_close(model.log_density(xq, yq), ref, **tol)
 
 
+def _per_function_moments(model: SparseVHGPR, xn: torch.Tensor) -> list[torch.Tensor]:
+    """(a, c2, mu, s2) in normalised units the straightforward way: each function's kernel on
+    its own (se_kernel_matrix), then k α and σ0² + kᵀ W k from the cached α and W."""
+    out = []
+    for c in model._cache:
+        k = se_kernel_matrix(xn, c["z"], c["ls"], c["os"])
+        out += [k @ c["alpha"], (c["prior_var"] + ((k @ c["w"]) * k).sum(1)).clamp_min(0.0)]
+    out[2] = out[2] + model._mu0
+    return out
+
+
+def test_fused_prediction_equals_the_per_function_formulas_to_round_off(fitted) -> None:
+    model, _, _ = fitted
+    z = model.gp.base_strategy.inducing_points.detach()
+    # f's and g's inducing inputs moved apart in training: the fused kernel serves both sets
+    assert float((z[0] - z[1]).abs().max()) > 1e-3
+    xq = torch.from_numpy(_data(400, seed=11)[0] * 1.3)  # inside and outside the data
+    xn = (xq - model._x_mean_t) / model._x_std_t
+    with torch.no_grad():
+        lat = model._latent_normalised(xn)
+        ref = _per_function_moments(model, xn)
+    eps = torch.finfo(torch.float64).eps
+    for k, (value, r) in enumerate(zip(lat, ref, strict=True)):
+        c = model._cache[k // 2]
+        if k % 2 == 0:  # a mean: a weighted sum of kernel entries of relative round-off ~eps
+            tol = 1e3 * eps * float(c["alpha"].abs().sum() * c["os"]) + 1e3 * eps
+        else:  # a variance σ0² + kᵀWk: the kernel's round-off times Σ|W| (~1/jitter)
+            tol = 1e3 * eps * float(c["w"].abs().sum() * c["os"] ** 2)
+        err = float((value - r).abs().max())
+        assert err <= tol, (k, err, tol)
+    # the same moments, to round-off, when a gradient is asked for (no in-place passes)
+    xg = xn.clone().requires_grad_(True)
+    lat_g = model._latent_normalised(xg)
+    for value, r in zip(lat_g, lat, strict=True):
+        assert value.requires_grad
+        torch.testing.assert_close(value.detach(), r, rtol=1e-12, atol=1e-12)
+
+
+def test_predict_agrees_with_gpytorchs_model_and_likelihood(fitted) -> None:
+    model, _, _ = fitted
+    xq = _data(60, seed=12)[0]
+    mean, var = model.predict(xq)
+    xn = (torch.from_numpy(xq) - model._x_mean_t) / model._x_std_t
+    with torch.no_grad():
+        q = model.gp(xn)  # the GPyTorch path: q(f, g) (n, 2), then the likelihood's p(y)
+        marginal = model.likelihood(q)
+    s = model._y_std
+    # the cache's solve against K_zz against GPyTorch's per-query solve (as above)
+    tol = {"rtol": 1e-4, "atol": 1e-5}
+    np.testing.assert_allclose(mean, marginal.mean.numpy() * s + model._y_mean, **tol)
+    noise = torch.exp(q.mean[:, 1] + 0.5 * q.variance[:, 1])
+    np.testing.assert_allclose(var, (q.variance[:, 0] + noise).numpy() * s**2, **tol)
+    # the likelihood's Gauss–Hermite E[e^g] against predict's closed form exp(μ + s²/2)
+    np.testing.assert_allclose(var, marginal.variance.numpy() * s**2, rtol=1e-3)
+
+
 def test_latent_gradient_matches_finite_differences(fitted) -> None:
     model, _, _ = fitted
     x0 = torch.tensor([[0.3, -0.7], [-1.1, 0.4]], dtype=torch.float64)
@@ -319,9 +375,10 @@ def test_latent_jet_matches_autograd_gradients_and_their_differences(fitted) -> 
     h = 1e-4  # the variances cancel to ~1e-10 (see the finite-difference test above)
     for name in ("a", "c2", "mu", "s2"):
         # the variances k** + kᵀWk cancel: W = L^{-T}(S − I)L^{-1} has entries up to ~1/jitter,
-        # so the jet's factorised kernel and latent's differ by ~1e-6 absolute (y units²)
-        torch.testing.assert_close(getattr(jet, name), getattr(lat, name), rtol=1e-6,
-                                   atol=2e-6)
+        # so the jet's factorised kernel and latent's fused one differ by the kernel's
+        # round-off times Σ|W| (test_sparse_jet.py bounds it; ~1e-11 here)
+        torch.testing.assert_close(getattr(jet, name), getattr(lat, name), rtol=1e-9,
+                                   atol=1e-9)
         torch.testing.assert_close(getattr(jet, "d" + name), grad_of(name, x0),
                                    rtol=1e-5, atol=1e-5)
         for j in range(2):
