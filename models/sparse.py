@@ -31,9 +31,11 @@ Prediction costs O(M²) per test point whatever n: the latent moments are
 (L the Cholesky factor of K_zz, q(v) = N(m, S) the whitened posterior) and likewise μ*, σ*² for
 g plus μ0. Everything that does not depend on the test inputs is cached per fitted model
 (α = L^{-T} m, W = L^{-T}(S − I)L^{-1}, the kernels' scaled inducing inputs), so a batch of test
-inputs costs one product and one ``exp`` for both kernels together and one product with
-``[W | α]`` per function, in plain torch (no GPyTorch objects on this path; ``model.gp(x)``, the
-GPyTorch path, gives the same moments up to K_zz's conditioning, tested). Raw units in and out, as :class:`~bucketfill.models.gp.VHGPR`: ``fit``, ``predict``,
+inputs costs one batched product and one ``exp`` for both kernels and one batched product with
+``[W | α]``, in plain torch (no GPyTorch objects on this path; ``model.gp(x)``, the GPyTorch
+path, gives the same moments up to K_zz's conditioning, tested).
+
+Raw units in and out, as :class:`~bucketfill.models.gp.VHGPR`: ``fit``, ``predict``,
 ``log_predictive_density``, ``latent`` (torch, differentiable in X), ``log_density``,
 ``log_density_from_latent``, ``save``/``load`` (safetensors + JSON). The training data are kept
 (``train_X``, ``train_y``: the controller starts its search from them) but never used to predict.
@@ -300,7 +302,8 @@ def _world() -> tuple[int, int]:
 
 class _FastPlan(NamedTuple):
     """What :meth:`SparseVHGPR._latent_normalised` reads (:meth:`SparseVHGPR._build_fast`):
-    ``zaug`` (2d + 1, 2M), ``cap`` (2M,), ``wa`` (2, M, M + 1), ``prior`` (2,), ``m`` = M."""
+    ``zaug`` (2, 2d + 1, M), ``cap`` (2, 1, M), ``wa`` (2, M, M + 1), ``prior`` (2, 1), ``m``
+    = M."""
 
     zaug: torch.Tensor
     cap: torch.Tensor
@@ -582,50 +585,47 @@ class SparseVHGPR(_GPModel):
             log σ_i² − ½ Σ_k w_k (x_k − z_jk)²
               = Σ_k (−½ w_k) x_k² + Σ_k (w_k z_jk) x_k + (log σ_i² − ½ Σ_k w_k z_jk²),
 
-        so ``[x², x, 1] @ zaug`` with ``zaug`` (2d + 1, 2M) gives the exponents of f's and g's
-        kernels (M columns each) in one product and one ``exp``, whatever the two sets of
-        inducing inputs are. ``wa`` (2, M, M + 1) is ``[W | α]`` per function, so one product
-        per function gives both k(x)ᵀα (the mean) and W k(x) (the variance's quadratic form);
-        ``cap`` the log outputscales the exponents are clamped to (a squared distance that
-        rounds below zero), ``prior`` σ0² + jitter."""
+        so ``[x², x, 1] @ zaug`` with ``zaug`` (2, 2d + 1, M) gives the exponents of f's and
+        g's kernels in one batched product and one ``exp``, whatever the two sets of inducing
+        inputs are. ``wa`` (2, M, M + 1) is ``[W | α]`` per function, so one batched product
+        gives both k(x)ᵀα (the mean) and W k(x) (the variance's quadratic form); ``cap``
+        (2, 1, M) the log outputscales the exponents are clamped to (a squared distance that
+        rounds below zero), ``prior`` (2, 1) σ0² + jitter. Each function's kernel block is
+        contiguous: a product on a strided half of one (r, 2M) block took 1.8× as long."""
         blocks, caps, was, priors = [], [], [], []
         for c in self._cache:
             w = c["ls"].reshape(-1).pow(-2)
             z = c["z"]
             log_os = torch.log(c["os"]).reshape(())
             m = z.shape[0]
-            zaug = torch.cat([(-0.5 * w)[:, None].expand(-1, m), (z * w).T,
-                              (log_os - 0.5 * (z.pow(2) * w).sum(1))[None, :]], dim=0)
-            blocks.append(zaug)
-            caps.append(log_os.expand(m))
+            blocks.append(torch.cat([(-0.5 * w)[:, None].expand(-1, m), (z * w).T,
+                                     (log_os - 0.5 * (z.pow(2) * w).sum(1))[None, :]], dim=0))
+            caps.append(log_os.expand(1, m))
             was.append(torch.cat([c["w"], c["alpha"][:, None]], dim=1))
-            priors.append(c["prior_var"].reshape(()))
-        self._fast = _FastPlan(zaug=torch.cat(blocks, dim=1).contiguous(),
-                               cap=torch.cat(caps).contiguous(), wa=torch.stack(was).contiguous(),
+            priors.append(c["prior_var"].reshape(1))
+        self._fast = _FastPlan(zaug=torch.stack(blocks).contiguous(),
+                               cap=torch.stack(caps).contiguous(), wa=torch.stack(was).contiguous(),
                                prior=torch.stack(priors), m=int(self._cache[0]["z"].shape[0]))
 
     def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
-        """Both latent functions' moments at normalised xn (r, d): one product and one ``exp``
-        for both kernels, one product with ``[W | α]`` per function (:meth:`_build_fast`);
+        """Both latent functions' moments at normalised xn (r, d): one batched product and one
+        ``exp`` for both kernels, one batched product with ``[W | α]`` (:meth:`_build_fast`);
         differentiable in xn (in-place passes only when no gradient is asked for)."""
         fast = self._fast
         m = fast.m
         grad = torch.is_grad_enabled() and xn.requires_grad
         ones = torch.ones(xn.shape[0], 1, dtype=xn.dtype, device=xn.device)
         xaug = torch.cat([xn * xn, xn, ones], dim=1)
-        expo = xaug @ fast.zaug  # (r, 2M): f's exponents, then g's
+        expo = torch.matmul(xaug, fast.zaug)  # (2, r, M): f's exponents, g's
         if grad:
             k = torch.exp(torch.minimum(expo, fast.cap))
         else:
             k = torch.minimum(expo, fast.cap, out=expo).exp_()
-        out: list[torch.Tensor] = []
-        for i in range(2):
-            k_i = k[:, i * m:(i + 1) * m]
-            p = k_i @ fast.wa[i]  # (r, M + 1): W k and kᵀα
-            mean = p[:, m]
-            quad = (p[:, :m] * k_i if grad else p[:, :m].mul_(k_i)).sum(dim=1)
-            out += [mean, (fast.prior[i] + quad).clamp_min(0.0)]
-        return LatentMoments(a=out[0], c2=out[1], mu=out[2] + self._mu0, s2=out[3])
+        p = torch.bmm(k, fast.wa)  # (2, r, M + 1): W k and kᵀα
+        mean = p[:, :, m]
+        quad = (p[:, :, :m] * k if grad else p[:, :, :m].mul_(k)).sum(dim=2)
+        var = (fast.prior + quad).clamp_min(0.0)
+        return LatentMoments(a=mean[0], c2=var[0], mu=mean[1] + self._mu0, s2=var[1])
 
     def _jet_kernels(self) -> tuple[list[JetKernel], float | torch.Tensor]:
         """The kernel terms of the closed-form jet (:mod:`bucketfill.models.jet`; what

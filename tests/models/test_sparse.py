@@ -308,20 +308,24 @@ def test_fused_prediction_equals_the_per_function_formulas_to_round_off(fitted) 
         lat = model._latent_normalised(xn)
         ref = _per_function_moments(model, xn)
     eps = torch.finfo(torch.float64).eps
-    for k, (value, r) in enumerate(zip(lat, ref, strict=True)):
+    tols = []
+    for k in range(4):
         c = model._cache[k // 2]
         if k % 2 == 0:  # a mean: a weighted sum of kernel entries of relative round-off ~eps
-            tol = 1e3 * eps * float(c["alpha"].abs().sum() * c["os"]) + 1e3 * eps
+            tols.append(1e3 * eps * float(c["alpha"].abs().sum() * c["os"]) + 1e3 * eps)
         else:  # a variance σ0² + kᵀWk: the kernel's round-off times Σ|W| (~1/jitter)
-            tol = 1e3 * eps * float(c["w"].abs().sum() * c["os"] ** 2)
+            tols.append(1e3 * eps * float(c["w"].abs().sum() * c["os"] ** 2))
+    for k, (value, r) in enumerate(zip(lat, ref, strict=True)):
         err = float((value - r).abs().max())
-        assert err <= tol, (k, err, tol)
-    # the same moments, to round-off, when a gradient is asked for (no in-place passes)
+        assert err <= tols[k], (k, err, tols[k])
+    # the same moments when a gradient is asked for (no in-place passes; torch may order the
+    # batched product's sums differently then, so to the same round-off)
     xg = xn.clone().requires_grad_(True)
     lat_g = model._latent_normalised(xg)
-    for value, r in zip(lat_g, lat, strict=True):
+    for k, (value, r) in enumerate(zip(lat_g, lat, strict=True)):
         assert value.requires_grad
-        torch.testing.assert_close(value.detach(), r, rtol=1e-12, atol=1e-12)
+        err = float((value.detach() - r).abs().max())
+        assert err <= tols[k], (k, err, tols[k])
 
 
 def test_predict_agrees_with_gpytorchs_model_and_likelihood(fitted) -> None:
