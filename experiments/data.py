@@ -2,9 +2,10 @@
 
 - :func:`ensure_data`: the trial data set to train on — a given folder (``--data``), or random
   simulator trials collected into the report folder (resumable: a rerun completes it).
-- :func:`train_controllers`: one bundle set per model kind (``vhgpr``, ``homoscedastic``) on the
-  same data with the same sizes, into ``ROOT/<kind>/<version>/``; :func:`load_controllers` loads
-  the newest version of each from such a root (``--bundles``).
+- :func:`train_controllers`: one bundle set per model kind (``vhgpr``, ``homoscedastic`` by
+  default; ``sparse-vhgpr`` on request) on the same data with the same sizes, into
+  ``ROOT/<kind>/<version>/``; :func:`load_controllers` loads the newest version of each from such
+  a root (``--bundles``).
 - :func:`world_params`: the simulator parameters a data set was collected with.
 """
 
@@ -20,7 +21,10 @@ from bucketfill.models.bundleset import ControllerBundle, find_bundle_sets
 from bucketfill.sim.params import WorldParams
 
 Echo = Callable[[str], None]
-MODEL_KINDS: tuple[str, ...] = ("vhgpr", "homoscedastic")
+MODEL_KINDS: tuple[str, ...] = ("vhgpr", "homoscedastic", "sparse-vhgpr")
+"""The model kinds a controller's bundle set can be trained as (``bucketfill train --model``)."""
+DEFAULT_KINDS: tuple[str, ...] = ("vhgpr", "homoscedastic")
+"""The kinds trained or loaded when none are named."""
 
 
 def _quiet(_msg: str) -> None:
@@ -63,7 +67,7 @@ def world_params(data: str | Path) -> WorldParams:
 
 
 def train_controllers(data: Path, root: Path, settings: DataSettings,
-                      kinds: Sequence[str] = MODEL_KINDS, *,
+                      kinds: Sequence[str] = DEFAULT_KINDS, *,
                       echo: Echo = _quiet) -> dict[str, ControllerBundle]:
     """Train one bundle set per model kind on ``data`` into ``root/<kind>/`` and load them."""
     from bucketfill.models.training import TrainConfig, train_bundle_set
@@ -81,7 +85,7 @@ def train_controllers(data: Path, root: Path, settings: DataSettings,
     return out
 
 
-def load_controllers(root: str | Path, kinds: Sequence[str] = MODEL_KINDS,
+def load_controllers(root: str | Path, kinds: Sequence[str] = DEFAULT_KINDS,
                      ) -> dict[str, ControllerBundle]:
     """The newest bundle set of each kind under ``root`` (``root/<kind>/<version>/``)."""
     sets = find_bundle_sets(root)

@@ -16,6 +16,10 @@ from bucketfill.core.limits import MAX_TARGET_FILL
 TARGETS: tuple[float, ...] = (0.40, 0.65, 0.95)
 """The seed's target fill factors (Fig 4-6)."""
 CONTROLLERS: tuple[str, ...] = ("vhgpr", "homoscedastic", "heuristic")
+"""The controllers a closed-loop run compares by default."""
+CONTROLLER_NAMES: tuple[str, ...] = (*CONTROLLERS, "sparse-vhgpr")
+"""Every controller a closed-loop run can name (``sparse-vhgpr``: a bundle set of that kind,
+trained or under ``--bundles ROOT/sparse-vhgpr``)."""
 
 
 def _pos_int(obj: Any, name: str, minimum: int = 1) -> None:
@@ -109,7 +113,8 @@ class ClosedLoopSettings:
     - ``depth_range``: penetration depths drawn uniformly (m) (default: the collection's range,
       so the controllers act where they were trained).
     - ``samples``: importance samples k per drag option (None: the controller's default).
-    - ``controllers``: which of ``vhgpr``, ``homoscedastic``, ``heuristic`` to run.
+    - ``controllers``: which of ``vhgpr``, ``homoscedastic``, ``heuristic`` (default: all
+      three) and ``sparse-vhgpr`` to run.
     """
 
     episodes: int = 30
@@ -129,8 +134,9 @@ class ClosedLoopSettings:
         if self.samples is not None:
             _pos_int(self, "samples", 1)
         c = tuple(self.controllers)
-        if not c or any(x not in CONTROLLERS for x in c) or len(set(c)) != len(c):
-            raise InputError(f"controllers must be distinct names from {CONTROLLERS}, got {c}",
+        if not c or any(x not in CONTROLLER_NAMES for x in c) or len(set(c)) != len(c):
+            raise InputError(f"controllers must be distinct names from {CONTROLLER_NAMES}, got "
+                             f"{c}",
                              field="controllers")
         object.__setattr__(self, "controllers", c)
 
