@@ -31,6 +31,7 @@ import torch
 from bucketfill.core.decision import ScoopResult, Status
 from bucketfill.core.errors import InputError, WorkCancelled
 from bucketfill.core.limits import check_bounds, check_target, drag_options
+from bucketfill.models.jet import JetArrays
 
 StopCheck = Callable[[], bool]
 """``should_stop()``: asked once per iteration of the batched loops; True stops the work with
@@ -112,6 +113,11 @@ class ControlSettings:
     """Where each drag option's samples start: at the option's optimum ``u*`` ("option"), or
     at ``u*`` moved to first order with the sample's soil state ("predicted", see
     ``_predicted_starts``; fewer Newton iterations to the same optimum)."""
+    curvature_reuse_rtol: float = 1e-4
+    """The analytic Newton steps compute the noise variance's ``−2 JᵀAJ`` Hessian term once
+    per problem (or take its option's, for a look-ahead sample) and reuse it while it is below
+    this fraction of the Hessian's norm (a relative error of that order in the step's Hessian
+    only: the values, gradients and stopping tests stay exact); 0 computes it at every step."""
     sampler: Literal["importance", "quadrature"] = "importance"
     """How ``C_d`` integrates over the soil state after a drag: ``k`` importance samples from
     the widened proposal (the method's estimator), or a deterministic Gauss–Hermite product
@@ -213,6 +219,24 @@ def cost_from_jet(jet: Any, y_d: float) -> tuple[torch.Tensor, torch.Tensor, tor
         + 2.0 * r[:, None, None] * jet.ha
     )
     return cost, grad, hess
+
+
+def _cost_from_jet_np(jet: Any, y_d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray]:
+    """:func:`cost_from_jet` on numpy arrays (:class:`~bucketfill.models.jet.JetArrays`), and
+    ``e = exp(μ + σ²/2)`` (r,), the factor of the noise variance's curvature term."""
+    e = np.exp(jet.mu + 0.5 * jet.s2)
+    t = jet.dmu + 0.5 * jet.ds2
+    r = jet.a - y_d
+    cost = jet.c2 + e + r**2
+    grad = jet.dc2 + e[:, None] * t + 2.0 * r[:, None] * jet.da
+    hess = (
+        jet.hc2
+        + e[:, None, None] * (t[:, :, None] * t[:, None, :] + jet.hmu + 0.5 * jet.hs2)
+        + 2.0 * jet.da[:, :, None] * jet.da[:, None, :]
+        + 2.0 * r[:, None, None] * jet.ha
+    )
+    return cost, grad, hess, e
 
 
 # ---------------------------------------------------------------------------------------------
@@ -466,6 +490,119 @@ def _minimise_dense(derivs: Derivatives, z: torch.Tensor, settings: ControlSetti
     return BoxResult(z=z, f=f, iterations=iters, converged=done & ~failed, failed=failed)
 
 
+FusedDerivatives = Callable[[np.ndarray, np.ndarray],
+                            tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+"""``derivs(z, idx) -> (f (r,), gradient (r, p), Hessian (r, p, p), aux (r, q), state (r, w))``
+of the problems ``idx`` on numpy arrays (:func:`_minimise_dense_np`), the Hessian without the
+terms that ``curvature`` adds; ``aux`` and ``state`` are kept with each problem's point."""
+
+Curvature = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""``curvature(idx, state, aux, free, H) -> (r, p, p)``: the Hessian terms ``derivs`` leaves
+out, at the kept points of the problems ``idx`` (their ``state`` and ``aux``; ``H`` their
+Hessian without the terms), in the block of the variables ``free`` (r, p) bool marks (zero
+elsewhere: the Newton step reads only that block)."""
+
+
+@dataclass(frozen=True)
+class _BoxArrays:
+    """:class:`BoxResult` on numpy arrays, with each problem's ``aux`` at its point."""
+
+    z: np.ndarray
+    f: np.ndarray
+    aux: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    failed: np.ndarray
+
+
+def _newton_step_np(g: np.ndarray, H: np.ndarray, free: np.ndarray,
+                    settings: ControlSettings) -> np.ndarray:
+    """:func:`_newton_step` on numpy arrays."""
+    p = g.shape[1]
+    eye = np.eye(p)
+    Hf = H * (free[:, :, None] * free[:, None, :]) + eye * (1.0 - free)[:, :, None]
+    try:
+        evals, evecs = np.linalg.eigh(Hf)
+    except np.linalg.LinAlgError:  # eigh did not converge: gradient steps this time
+        evals, evecs = np.ones(Hf.shape[:2]), np.broadcast_to(eye, Hf.shape).copy()
+    scale = np.maximum(np.abs(evals).max(axis=1, keepdims=True), 1e-12)
+    evals = np.maximum(np.abs(evals), 1e-6 * scale)
+    coef = np.einsum("rji,rj->ri", evecs, g) / evals
+    step = -np.einsum("rij,rj->ri", evecs, coef) * free
+    norm = np.sqrt((step * step).sum(axis=1, keepdims=True))
+    return step * np.minimum(settings.max_step / np.maximum(norm, 1e-300), 1.0)
+
+
+def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.ndarray,
+                       settings: ControlSettings, should_stop: StopCheck | None) -> _BoxArrays:
+    """:func:`_minimise_dense` on numpy arrays, with the same saddle-free Newton steps,
+    backtracking line search and stopping tests; its per-iteration work is a few dozen small
+    numpy operations instead of hundreds of torch ones (what small batches are bound by).
+
+    Every point is evaluated without the Hessian's costly terms; ``curvature`` adds them, from
+    the state kept with the point, only where a step is due and only in the free variables'
+    block (which is all the step reads), so a start that has already converged, and the
+    variables held at a bound, cost no more than the value and gradient."""
+    z = np.clip(np.array(z0, dtype=np.float64), 0.0, 1.0)
+    b, p = z.shape
+    all_idx = np.arange(b)
+    f, g, H, aux, state = derivs(z, all_idx)
+    f = np.where(np.isfinite(f), f, math.inf)
+    exact = np.zeros(b, dtype=bool)  # H has the curvature terms at the current point
+    iters = np.zeros(b, dtype=np.int64)
+    done = np.zeros(b, dtype=bool)
+    failed = np.zeros(b, dtype=bool)
+    eye = np.eye(p)
+    for _ in range(settings.max_iter):
+        idx = all_idx[~done]
+        if idx.size == 0:
+            break
+        _check_stop(should_stop)
+        zi, fi, gi = z[idx], f[idx], g[idx]
+        held = ((zi <= 1e-12) & (gi > 0)) | ((zi >= 1.0 - 1e-12) & (gi < 0))
+        free = (~held).astype(np.float64)
+        gf = gi * free
+        iters[idx] += 1
+        conv = np.abs(gf).max(axis=1) < settings.gtol
+        due = ~conv & ~exact[idx]  # a step is due: the curvature terms where they are missing
+        if due.any():
+            redo = idx[due]
+            H[redo] = H[redo] + curvature(redo, state[redo], aux[redo], ~held[due], H[redo])
+            exact[redo] = True
+        Hi = H[idx]
+        Hi = 0.5 * (Hi + Hi.swapaxes(1, 2))
+        sane = np.isfinite(Hi).all(axis=(1, 2)) & np.isfinite(gf).all(axis=1)
+        stop = conv | ~sane
+        failed[idx] = ~conv & ~sane
+        go = ~stop
+        if not go.any():
+            done[idx] = True
+            continue
+        # problems that stop take a zero step (finite stand-ins keep eigh well defined)
+        Hs = np.where(go[:, None, None], Hi, eye)
+        gs = np.where(go[:, None], gf, 0.0)
+        step = _newton_step_np(gs, Hs, free, settings)
+        pending = go.copy()
+        for k, alpha in enumerate(settings.line_search):
+            if k:
+                _check_stop(should_stop)
+            sub = np.nonzero(pending)[0]
+            cand = np.clip(zi[sub] + alpha * step[sub], 0.0, 1.0)
+            fc, gc, Hc, ac, sc = derivs(cand, idx[sub])
+            fc = np.where(np.isfinite(fc), fc, math.inf)
+            ok = fc < fi[sub] - settings.ftol
+            acc, at = sub[ok], idx[sub[ok]]
+            z[at], f[at], g[at], H[at], aux[at], state[at] = (cand[ok], fc[ok], gc[ok], Hc[ok],
+                                                              ac[ok], sc[ok])
+            exact[at] = False  # an accepted point's Hessian lacks the curvature terms
+            pending[acc] = False
+            if not pending.any():
+                break
+        done[idx] = stop | pending  # converged, failed, or no step size decreased the cost
+    return _BoxArrays(z=z, f=f, aux=aux, iterations=iters, converged=done & ~failed,
+                      failed=failed)
+
+
 # ---------------------------------------------------------------------------------------------
 # the scoop optimiser
 
@@ -517,6 +654,69 @@ def _jet_derivatives(
     return derivs
 
 
+def _fused_scoop(
+    model: Any, S: np.ndarray, y_d: float, bounds: np.ndarray, settings: ControlSettings,
+    U0: np.ndarray, should_stop: StopCheck | None, kept_qs2: np.ndarray | None = None,
+) -> tuple[_BoxArrays, np.ndarray]:
+    """Minimise the scoop cost over the actions of the states ``S`` (b, n_x) from the starts
+    ``U0`` (b, m, 3) by :func:`_minimise_dense_np` on the fill model's fused jet
+    (``bind_fused_jet``). Returns the loop's result (``aux``: the predictive mean and variance
+    at each point) and each state's best cost (b,).
+
+    The noise variance's curvature term ``½ e ∇²σ²``'s ``−2 JᵀAJ`` part (a product with g's
+    n × n inverse per free variable) is, for a problem where it is below
+    ``settings.curvature_reuse_rtol`` of the Hessian's norm, computed once and reused at the
+    problem's later steps (the Hessian of a Newton step only; values and gradients stay exact,
+    so do the stopping tests and the optimum). ``kept_qs2`` (b · m, 3, 3) (optional, raw
+    units): that term's ``qs2`` for each problem from a nearby point (the option's optimum for
+    a look-ahead sample), taken where it passes the same test, so no problem computes it."""
+    b, m = U0.shape[:2]
+    n_x = S.shape[1]
+    lo = bounds[:, 0]
+    width = bounds[:, 1] - bounds[:, 0]
+    span = np.where(width > 0, width, 1.0)
+    bound = model.bind_fused_jet(np.hstack([np.repeat(S, m, axis=0), np.zeros((b * m, 3))]),
+                                 range(n_x, n_x + 3))
+    w2 = width[:, None] * width[None, :]
+
+    def derivs(z: np.ndarray, idx: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        jet, state = bound.evaluate(idx, lo + z * width)
+        cost, grad, hess, e = _cost_from_jet_np(jet, y_d)
+        return cost, grad * width, hess * w2, np.stack([jet.a, jet.c2 + e, e], axis=1), state
+
+    rtol = settings.curvature_reuse_rtol
+    kept = np.zeros((b * m, 3, 3)) if kept_qs2 is None else np.array(kept_qs2, dtype=np.float64)
+    reuse = np.zeros(b * m, dtype=bool) if kept_qs2 is None else np.ones(b * m, dtype=bool)
+
+    def curvature(idx: np.ndarray, state: np.ndarray, aux: np.ndarray, free: np.ndarray,
+                  H: np.ndarray) -> np.ndarray:
+        e = aux[:, 2, None, None]
+        qc2 = bound.curvature(state, free, terms=(True, False))[0]
+        base = np.sqrt(((H + qc2 * w2) ** 2).sum(axis=(1, 2)))
+        ru = reuse[idx]
+        if ru.any():  # a kept term is used only while it stays small against this Hessian
+            small = np.sqrt(((0.5 * e[ru] * kept[idx[ru]] * w2) ** 2).sum(axis=(1, 2)))
+            ru[ru] = small <= rtol * base[ru]
+        qs2 = np.zeros_like(qc2)
+        if (~ru).any():
+            fresh = bound.curvature(state[~ru], free[~ru], terms=(False, True))[1]
+            qs2[~ru] = fresh
+            kept[idx[~ru]] = fresh
+            small = np.sqrt(((0.5 * e[~ru] * fresh * w2) ** 2).sum(axis=(1, 2)))
+            reuse[idx[~ru]] = small <= rtol * base[~ru]
+        if ru.any():
+            mask = free[ru]
+            qs2[ru] = kept[idx[ru]] * (mask[:, :, None] & mask[:, None, :])
+        return (qc2 + 0.5 * e * qs2) * w2
+
+    z0 = (U0.reshape(-1, 3) - lo) / span
+    res = _minimise_dense_np(derivs, curvature, z0, settings, should_stop)
+    _check_stop(should_stop)
+    f = res.f.reshape(b, m)
+    return res, f.min(axis=1)
+
+
 def optimise_scoop(
     model: FillModel,
     S: Any,
@@ -553,12 +753,19 @@ def optimise_scoop(
         U = lo + z * width
         return scoop_cost(model, S_rep[idx], U, y_d)[0]
 
-    derivs: Derivatives | None = None
-    if settings.hessian == "analytic" and callable(getattr(model, "bind_jet", None)):
-        derivs = _jet_derivatives(model, S_rep, y_d, lo, width, b * m)
-    z0 = (torch.as_tensor(U0.reshape(-1, 3)) - lo) / span
-    res = minimise_on_unit_box(fn, z0, settings, should_stop=should_stop, derivs=derivs)
-    _check_stop(should_stop)
+    if settings.hessian == "analytic" and callable(getattr(model, "bind_fused_jet", None)):
+        arr = _fused_scoop(model, S, y_d, bounds, settings, U0, should_stop)[0]
+        res = BoxResult(z=torch.from_numpy(arr.z), f=torch.from_numpy(arr.f),
+                        iterations=torch.from_numpy(arr.iterations),
+                        converged=torch.from_numpy(arr.converged),
+                        failed=torch.from_numpy(arr.failed))
+    else:
+        derivs: Derivatives | None = None
+        if settings.hessian == "analytic" and callable(getattr(model, "bind_jet", None)):
+            derivs = _jet_derivatives(model, S_rep, y_d, lo, width, b * m)
+        z0 = (torch.as_tensor(U0.reshape(-1, 3)) - lo) / span
+        res = minimise_on_unit_box(fn, z0, settings, should_stop=should_stop, derivs=derivs)
+        _check_stop(should_stop)
     f = res.f.reshape(b, m)
     f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf))
     best = f.argmin(dim=1)
@@ -671,39 +878,55 @@ def _weighted_cost(log_w: torch.Tensor, costs: torch.Tensor) -> float:
     return float((w * torch.where(finite, costs, torch.zeros_like(costs))).sum())
 
 
+def _option_jet(fill_model: Any, x_opt: np.ndarray, heads: Sequence[ScoopResult], n_s: int
+                ) -> tuple[Any, np.ndarray, np.ndarray]:
+    """The fill model's jet (numpy :class:`~bucketfill.models.jet.JetArrays`, curvature
+    included) at each option's mean state and optimum, in the soil and action columns; with
+    the options' inputs X (n_v, d) and optima U (n_v, 3)."""
+    d = x_opt.shape[1]
+    U = np.stack([h.action for h in heads])
+    X = np.hstack([x_opt, U])
+    cols = list(range(n_s)) + list(range(d, d + 3))
+    if callable(getattr(fill_model, "bind_fused_jet", None)):
+        jet = fill_model.bind_fused_jet(X, cols).at(None, X[:, cols], curvature=True)
+    else:
+        tj = fill_model.latent_jet(torch.as_tensor(X), cols)
+        jet = JetArrays(*(None if v is None else v.numpy() for v in tj))
+    return jet, X, U
+
+
 def _predicted_starts(
     fill_model: Any, x_opt: np.ndarray, heads: Sequence[ScoopResult], samples: np.ndarray,
-    k: int, y_d: float, bounds: np.ndarray, n_s: int,
+    k: int, y_d: float, bounds: np.ndarray, n_s: int, jet: Any = None,
 ) -> np.ndarray:
     """Warm starts (n_v · k, 3) for the samples: each option's optimum ``u*`` moved to first
     order with the soil state (implicit function theorem on ``∇_u C = 0``): ``Δu = −H_uu⁻¹
     H_us Δs`` on the variables not held at a bound, from the cost's Hessian at the option's
-    mean state (one jet of 12 rows), clipped to the box. An option whose free block is not
-    positive definite keeps ``u*``."""
-    n_v, d = x_opt.shape
+    mean state (one jet of n_v rows, :func:`_option_jet`; ``jet`` one already computed),
+    clipped to the box. An option whose free block is not positive definite keeps ``u*``."""
+    if jet is None:
+        jet = _option_jet(fill_model, x_opt, heads, n_s)[0]
+    n_v = x_opt.shape[0]
     U = np.stack([h.action for h in heads])
-    X = torch.as_tensor(np.hstack([x_opt, U]))
-    cols = list(range(n_s)) + list(range(d, d + 3))
-    _, grad, hess = cost_from_jet(fill_model.latent_jet(X, cols), y_d)
+    _, grad, hess, _ = _cost_from_jet_np(jet, y_d)
     g_u, H_uu, H_us = grad[:, n_s:], hess[:, n_s:, n_s:], hess[:, n_s:, :n_s]
-    lo, hi = torch.as_tensor(bounds[:, 0]), torch.as_tensor(bounds[:, 1])
-    Ut = torch.as_tensor(U)
-    span = (hi - lo).clamp_min(1e-12)
-    at_lo = (Ut - lo) <= 1e-9 * span
-    at_hi = (hi - Ut) <= 1e-9 * span
+    lo, hi = bounds[:, 0], bounds[:, 1]
+    span = np.maximum(hi - lo, 1e-12)
+    at_lo = (U - lo) <= 1e-9 * span
+    at_hi = (hi - U) <= 1e-9 * span
     held = (at_lo & (g_u > 0)) | (at_hi & (g_u < 0)) | (hi - lo <= 0)
-    free = (~held).to(torch.float64)
-    eye = torch.eye(3, dtype=torch.float64)
+    free = (~held).astype(np.float64)
+    eye = np.eye(3)
     H_f = H_uu * free[:, :, None] * free[:, None, :] + eye * (1.0 - free)[:, :, None]
-    H_f = 0.5 * (H_f + H_f.transpose(1, 2))
-    pd = torch.linalg.eigvalsh(H_f).amin(dim=1) > 0
-    dS = torch.as_tensor(samples[:, :n_s]).reshape(n_v, k, n_s) - X[:, None, :n_s]
-    rhs = -(H_us @ dS.transpose(1, 2)) * free[:, :, None]  # (n_v, 3, k)
-    H_f = torch.where(pd[:, None, None], H_f, eye)
-    du = torch.linalg.solve(H_f, rhs).transpose(1, 2) * free[:, None, :]  # (n_v, k, 3)
-    du = torch.where(pd[:, None, None], du, torch.zeros_like(du))
-    out = (Ut[:, None, :] + du).reshape(-1, 3)
-    return torch.maximum(torch.minimum(out, hi), lo).numpy()
+    H_f = 0.5 * (H_f + H_f.swapaxes(1, 2))
+    pd = np.linalg.eigvalsh(H_f).min(axis=1) > 0
+    dS = samples[:, :n_s].reshape(n_v, k, n_s) - x_opt[:, None, :n_s]
+    rhs = -(H_us @ dS.swapaxes(1, 2)) * free[:, :, None]  # (n_v, 3, k)
+    H_f = np.where(pd[:, None, None], H_f, eye)
+    du = np.linalg.solve(H_f, rhs).swapaxes(1, 2) * free[:, None, :]  # (n_v, k, 3)
+    du = np.where(pd[:, None, None], du, 0.0)
+    out = (U[:, None, :] + du).reshape(-1, 3)
+    return np.maximum(np.minimum(out, hi), lo)
 
 
 def _check_decision_inputs(proprio: Any, k: int | None, n_s: int, settings: ControlSettings
@@ -770,19 +993,37 @@ def _sample_costs(
     settings: ControlSettings, should_stop: StopCheck | None,
 ) -> torch.Tensor:
     """The optimal scoop cost (n_v, k) of every look-ahead sample, each warm-started from its
-    option's optimum ``heads`` (moved with its soil state for ``warm_start="predicted"``)."""
+    option's optimum ``heads`` (moved with its soil state for ``warm_start="predicted"``).
+
+    With the fused jet (``hessian="analytic"`` and a model with ``bind_fused_jet``) the samples
+    are optimised by :func:`_minimise_dense_np` directly (their costs only, no
+    :class:`ScoopResult` per sample)."""
     n_v = x_opt.shape[0]
-    warm = np.repeat(np.stack([h.action for h in heads]), k, axis=0)[:, None, :]
-    if settings.warm_start == "predicted" and callable(getattr(fill_model, "latent_jet", None)):
-        warm = _predicted_starts(fill_model, x_opt, heads, samples, k, y_d, bounds,
-                                 n_s)[:, None, :]
+    fused = settings.hessian == "analytic" and callable(getattr(fill_model, "bind_fused_jet",
+                                                                None))
+    predicted = settings.warm_start == "predicted" and callable(getattr(fill_model, "latent_jet",
+                                                                        None))
+    jet = _option_jet(fill_model, x_opt, heads, n_s)[0] if fused or predicted else None
+    warm = np.repeat(np.stack([h.action for h in heads]), k, axis=0)
+    if predicted:
+        warm = _predicted_starts(fill_model, x_opt, heads, samples, k, y_d, bounds, n_s, jet)
     sample_settings = replace(settings, max_iter=settings.sample_max_iter)
     # in chunks: the problems are independent, and a chunk bounds the memory of one
     # batched evaluation (the largest request the limits allow has 64 × 256 samples)
     chunk = settings.sample_chunk
+    if fused:
+        # each option's noise-variance curvature term at its optimum, for its samples' steps
+        act = slice(n_s, n_s + 3)
+        assert jet is not None and jet.qs2 is not None
+        kept = np.repeat(jet.qs2[:, act, act], k, axis=0)
+        costs = np.concatenate([
+            _fused_scoop(fill_model, samples[i:i + chunk], y_d, bounds, sample_settings,
+                         warm[i:i + chunk, None, :], should_stop, kept[i:i + chunk])[1]
+            for i in range(0, samples.shape[0], chunk)])
+        return torch.from_numpy(costs).reshape(n_v, k)
     results = [r for i in range(0, samples.shape[0], chunk)
                for r in optimise_scoop(fill_model, samples[i:i + chunk], y_d, bounds,
-                                       settings=sample_settings, starts=warm[i:i + chunk],
+                                       settings=sample_settings, starts=warm[i:i + chunk, None],
                                        should_stop=should_stop)]
     return torch.tensor([r.cost for r in results], dtype=torch.float64).reshape(n_v, k)
 

@@ -35,7 +35,7 @@ from threadpoolctl import threadpool_limits
 from bucketfill.core.errors import BundleError, InputError, ModelFitError
 
 from .bundle import read_bundle, write_bundle
-from .jet import BoundSEJets, JetKernel, LatentJet, SEJet
+from .jet import BoundFusedJet, BoundSEJets, FusedJetPlan, JetKernel, LatentJet, SEJet
 from .likelihood import (
     LOG_2PI,
     FixedPointState,
@@ -509,6 +509,39 @@ class _GPModel:
         """f's kernel term, then g's (absent when g is a constant), and the constant added to
         g's mean; normalised units; the inverses cached per fitted model."""
         raise NotImplementedError
+
+    def bind_fused_jet(self, X: np.ndarray, cols: Sequence[int]) -> BoundFusedJet:
+        """:meth:`bind_jet` on numpy arrays by the fused evaluation
+        (:class:`~bucketfill.models.jet.FusedJetPlan`; the same jet to round-off, a fraction of
+        the operations per evaluation): raw X (m, d) whose values outside ``cols`` stay fixed;
+        :meth:`BoundFusedJet.at` gives the jet at new values of ``cols``. The plan (numpy
+        copies of the kernel terms and the moment basis of ``cols``) is built once per fitted
+        model and set of columns."""
+        self._require_fitted()
+        x = np.asarray(X, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.n_inputs or not np.all(np.isfinite(x)):
+            raise InputError(f"X must be a finite (m, {self.n_inputs}) array, got shape "
+                             f"{x.shape}", field="X")
+        idx = tuple(int(c) for c in cols)
+        if not idx or len(set(idx)) != len(idx) or min(idx) < 0 or max(idx) >= self.n_inputs:
+            raise InputError(f"cols must be distinct input columns in [0, {self.n_inputs}), "
+                             f"got {list(cols)!r}", field="cols")
+        with torch.no_grad():
+            kernels, mu0 = self._jet_kernels()
+        # the kernel tensors identify the fit: a refit or reload makes new ones
+        key = tuple(t for k in kernels for t in (k.X, k.A, k.weights))
+        cache: dict[tuple[int, ...], FusedJetPlan] = {}
+        held = getattr(self, "_fused_plans", None)
+        if held is not None and len(held[0]) == len(key) and \
+                all(a is b for a, b in zip(held[0], key, strict=True)):
+            cache = held[1]
+        else:
+            self._fused_plans = (key, cache)
+        plan = cache.get(idx)
+        if plan is None:
+            plan = cache[idx] = FusedJetPlan(kernels, float(mu0), idx, self._x_mean,
+                                             self._x_std, self._y_mean, self._y_std)
+        return plan.bind(x)
 
     def log_density(self, X: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """log p(y* | x*, D) (m,) by Gauss–Hermite quadrature over g*; raw units, differentiable.

@@ -19,12 +19,15 @@ For a kernel row ``k_i(x) = σ² exp(-½ Σ_d (x_d − X_id)² / ℓ_d²)`` and 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
-__all__ = ["BoundSEJets", "JetKernel", "LatentJet", "SEJet", "se_jet"]
+__all__ = ["BoundFusedJet", "BoundSEJets", "FusedJetPlan", "JetArrays", "JetKernel", "LatentJet",
+           "SEJet", "se_jet"]
 
 
 class SEJet(NamedTuple):
@@ -180,3 +183,246 @@ class BoundSEJets:
             k = (c if rows is None else c[rows]) * torch.exp(-0.5 * z.pow(2).sum(-1))
             out.append(se_jet(k, xc, Xc, lc, kern.weights, kern.outputscale, kern.A, curvature))
         return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the fused evaluation: every kernel term's value, gradient and Hessian from one exponential,
+# one product with A and one moment product per row (numpy for the small operations, torch for
+# the products)
+
+
+class JetArrays(NamedTuple):
+    """:class:`LatentJet` as numpy arrays (raw units, the same fields and shapes)."""
+
+    a: np.ndarray
+    c2: np.ndarray
+    mu: np.ndarray
+    s2: np.ndarray
+    da: np.ndarray
+    dc2: np.ndarray
+    dmu: np.ndarray
+    ds2: np.ndarray
+    ha: np.ndarray
+    hc2: np.ndarray
+    hmu: np.ndarray
+    hs2: np.ndarray
+    qc2: np.ndarray | None = None
+    qs2: np.ndarray | None = None
+
+
+def _mm(a: np.ndarray, b: torch.Tensor) -> np.ndarray:
+    """``a @ b`` on torch's BLAS (its thread setting; numpy's BLAS may spread over every core)."""
+    return torch.from_numpy(np.ascontiguousarray(a)).mm(b).numpy()
+
+
+class _FusedTerm:
+    """One kernel term of a fused plan: numpy and torch copies of what every evaluation reads.
+
+    ``scale`` multiplies the term's mean weights, ``var_scale`` its outputscale and A (the
+    model's output normalisation folded in once)."""
+
+    def __init__(self, kern: JetKernel, cols: Sequence[int], x_std: np.ndarray, scale: float,
+                 var_scale: float) -> None:
+        X = kern.X.detach().to(torch.float64).numpy()
+        ls = kern.lengthscale.detach().reshape(-1).to(torch.float64).numpy()
+        self.X = X
+        self.ls = ls
+        self.log_os = math.log(float(kern.outputscale))
+        c = list(cols)
+        self.fixed = np.array([d for d in range(X.shape[1]) if d not in c], dtype=np.int64)
+        V = X[:, c]  # (n, p): the differentiated columns of the training inputs
+        inv_l2 = ls[c] ** -2.0
+        self.inv_l2 = inv_l2
+        # [V/L² ; 1] (p + 1, n): [y, −½|y/L|²] times it is the row's part of the exponent
+        self.VT1 = torch.from_numpy(np.ascontiguousarray(
+            np.vstack([(V * inv_l2).T, np.ones((1, V.shape[0]))])))
+        self.V = V
+        self.VT = np.ascontiguousarray(V.T)  # (p, n)
+        self.half_v2 = 0.5 * (V**2 * inv_l2).sum(1)  # ½ |V_i / L|² (n,)
+        n = V.shape[0]
+        # the moment basis [1, V, V Vᵀ] (n, 1 + p + p²): a row weighting ω gives Σω, ΣωV, ΣωVVᵀ
+        phi = np.concatenate([np.ones((n, 1)), V, (V[:, :, None] * V[:, None, :]).reshape(n, -1)],
+                             axis=1)
+        self.phi = torch.from_numpy(np.ascontiguousarray(phi))
+        w = kern.weights.detach().to(torch.float64).numpy() * scale
+        if kern.A is None:
+            raise ValueError("a fused jet's kernel terms need their variance")
+        self.A = kern.A.detach().to(torch.float64) * var_scale
+        # one product per row gives A k and the moments of the mean's weighting w ∘ k:
+        # k [A | w ∘ Φ] (n, n + 1 + p + p²)
+        self.A_wphi = torch.cat([self.A, torch.from_numpy(w[:, None] * phi)], dim=1).contiguous()
+        self.prior = float(kern.outputscale) * var_scale
+        # derivative factors with respect to the raw columns: ∂/∂x_d = (1/sd_d) ∂/∂y_d
+        sd = x_std[c]
+        self.g1 = inv_l2 / sd  # (p,)
+        self.g2 = self.g1[:, None] * self.g1[None, :]
+        self.diag_d2 = np.diag(inv_l2 / sd**2)  # the diagonal term of ∇²k_i (p, p)
+
+
+class FusedJetPlan:
+    """The closed-form jet of a fitted GP's latent moments in the columns ``cols``, arranged so
+    that one evaluation of r rows costs, per kernel term: one exponential of an (r, n) array,
+    one product with the cached n × n inverse (the variance's quadratic form, whose gradient and
+    the non-curvature Hessian terms then come from the moments), one product with the moment
+    basis, and with ``curvature`` the ``−2 Jᵀ A J`` terms (p more rows per row in the product
+    with A). Numerically the same jet as :class:`BoundSEJets` (to round-off): the squared
+    distances in ``cols`` are expanded as ``|y/L|² − 2 y·V/L² + |V/L|²`` and the Hessians as
+    ``Σ ω (y − V)(y − V)ᵀ = y yᵀ Σω − y (ΣωV)ᵀ − (ΣωV) yᵀ + Σ ωVVᵀ``, so no (r, n, p) arrays
+    are formed.
+
+    ``kernels``: f's term then g's (absent for a homoscedastic model, whose ``mu`` is the
+    constant ``mu0``), as :meth:`~bucketfill.models.gp._GPModel._jet_kernels` gives them
+    (normalised units); ``x_mean``/``x_std``: the input normalisation; ``y_mean``/``y_std``:
+    the output's. Built once per fitted model and set of columns (the model caches it).
+    """
+
+    def __init__(self, kernels: Sequence[JetKernel], mu0: float, cols: Sequence[int],
+                 x_mean: np.ndarray, x_std: np.ndarray, y_mean: float, y_std: float) -> None:
+        if not 1 <= len(kernels) <= 2 or kernels[0].A is None:
+            raise ValueError("a fused jet needs f's kernel term with its variance, and at most "
+                             "g's besides")
+        self.cols = np.asarray(list(cols), dtype=np.int64)
+        self.x_mean = np.asarray(x_mean, dtype=np.float64)
+        self.x_std = np.asarray(x_std, dtype=np.float64)
+        self.terms = [_FusedTerm(kernels[0], cols, self.x_std, y_std, y_std**2)]
+        if len(kernels) == 2:
+            self.terms.append(_FusedTerm(kernels[1], cols, self.x_std, 1.0, 1.0))
+        self.y_mean = float(y_mean)
+        self.mu_const = float(mu0) + 2.0 * math.log(y_std)
+        self.p = self.cols.size
+
+    def bind(self, X: np.ndarray) -> BoundFusedJet:
+        """Bind raw inputs X (b, d) whose columns outside ``cols`` stay fixed."""
+        return BoundFusedJet(self, np.asarray(X, dtype=np.float64))
+
+
+class BoundFusedJet:
+    """A :class:`FusedJetPlan` bound to b inputs: per kernel term, the log of each row's factor
+    over the fixed columns (with ``log σ² − ½|V/L|²`` folded in), computed once.
+
+    :meth:`at` gives the whole jet; an optimiser that needs the variances' ``−2 Jᵀ A J``
+    Hessian terms only at some of its points, and only in some of the columns, calls
+    :meth:`evaluate` (the jet without them, and a state array per row) and later
+    :meth:`curvature` on the states it kept, which reuses their kernel rows."""
+
+    def __init__(self, plan: FusedJetPlan, X: np.ndarray) -> None:
+        self.plan = plan
+        xn = (X - plan.x_mean) / plan.x_std
+        self._log_c = []
+        for t in plan.terms:
+            z = (xn[:, None, t.fixed] - t.X[None, :, t.fixed]) / t.ls[t.fixed]
+            self._log_c.append(t.log_os - 0.5 * (z * z).sum(-1) - t.half_v2[None, :])
+        self.b = X.shape[0]
+        p = plan.p
+        # a state row: per term its kernel row k (n), then y (p) and Σ(q∘k), Σ(q∘k)V (1 + p)
+        self._widths = [t.X.shape[0] for t in plan.terms]
+        self.state_width = sum(self._widths) + p + len(plan.terms) * (1 + p)
+
+    def at(self, rows: np.ndarray | None, values: np.ndarray, curvature: bool = True
+           ) -> JetArrays:
+        """The jet of the bound rows ``rows`` (int (r,); None: all) at raw ``values`` (r, p)
+        of the columns; ``curvature=False`` leaves the ``−2 Jᵀ A J`` terms out (``qc2``/``qs2``
+        None), as :meth:`BoundSEJets.jets` does."""
+        jet, state = self.evaluate(rows, values)
+        if not curvature:
+            return jet
+        qc2, qs2 = self.curvature(state)
+        return jet._replace(hc2=jet.hc2 + qc2, hs2=jet.hs2 + qs2, qc2=qc2, qs2=qs2)
+
+    def evaluate(self, rows: np.ndarray | None, values: np.ndarray
+                 ) -> tuple[JetArrays, np.ndarray]:
+        """The jet without the curvature terms (``qc2``/``qs2`` None) and each row's state
+        (r, ``state_width``) for :meth:`curvature`."""
+        plan = self.plan
+        y = (values - plan.x_mean[plan.cols]) / plan.x_std[plan.cols]  # (r, p) normalised
+        r, p = y.shape
+        state = np.empty((r, self.state_width))
+        state[:, :p] = y
+        off, soff = p, p + sum(self._widths)
+        parts = []
+        for t, log_c in zip(plan.terms, self._log_c, strict=True):
+            n = t.X.shape[0]
+            lc = torch.from_numpy(log_c if rows is None else log_c[rows])
+            y1 = np.concatenate([y, -0.5 * ((y * y) @ t.inv_l2)[:, None]], axis=1)
+            kn = state[:, off:off + n]
+            k = torch.from_numpy(kn)
+            # k = exp(log c + y·V/L² − ½|y/L|²) (r, n): one product and one exponential,
+            # written into the state
+            torch.addmm(lc, torch.from_numpy(y1), t.VT1, out=k).exp_()
+            off += n
+            qm = k.mm(t.A_wphi).numpy()  # A k (A symmetric) and the mean's moments
+            q = qm[:, :n]
+            mom = np.stack([qm[:, n:], _mm(q * kn, t.phi)], axis=1)  # (r, 2, n_mom)
+            s0, s1 = mom[..., 0], mom[..., 1:1 + p]
+            state[:, soff] = s0[:, 1]
+            state[:, soff + 1:soff + 1 + p] = s1[:, 1]
+            soff += 1 + p
+            S2 = mom[..., 1 + p:].reshape(r, 2, p, p)
+            ys1 = y[:, None, :, None] * s1[:, :, None, :]
+            yy = y[:, :, None] * y[:, None, :]
+            T = yy[:, None] * s0[..., None, None] - ys1 - ys1.swapaxes(-1, -2) + S2
+            grad = -(y[:, None, :] * s0[..., None] - s1) * t.g1  # Σ ω ∂k (raw columns)
+            hess = T * t.g2 - s0[..., None, None] * t.diag_d2  # Σ ω ∇²k
+            var = t.prior - s0[:, 1]
+            var_grad = -2.0 * grad[:, 1]
+            var_hess = -2.0 * hess[:, 1]
+            neg = var <= 0
+            if neg.any():
+                var = np.maximum(var, 0.0)
+                var_grad = np.where(neg[:, None], 0.0, var_grad)
+                var_hess = np.where(neg[:, None, None], 0.0, var_hess)
+            parts.append((s0[:, 0], grad[:, 0], hess[:, 0], var, var_grad, var_hess))
+        a, da, ha, c2, dc2, hc2 = parts[0]
+        if len(parts) == 2:
+            mu, dmu, hmu, s2, ds2, hs2 = parts[1]
+            mu = mu + plan.mu_const
+        else:
+            mu = np.full(r, plan.mu_const)
+            s2 = np.zeros(r)
+            dmu = ds2 = np.zeros((r, p))
+            hmu = hs2 = np.zeros((r, p, p))
+        jet = JetArrays(a=a + plan.y_mean, c2=c2, mu=mu, s2=s2, da=da, dc2=dc2, dmu=dmu,
+                        ds2=ds2, ha=ha, hc2=hc2, hmu=hmu, hs2=hs2)
+        return jet, state
+
+    def curvature(self, state: np.ndarray, free: np.ndarray | None = None,
+                  terms: tuple[bool, bool] = (True, True)) -> tuple[np.ndarray, np.ndarray]:
+        """The ``−2 Jᵀ A J`` terms ``(qc2, qs2)`` (r, p, p) of the rows whose states
+        (:meth:`evaluate`) are given; ``free`` (r, p) bool: only the block of the columns it
+        marks (the rest zero; one product with A per row, marked column and kernel term);
+        ``terms``: which of the two to compute (the other comes back zero)."""
+        plan = self.plan
+        r, p = state.shape[0], plan.p
+        y = state[:, :p]
+        yy = y[:, :, None] * y[:, None, :]
+        off, soff = p, p + sum(self._widths)
+        sel = None if free is None or free.all() else np.nonzero(free.reshape(-1))[0]
+        out = []
+        for t, wanted in zip(plan.terms, terms, strict=False):
+            n = t.X.shape[0]
+            kn = state[:, off:off + n]
+            off += n
+            s0q, s1q = state[:, soff], state[:, soff + 1:soff + 1 + p]
+            soff += 1 + p
+            if not wanted or r == 0:
+                out.append(np.zeros((r, p, p)))
+                continue
+            kv = (kn[:, None, :] * t.VT[None, :, :]).reshape(r * p, n)  # k ∘ V_d
+            if sel is None:
+                akv = _mm(kv, t.A)
+            else:
+                kv[np.setdiff1d(np.arange(r * p), sel)] = 0.0
+                akv = np.zeros_like(kv)
+                akv[sel] = _mm(kv[sel], t.A)
+            G = np.matmul(kv.reshape(r, p, n), akv.reshape(r, p, n).swapaxes(1, 2))
+            ys1 = y[:, :, None] * s1q[:, None, :]
+            curv = -2.0 * (yy * s0q[:, None, None] - ys1 - ys1.swapaxes(1, 2) + G) * t.g2
+            if free is not None:
+                curv = curv * (free[:, :, None] & free[:, None, :])
+            neg = t.prior - s0q <= 0
+            if neg.any():
+                curv = np.where(neg[:, None, None], 0.0, curv)
+            out.append(curv)
+        if len(out) == 1:
+            out.append(np.zeros((r, p, p)))
+        return out[0], out[1]

@@ -115,3 +115,48 @@ def test_decision_checks_its_hook_in_every_stage():
     _decide(should_stop=hook)
     # the entry, and per optimiser iteration at least once, in both optimiser stages
     assert hook.calls >= 3
+
+
+# --- the fused path (a fitted GP fill model: closed-form jets, the numpy Newton loop) ---------
+
+
+@pytest.fixture(scope="module")
+def gp_models() -> tuple[Any, list[Any]]:
+    from bucketfill.models import VHGPR
+
+    rng = np.random.default_rng(2)
+    n = 60
+    S = np.column_stack([rng.uniform(0, 1.6, n), rng.normal(0, 0.3, n)])
+    U = rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], size=(n, 3))
+    y = S[:, 0] * (0.5 + 2.5 * U[:, 1]) + 1.5 * U[:, 0] + 0.03 * rng.normal(size=n)
+    fill = VHGPR(seed=0).fit(np.hstack([S, U]), y)
+    return fill, [_Soil(0), _Soil(1)]
+
+
+def _decide_gp(models: tuple[Any, list[Any]], **kwargs: Any) -> Any:
+    fill, soil = models
+    return decide_transition(fill, soil, [[0.6, 0.1]], 0.65, 4 * DRAG_STEP, DRAG_STEP, BOUNDS,
+                             k=16, **kwargs)
+
+
+def test_fused_path_with_a_silent_hook_is_unchanged(gp_models: Any) -> None:
+    assert callable(getattr(gp_models[0], "bind_fused_jet", None))
+    plain = _decide_gp(gp_models)
+    hook = _Counter()
+    hooked = _decide_gp(gp_models, should_stop=hook)
+    assert hook.calls >= 3
+    assert hooked.decision == plain.decision and hooked.scoop_cost == plain.scoop_cost
+    assert [o.cost for o in hooked.drag_options] == [o.cost for o in plain.drag_options]
+
+
+def test_fused_path_stops_at_the_check_that_answers_true(gp_models: Any) -> None:
+    calls = _Counter()
+    _decide_gp(gp_models, should_stop=calls)
+    # stops in the heads' optimiser, between the stages and in the samples' optimiser
+    for stop_at in (1, 2, calls.calls // 2, calls.calls - 1, calls.calls):
+        hook = _Counter(stop_at=stop_at)
+        with pytest.raises(WorkCancelled):
+            _decide_gp(gp_models, should_stop=hook)
+        assert hook.calls == stop_at
+    with pytest.raises(WorkCancelled):
+        optimise_scoop(gp_models[0], [[0.4, 0.0]], 0.65, BOUNDS, should_stop=_Counter(1))

@@ -150,3 +150,141 @@ def test_predicted_warm_starts_give_the_same_decision_and_costs(model, soil_mode
         for oa, ob in zip(a.drag_options, b.drag_options, strict=True):
             # the same optima to the optimiser's resolution: far inside the Monte Carlo error
             assert abs(oa.cost - ob.cost) <= 1e-3 * oa.stderr + 1e-9 * abs(oa.cost)
+
+
+# --- the fused jet (numpy) and the optimiser on it ------------------------------------------
+
+
+@pytest.mark.parametrize("cols", [[2, 3, 4], [0, 1, 2, 3, 4], [1]])
+def test_fused_jet_equals_the_bound_jet(model, cols):
+    X = _test_inputs(model, m=9).numpy()
+    ref = model.latent_jet(torch.as_tensor(X), cols)
+    bound = model.bind_fused_jet(X, cols)
+    rows = np.array([4, 0, 7])
+    for curvature in (True, False):
+        jet = bound.at(None, X[:, cols], curvature=curvature)
+        part = bound.at(rows, X[rows][:, cols], curvature=curvature)
+        for name in ref._fields:
+            want = getattr(ref if curvature else model.latent_jet(torch.as_tensor(X), cols,
+                                                                   curvature=False), name)
+            got = getattr(jet, name)
+            if want is None:
+                assert got is None, name
+                continue
+            want = want.numpy()
+            scale = float(np.abs(want).max()) + 1e-12
+            assert np.abs(got - want).max() <= 1e-9 * scale, (name, curvature)
+            # a subset of the rows: the same to round-off (the products block differently)
+            assert np.abs(getattr(part, name) - got[rows]).max() <= 1e-10 * scale, name
+
+
+def test_fused_curvature_of_some_columns_is_the_block_of_all(model):
+    X = _test_inputs(model, m=6).numpy()
+    cols = [2, 3, 4]
+    bound = model.bind_fused_jet(X, cols)
+    _, state = bound.evaluate(None, X[:, cols])
+    qc2, qs2 = bound.curvature(state)
+    free = np.array([[1, 1, 1], [1, 0, 1], [0, 0, 1], [0, 1, 1], [1, 1, 0], [0, 0, 0]], bool)
+    qc2_f, qs2_f = bound.curvature(state, free)
+    mask = free[:, :, None] & free[:, None, :]
+    np.testing.assert_allclose(qc2_f, qc2 * mask, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(qs2_f, qs2 * mask, rtol=1e-12, atol=1e-14)
+    only_f = bound.curvature(state, None, terms=(True, False))
+    np.testing.assert_array_equal(only_f[1], 0.0)
+    np.testing.assert_allclose(only_f[0], qc2, rtol=1e-12, atol=1e-14)
+
+
+def test_fused_jet_refuses_bad_inputs(model):
+    X = _test_inputs(model).numpy()
+    with pytest.raises(InputError, match="cols"):
+        model.bind_fused_jet(X, [0, 0])
+    with pytest.raises(InputError, match="X"):
+        model.bind_fused_jet(X[:, :3], [0])
+    bad = X.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(InputError, match="X"):
+        model.bind_fused_jet(bad, [0])
+
+
+def test_fused_jet_plan_follows_a_refit():
+    rng = np.random.default_rng(8)
+    X = rng.uniform(0, 1, size=(40, 3))
+    m = VHGPR(seed=0).fit(X, X[:, 0] + 0.05 * rng.normal(size=40))
+    first = m.bind_fused_jet(X[:3], [2]).at(None, X[:3, 2:]).a
+    m.fit(X, 2.0 * X[:, 1] + 0.05 * rng.normal(size=40))
+    again = m.bind_fused_jet(X[:3], [2]).at(None, X[:3, 2:]).a
+    np.testing.assert_allclose(again, m.latent(torch.as_tensor(X[:3])).a.numpy(), rtol=1e-9)
+    assert np.abs(again - first).max() > 0.1
+
+
+def test_fused_optimiser_takes_the_bound_jet_loops_steps(model):
+    """The numpy Newton loop on the fused jet and the torch loop on the bound jet: the same
+    iterations and optima (to round-off) from the same starts, problem by problem."""
+    from bucketfill.models.control import (
+        _fused_scoop,
+        _jet_derivatives,
+        _starts,
+        minimise_on_unit_box,
+    )
+
+    rng = np.random.default_rng(6)
+    S = rng.uniform(0.2, 1.4, size=(5, 2))
+    settings = ControlSettings(curvature_reuse_rtol=0.0)
+    lo = torch.as_tensor(BOUNDS[:, 0])
+    width = torch.as_tensor(BOUNDS[:, 1] - BOUNDS[:, 0])
+    for y_d in (0.4, 0.95):
+        U0 = _starts(model, S, y_d, BOUNDS, settings)
+        S_rep = torch.as_tensor(np.repeat(S, U0.shape[1], axis=0))
+        derivs = _jet_derivatives(model, S_rep, y_d, lo, width, S_rep.shape[0])
+        ref = minimise_on_unit_box(lambda z, i: None,
+                                   (torch.as_tensor(U0.reshape(-1, 3)) - lo) / width, settings,
+                                   derivs=derivs)
+        fused, _ = _fused_scoop(model, S, y_d, BOUNDS, settings, U0, None)
+        np.testing.assert_array_equal(fused.iterations, ref.iterations.numpy())
+        np.testing.assert_array_equal(fused.converged, ref.converged.numpy())
+        np.testing.assert_allclose(fused.f, ref.f.numpy(), rtol=1e-9)
+        np.testing.assert_allclose(fused.z, ref.z.numpy(), atol=1e-8)
+
+
+def test_reusing_the_noise_curvature_keeps_the_optima(model):
+    rng = np.random.default_rng(9)
+    S = rng.uniform(0.2, 1.4, size=(8, 2))
+    for y_d in (0.4, 0.65, 0.95):
+        exact = optimise_scoop(model, S, y_d, BOUNDS, ControlSettings(curvature_reuse_rtol=0.0))
+        reuse = optimise_scoop(model, S, y_d, BOUNDS)
+        for a, b in zip(exact, reuse, strict=True):
+            assert a.status == b.status == "converged"
+            assert b.cost == pytest.approx(a.cost, rel=1e-10)
+            # the same optimum to the optimiser's resolution (flat directions: see above)
+            np.testing.assert_allclose(b.action, a.action, atol=2e-5 * BOUNDS[:, 1].max())
+
+
+REFERENCE = ControlSettings(hessian="fd", warm_start="option")
+
+
+@pytest.mark.parametrize("sampler", ["importance", "quadrature"])
+def test_fast_path_decides_and_costs_as_the_reference_path(model, soil_models, sampler):
+    """The fused jet, its Newton loop, predicted starts and the reused curvature against the
+    path before them (forward-difference Hessians on autograd, option warm starts), on fixed
+    states: the same decisions, the scoop-now cost to 1e-8 and each option's cost far inside
+    its error (the same optima; the samples differ only where a run stopped on its iteration
+    cap: measured at most 3e-7 of the Monte Carlo standard error, 0.011 of the quadrature's
+    much smaller error estimate)."""
+    from bucketfill.models.control import decide_transition
+
+    for s0, y_d in ((0.3, 0.65), (0.8, 0.95), (1.2, 0.4), (0.6, 0.65)):
+        s = np.array([s0, 0.5])
+        ref = decide_transition(model, soil_models, s, y_d, 0.2, 0.025, BOUNDS,
+                                settings=replace_sampler(REFERENCE, sampler))
+        fast = decide_transition(model, soil_models, s, y_d, 0.2, 0.025, BOUNDS,
+                                 settings=ControlSettings(sampler=sampler))
+        assert fast.decision == ref.decision
+        assert fast.scoop_cost == pytest.approx(ref.scoop_cost, rel=1e-8)
+        for a, b in zip(fast.drag_options, ref.drag_options, strict=True):
+            assert abs(a.cost - b.cost) <= 0.05 * b.stderr + 1e-9 * abs(b.cost), (a, b)
+
+
+def replace_sampler(settings, sampler):
+    from dataclasses import replace
+
+    return replace(settings, sampler=sampler)
