@@ -275,15 +275,41 @@ def cost_trace(out: str, seed: int, threads: int, progress: bool, data: str | No
 @common_options
 @click.option("--repeats", type=int, default=HeteroExperimentSettings.repeats,
               show_default=True, help="Trials per group.")
-def heteroscedasticity(out: str, seed: int, threads: int, progress: bool, repeats: int) -> None:
+@click.option("--bundles", type=click.Path(file_okay=False), default=None,
+              help="Also compare the fill models of the bundle sets under ROOT (vhgpr, "
+                   "homoscedastic, those present) with each group's spread.")
+@click.option("--replays", type=click.IntRange(min=0), default=0, show_default=True,
+              help="With --bundles: replays of each scoop in copies of its world (the within-"
+                   "and between-bed split of each group's spread).")
+def heteroscedasticity(out: str, seed: int, threads: int, progress: bool, repeats: int,
+                       bundles: str | None, replays: int) -> None:
     """F-tests of the fill-factor variance between the seed's four groups (seed Table 4.1)."""
+    from bucketfill.experiments.data import load_controllers
     from bucketfill.experiments.heteroscedasticity import hetero_table, run_heteroscedasticity
+    from bucketfill.models.bundleset import find_bundle_sets
+    from bucketfill.sim.params import WorldParams
 
     _threads(threads)
     t0 = time.perf_counter()
+    loaded, params = None, None
+    if bundles is not None:
+        kinds = [k for k in ("vhgpr", "homoscedastic") if k in find_bundle_sets(bundles)]
+        if not kinds:
+            raise InputError(f"--bundles {bundles}: no vhgpr or homoscedastic bundle set",
+                             field="bundles")
+        loaded = load_controllers(bundles, kinds)
+        params = WorldParams.from_rig(loaded[kinds[0]].rig)
+    elif replays:
+        raise InputError("--replays needs --bundles", field="replays")
     res = run_heteroscedasticity(_out(out), HeteroExperimentSettings(repeats=repeats, seed=seed),
-                                 progress=progress, echo=_say)
+                                 params=params, progress=progress, echo=_say, bundles=loaded,
+                                 replays=replays)
     click.echo(hetero_table(res))
+    if loaded:
+        for kind, per in res["fill_models"]["models"].items():
+            click.echo(f"{kind}: " + "  ".join(
+                f"{g} noise sd {v['noise_sd']:.2f} / measured {v['measured_sd']:.2f} "
+                f"(x{v['ratio']:.2f})" for g, v in per.items()))
     click.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
 
 

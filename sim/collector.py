@@ -188,6 +188,31 @@ class HeteroResult:
         return "\n".join(lines)
 
 
+def hetero_groups(settings: HeteroSettings | None = None
+                  ) -> dict[str, tuple[float, int, tuple[float, float, float]]]:
+    """The four groups of the study: name -> (penetration depth (m), drag steps, scoop u)."""
+    s = settings or HeteroSettings()
+    return {
+        "LD-DS": (s.long_depth, s.long_steps, s.deep_u),
+        "LD-SS": (s.long_depth, s.long_steps, s.shallow_u),
+        "SD-DS": (s.short_depth, s.short_steps, s.deep_u),
+        "SD-SS": (s.short_depth, s.short_steps, s.shallow_u),
+    }
+
+
+def hetero_world(group_index: int, repeat: int, seed: int, params: WorldParams, depth: float,
+                 steps: int) -> World:
+    """The fresh world of repeat ``repeat`` of the ``group_index``-th group of a study seeded
+    ``seed``, tared, penetrated to ``depth`` and dragged ``steps`` steps: the moment before its
+    scoop (observing it leaves the physics' random stream alone)."""
+    w = World(seed=trial_seed(seed, 1_000_000 * (group_index + 1) + repeat), params=params)
+    w.tare()
+    w.penetrate(depth)
+    for _ in range(steps):
+        w.drag(params.drag_step)
+    return w
+
+
 def hetero_study(repeats: int = 30, seed: int = 0, params: WorldParams | None = None,
                  settings: HeteroSettings | None = None,
                  progress: bool = False) -> HeteroResult:
@@ -195,27 +220,16 @@ def hetero_study(repeats: int = 30, seed: int = 0, params: WorldParams | None = 
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 2:
         raise InputError(f"repeats must be an integer >= 2, got {repeats!r}", field="repeats")
     p = params or WorldParams()
-    s = settings or HeteroSettings()
-    groups = {
-        "LD-DS": (s.long_depth, s.long_steps, s.deep_u),
-        "LD-SS": (s.long_depth, s.long_steps, s.shallow_u),
-        "SD-DS": (s.short_depth, s.short_steps, s.deep_u),
-        "SD-SS": (s.short_depth, s.short_steps, s.shallow_u),
-    }
+    groups = hetero_groups(settings)
     bar = None
     if progress:
         from tqdm import tqdm
-
         bar = tqdm(total=4 * repeats, unit="trial", desc="hetero")
     fills: dict[str, np.ndarray] = {}
     for g_i, (name, (depth, steps, u)) in enumerate(groups.items()):
         ys = []
         for r in range(repeats):
-            w = World(seed=trial_seed(seed, 1_000_000 * (g_i + 1) + r), params=p)
-            w.tare()
-            w.penetrate(depth)
-            for _ in range(steps):
-                w.drag(p.drag_step)
+            w = hetero_world(g_i, r, seed, p, depth, steps)
             w.scoop(np.asarray(u, dtype=float), settle=False)
             ys.append(weigh(w))
             if bar is not None:
@@ -230,7 +244,7 @@ def hetero_study(repeats: int = 30, seed: int = 0, params: WorldParams | None = 
         da, db = len(fills[a]) - 1, len(fills[b]) - 1
         pval = float(2 * min(stats.f.cdf(f, da, db), stats.f.sf(f, da, db)))
         tests.append((a, b, f, min(1.0, pval)))
-    return HeteroResult(fills=fills, tests=tests, alpha=s.alpha)
+    return HeteroResult(fills=fills, tests=tests, alpha=(settings or HeteroSettings()).alpha)
 
 
 def world_before_scoop(record: TrialRecord, params: WorldParams,

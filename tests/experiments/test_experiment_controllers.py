@@ -104,3 +104,36 @@ def test_closed_loop_command_is_reproducible_from_its_seed(suite_out, tmp_path, 
     assert a == b
     assert set(a) == {"vhgpr", "heuristic", "bins"} and set(a["vhgpr"]) == {"65"}
     assert not (tmp_path / "a" / "trials").exists()  # used the given data, collected nothing
+
+
+def test_heteroscedasticity_sets_each_fill_model_beside_the_groups_spread(suite_out,
+                                                                           tmp_path) -> None:
+    out = tmp_path / "het"
+    code = main(["experiment", "heteroscedasticity", "--out", str(out), "--repeats", "3",
+                 "--seed", "2", "--bundles", str(suite_out / "models"), "--replays", "3",
+                 "--no-progress"])
+    assert code == 0
+    res = json.loads((out / "heteroscedasticity.json").read_text())
+    fm = res["fill_models"]
+    assert set(fm["models"]) == {"vhgpr", "homoscedastic"}
+    for kind, per in fm["models"].items():
+        assert set(per) == set(res["groups"])
+        for g, v in per.items():
+            assert v["measured_sd"] == pytest.approx(res["groups"][g]["sd"], rel=1e-12)
+            assert v["ratio"] == pytest.approx(v["noise_sd"] / v["measured_sd"], rel=1e-12)
+            assert 0 < v["noise_sd"] <= v["predictive_sd"]
+            assert v["error_against"] == "true mean"
+        n_within = sum(1 / 1.5 <= v["ratio"] <= 1.5 for v in per.values())
+        assert fm["within_1_5"][kind] == n_within
+    # a homoscedastic model's noise is one constant, so the same in every group
+    homo = [v["noise_sd"] for v in fm["models"]["homoscedastic"].values()]
+    assert max(homo) == pytest.approx(min(homo), rel=1e-9)
+    for g, bed in fm["beds"].items():
+        assert bed["within_bed_sd"] > 0 and bed["between_bed_sd"] >= 0
+    assert "noise per group" in (out / "report.md").read_text()
+
+
+def test_heteroscedasticity_replays_need_bundles(tmp_path) -> None:
+    code = main(["experiment", "heteroscedasticity", "--out", str(tmp_path / "h"),
+                 "--repeats", "2", "--replays", "3", "--no-progress"])
+    assert code != 0
