@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 import pytest
@@ -15,9 +17,11 @@ from bucketfill.models.bundleset import ControllerBundle
 
 
 @pytest.fixture(scope="session")
-def contract_bundle_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The session's bundle root (shared on disk with the service tests when both run)."""
-    return build_bundle_root(tmp_path_factory.getbasetemp() / "service-bundle")
+def contract_bundle_root(shared_build: Callable[[str], AbstractContextManager[Path]]) -> Path:
+    """The session's bundle root (shared on disk with the service tests, and by all workers,
+    when both run)."""
+    with shared_build("service-bundle") as base:
+        return build_bundle_root(base)
 
 
 @pytest.fixture(scope="session")

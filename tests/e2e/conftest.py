@@ -2,17 +2,36 @@
 ``bucketfill serve`` under uvicorn on 127.0.0.1.
 
 The bundle is small so that it trains in seconds: 60 collected trials, 100 fill points, 200
-soil points; built once per session under pytest's base temporary directory.
+soil points, seed 0. That is the service tests' bundle set (``tests/service/service_fixtures``),
+so it is trained once per session for both (and for every xdist worker): this fixture takes a
+copy of it named ``e2e`` (manifest renamed and sealed again; the models are the same bytes
+``bucketfill train --name e2e`` writes from those trials).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import json
+import shutil
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 import pytest
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
+
+from service_fixtures import (
+    FILL_POINTS,
+    N_TRIALS,
+    NAME,
+    SOIL_POINTS,
+    VERSION,
+    build_bundle_root,
+)
+
 from bucketfill.experiments.demo import serve
+from bucketfill.models.bundle import seal_manifest
 
 E2E_TRIALS = 60
 E2E_FILL_POINTS = 100
@@ -21,18 +40,23 @@ E2E_MODEL = "e2e"
 
 
 @pytest.fixture(scope="session")
-def e2e_model_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def e2e_model_dir(shared_build: Callable[[str], AbstractContextManager[Path]]) -> Path:
     """A bundle root ``ROOT/e2e/<version>/`` trained on simulator trials."""
-    from bucketfill.models.training import TrainConfig, train_bundle_set
-    from bucketfill.sim.collector import collect
-
-    base = tmp_path_factory.getbasetemp() / "e2e-bundle"
-    root = base / "models"
-    if not (root / E2E_MODEL).is_dir():
-        collect(base / "trials", E2E_TRIALS, seed=0, progress=False)
-        train_bundle_set(base / "trials", root, name=E2E_MODEL, version="v0001",
-                         config=TrainConfig(fill_points=E2E_FILL_POINTS,
-                                            soil_points=E2E_SOIL_POINTS, seed=0))
+    assert (N_TRIALS, FILL_POINTS, SOIL_POINTS) == (E2E_TRIALS, E2E_FILL_POINTS, E2E_SOIL_POINTS)
+    with shared_build("service-bundle") as base:
+        source = build_bundle_root(base) / NAME / VERSION
+    with shared_build("e2e-bundle") as base:
+        root = base / "models"
+        target = root / E2E_MODEL / VERSION
+        if not target.is_dir():
+            part = target.with_name(f".{VERSION}.part")
+            shutil.rmtree(part, ignore_errors=True)
+            shutil.copytree(source, part)
+            manifest = json.loads((part / "manifest.json").read_text())
+            assert manifest["name"] == NAME
+            manifest["name"] = E2E_MODEL
+            (part / "manifest.json").write_text(json.dumps(seal_manifest(manifest)))
+            part.rename(target)
     return root
 
 

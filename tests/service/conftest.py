@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 import pytest
@@ -14,11 +15,15 @@ from bucketfill.models.bundleset import ControllerBundle
 from bucketfill.service.app import create_app
 from bucketfill.service.settings import ServiceSettings
 
+SharedBuild = Callable[[str], AbstractContextManager[Path]]
+
 
 @pytest.fixture(scope="session")
-def bundle_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The session's bundle root, NAME/VERSION trained once (do not modify it)."""
-    return build_bundle_root(tmp_path_factory.getbasetemp() / "service-bundle")
+def bundle_root(shared_build: SharedBuild) -> Path:
+    """The session's bundle root, NAME/VERSION trained once for all workers (do not modify
+    it)."""
+    with shared_build("service-bundle") as base:
+        return build_bundle_root(base)
 
 
 @pytest.fixture(scope="session")
@@ -28,10 +33,11 @@ def bundle(bundle_root: Path) -> ControllerBundle:
 
 
 @pytest.fixture(scope="session")
-def seed_bundle_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def seed_bundle_root(shared_build: SharedBuild) -> Path:
     """A bundle root whose NAME/VERSION was trained with ``fill_inputs="seed"`` (the fill model
     reads the soil state and the action only) on the same trials (do not modify it)."""
-    return build_bundle_root(tmp_path_factory.getbasetemp() / "service-bundle", "seed")
+    with shared_build("service-bundle") as base:
+        return build_bundle_root(base, "seed")
 
 
 @pytest.fixture(scope="session")
