@@ -134,14 +134,16 @@ def predict_timing(model: SparseVHGPR, x: np.ndarray, threads: int, reps: int
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     times: dict[str, list[float]] = {k: [] for k in paths}
+    cpu: dict[str, list[float]] = {k: [] for k in paths}
     try:
         for fn in paths.values():
             fn(x[:100])
         for _ in range(reps):
             for name, fn in paths.items():
-                t = time.perf_counter()
+                c, t = time.process_time(), time.perf_counter()
                 fn(x)
                 times[name].append(time.perf_counter() - t)
+                cpu[name].append(time.process_time() - c)
         fused, ref, gpt = (paths[k](x) for k in ("fused", "per_function", "gpytorch"))
     finally:
         torch.set_num_threads(before)
@@ -149,6 +151,9 @@ def predict_timing(model: SparseVHGPR, x: np.ndarray, threads: int, reps: int
     for name, ts in times.items():
         out[f"{name}_min_s"] = float(min(ts))
         out[f"{name}_median_s"] = float(np.median(ts))
+        # the CPU seconds of all the process's threads: what the call cost where it ran,
+        # whatever else had the cores meanwhile (at one thread, a quiet core's wall time)
+        out[f"{name}_cpu_min_s"] = float(min(cpu[name]))
     out["speedup_vs_per_function"] = out["per_function_min_s"] / out["fused_min_s"]
     out["speedup_vs_gpytorch"] = out["gpytorch_min_s"] / out["fused_min_s"]
     out["fused_over_products"] = out["fused_min_s"] / out["products_only_min_s"]
@@ -261,8 +266,10 @@ def run_synthetic(sizes: list[int], inducing: int, exact_max: int,
                           f"alone {1e3 * pt['products_only_min_s']:.1f} ms (fused "
                           f"{pt['fused_over_products']:.2f}x that); fused − per-function: mean "
                           f"{pt['mean_max_abs_diff']:.1e}, variance {pt['var_max_rel_diff']:.1e}"
-                          f" relative (GPyTorch's {pt['gpytorch_var_max_rel_diff']:.1e})",
-                          flush=True)
+                          f" relative (GPyTorch's {pt['gpytorch_var_max_rel_diff']:.1e}); CPU "
+                          f"time (min): fused {1e3 * pt['fused_cpu_min_s']:.1f} ms, "
+                          f"per-function {1e3 * pt['per_function_cpu_min_s']:.1f} ms, products "
+                          f"{1e3 * pt['products_only_cpu_min_s']:.1f} ms", flush=True)
     return {"oracle_nlpd": oracle, "d": D, "inducing": inducing, "rows": results}
 
 
@@ -338,10 +345,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         sparse_rows = [r for r in synth["rows"] if r["model"] == "sparse"]
         for th, key in ((1, "predict_1e4_s_1thread"), (2, "predict_1e4_s_2threads")):
             worst = max(r[key] for r in sparse_rows)
+            worst_cpu = max(r[f"predict_timing_{th}"]["fused_cpu_min_s"] for r in sparse_rows)
             print(f"slowest 10⁴ predictions of a sparse model ({th} thread(s), min of "
-                  f"{args.reps}): {1e3 * worst:.1f} ms (goal ≤ "
+                  f"{args.reps}): {1e3 * worst:.1f} ms wall (goal ≤ "
                   f"{1e3 * GOALS['predict_1e4_seconds']:.0f} ms): "
-                  f"{'met' if worst <= GOALS['predict_1e4_seconds'] else 'NOT met'}")
+                  f"{'met' if worst <= GOALS['predict_1e4_seconds'] else 'NOT met'}; "
+                  f"{1e3 * worst_cpu:.1f} ms CPU")
         name = "sparse_predict.json" if args.predict_only else "sparse_scaling.json"
         (args.out / name).write_text(json.dumps(out, indent=2))
         print(f"wrote {args.out / name}" + ("" if args.predict_only else

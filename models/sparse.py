@@ -302,11 +302,9 @@ def _world() -> tuple[int, int]:
 
 class _FastPlan(NamedTuple):
     """What :meth:`SparseVHGPR._latent_normalised` reads (:meth:`SparseVHGPR._build_fast`):
-    ``zaug`` (2, 2d + 1, M), ``cap`` (2, 1, M), ``wa`` (2, M, M + 1), ``prior`` (2, 1), ``m``
-    = M."""
+    ``zaug`` (2, 2d + 1, M), ``wa`` (2, M, M + 1), ``prior`` (2, 1), ``m`` = M."""
 
     zaug: torch.Tensor
-    cap: torch.Tensor
     wa: torch.Tensor
     prior: torch.Tensor
     m: int
@@ -588,11 +586,12 @@ class SparseVHGPR(_GPModel):
         so ``[x², x, 1] @ zaug`` with ``zaug`` (2, 2d + 1, M) gives the exponents of f's and
         g's kernels in one batched product and one ``exp``, whatever the two sets of inducing
         inputs are. ``wa`` (2, M, M + 1) is ``[W | α]`` per function, so one batched product
-        gives both k(x)ᵀα (the mean) and W k(x) (the variance's quadratic form); ``cap``
-        (2, 1, M) the log outputscales the exponents are clamped to (a squared distance that
-        rounds below zero), ``prior`` (2, 1) σ0² + jitter. Each function's kernel block is
-        contiguous: a product on a strided half of one (r, 2M) block took 1.8× as long."""
-        blocks, caps, was, priors = [], [], [], []
+        gives both k(x)ᵀα (the mean) and W k(x) (the variance's quadratic form); ``prior``
+        (2, 1) σ0² + jitter. Each function's kernel block is contiguous: a product on a strided
+        half of one (r, 2M) block took 1.8× as long. The exponents are not clamped at log σ²:
+        where a squared distance rounds below zero the excess is round-off of the expansion's
+        terms (~eps · Σ_k w_k (x_k² + z_jk²)), which moves k by that relative amount only."""
+        blocks, was, priors = [], [], []
         for c in self._cache:
             w = c["ls"].reshape(-1).pow(-2)
             z = c["z"]
@@ -600,12 +599,11 @@ class SparseVHGPR(_GPModel):
             m = z.shape[0]
             blocks.append(torch.cat([(-0.5 * w)[:, None].expand(-1, m), (z * w).T,
                                      (log_os - 0.5 * (z.pow(2) * w).sum(1))[None, :]], dim=0))
-            caps.append(log_os.expand(1, m))
             was.append(torch.cat([c["w"], c["alpha"][:, None]], dim=1))
             priors.append(c["prior_var"].reshape(1))
         self._fast = _FastPlan(zaug=torch.stack(blocks).contiguous(),
-                               cap=torch.stack(caps).contiguous(), wa=torch.stack(was).contiguous(),
-                               prior=torch.stack(priors), m=int(self._cache[0]["z"].shape[0]))
+                               wa=torch.stack(was).contiguous(), prior=torch.stack(priors),
+                               m=int(self._cache[0]["z"].shape[0]))
 
     def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
         """Both latent functions' moments at normalised xn (r, d): one batched product and one
@@ -614,13 +612,18 @@ class SparseVHGPR(_GPModel):
         fast = self._fast
         m = fast.m
         grad = torch.is_grad_enabled() and xn.requires_grad
-        ones = torch.ones(xn.shape[0], 1, dtype=xn.dtype, device=xn.device)
+        r = xn.shape[0]
+        ones = torch.ones(r, 1, dtype=xn.dtype, device=xn.device)
         xaug = torch.cat([xn * xn, xn, ones], dim=1)
-        expo = torch.matmul(xaug, fast.zaug)  # (2, r, M): f's exponents, g's
+        # (2, r, M): f's exponents, g's; one plain product per function (a broadcast batched
+        # product with the (r, 2d + 1) factor took 4x as long)
         if grad:
-            k = torch.exp(torch.minimum(expo, fast.cap))
+            k = torch.exp(torch.stack([xaug @ fast.zaug[0], xaug @ fast.zaug[1]]))
         else:
-            k = torch.minimum(expo, fast.cap, out=expo).exp_()
+            k = torch.empty(2, r, m, dtype=xn.dtype, device=xn.device)
+            torch.mm(xaug, fast.zaug[0], out=k[0])
+            torch.mm(xaug, fast.zaug[1], out=k[1])
+            k.exp_()
         p = torch.bmm(k, fast.wa)  # (2, r, M + 1): W k and kᵀα
         mean = p[:, :, m]
         quad = (p[:, :, :m] * k if grad else p[:, :, :m].mul_(k)).sum(dim=2)
