@@ -18,8 +18,8 @@ numbers are noisy.
 
 Then the two ways of fitting VHGPR side by side in the same run
 (``NumericalSettings.lambda_solver``: ``"lbfgs"``, λ among L-BFGS-B's variables, the earlier
-method and the default; ``"newton"``, λ at its optimum by Newton's method for every value of
-the hyperparameters, opt-in) on: the two soil components of a collected data set (n = 1000,
+method; ``"newton"``, λ at its optimum by Newton's method for every value of the
+hyperparameters, the default) on: the two soil components of a collected data set (n = 1000,
 d = 3, built as ``bucketfill train`` builds them at its defaults: ``--data DIR``, or 400 trials
 collected with seed 0 into a temporary directory), mcycle (the first five 80/20 splits of
 ``bench_mcycle``) and the synthetic heteroscedastic data above (n = 1000, d = 3 and n = 250,

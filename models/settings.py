@@ -36,17 +36,16 @@ class NumericalSettings:
         homoscedastic_maxiter: L-BFGS-B iterations for the homoscedastic GP (also VHGPR's
             initialisation).
         lambda_solver: how VHGPR's fit treats the variational parameters λ. ``"newton"``
-            (opt-in until the decision it changes on the control tests' toy models is
-            understood: with it, the fitted toy models' bounds are higher but
-            ``test_decision_scoops_when_the_soil_state_is_already_ideal`` drags): λ is held
-            at its optimum for every value of the hyperparameters, by Newton's method on
-            METHOD §2's stationarity condition
+            (default): λ is held at its optimum for every value of the hyperparameters, by
+            Newton's method on METHOD §2's stationarity condition
             (:func:`bucketfill.models.likelihood.solve_lambda`), and L-BFGS-B moves the
             hyperparameters alone with the closed-form gradients of F there (the envelope
-            theorem). ``"lbfgs"`` (default): λ are L-BFGS-B variables, a Λ-only stage then a
-            joint stage (the earlier method): λ is badly conditioned (not identified
-            along K_g's null space), so at N = 1000 that took ~450 iterations where the
-            Newton path takes a few dozen, to a bound as high or higher.
+            theorem). ``"lbfgs"``: λ are L-BFGS-B variables, a Λ-only stage then a joint
+            stage (the earlier method). λ is badly conditioned as an L-BFGS-B variable (not
+            identified along K_g's null space): at N = 1000 (soil pc1 of a 400-trial
+            collection) ``"lbfgs"`` took 458 iterations and 361 s to a lower bound, the Newton
+            path 33 hyperparameter iterations and 74 s; soil pc2 734 s on the 1000-iteration
+            cap against 41 s converged, held-out NLPD better on both.
         lambda_tol: a Newton solve of λ during the fit stops when max_i |λ_i − clip(λ_i*)|
             ≤ this, λ* the fixed point ½ − ½ R_ii([A^{-1}]_ii − α_i²). Convergence is
             quadratic; at 1e-3 F is within ~1e-6 nats of its maximum in λ (the error falls
@@ -134,7 +133,7 @@ class NumericalSettings:
     max_jitter: float = 1e-3
     quadrature_nodes: int = 32
     homoscedastic_maxiter: int = 500
-    lambda_solver: str = "lbfgs"
+    lambda_solver: str = "newton"
     lambda_tol: float = 1e-3
     lambda_final_tol: float = 1e-8
     lambda_newton_maxiter: int = 50

@@ -154,12 +154,61 @@ def test_importance_sampled_drag_cost_agrees_with_plain_monte_carlo(models):
         assert abs(opt.cost - mc) <= 4 * math.hypot(opt.stderr, mc_se), (opt, mc, mc_se)
 
 
-def test_decision_scoops_when_the_soil_state_is_already_ideal(models):
-    fill, soil = models
-    dec = decide_transition(fill, soil, np.array([1.0, 0.0]), 0.65, 0.2, DRAG_STEP, BOUNDS)
+@pytest.fixture(scope="module")
+def ideal_state_fill():
+    """A fill model of the same world from 400 scoops, for the decision at the ideal state.
+
+    That decision rests on a small difference: at s0 = 1 the world's fill noise sd is 0.060,
+    one drag step later (s0 ~ 1.125) 0.065, so scooping now is cheaper by 17 % in variance.
+    The module's 160-point fill model, fitted to convergence, puts more noise variation
+    along u1 and s0 than the world has and decides to drag (option 0.00353 < scoop 0.00426);
+    its old under-converged fit scooped only because it stopped early (a 6000-iteration fit
+    drags too). Measured on fresh draws of the world, converged fits: 400 points scooped on
+    6 of 6 (the model's drag-over-scoop margin 9-26 %, the world's 17 %).
+    """
+    rng = np.random.default_rng(13)
+    n = 400
+    S = np.column_stack([rng.uniform(0, 1.6, n), rng.normal(0, 0.3, n)])
+    U = rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], size=(n, 3))
+    mean, sd = _fill_truth(S, U)
+    return VHGPR(seed=0).fit(np.hstack([S, U]), mean + sd * rng.normal(size=n))
+
+
+def _true_costs(s, action, y_d, lengths, nodes=40):
+    """The toy world's expected costs at soil state s: scooping now with ``action``, and each
+    drag of ``lengths`` followed by the world's best scoop (its noise variance plus the squared
+    distance from y_d to the fills the action box can reach, over s0' ~ the soil truth)."""
+    mean, sd = _fill_truth(s[None], np.asarray(action)[None])
+    now = float(sd[0] ** 2 + (mean[0] - y_d) ** 2)
+    z, w = np.polynomial.hermite_e.hermegauss(nodes)
+    w = w / w.sum()
+    drags = []
+    for v in lengths:
+        s0 = s[0] + 5.0 * v + (0.02 + 0.1 * v) * z
+        lo = s0 * 0.5 + 1.5 * BOUNDS[0, 0]  # the box's least and largest mean fills
+        hi = s0 * (0.5 + 2.5 * BOUNDS[1, 1]) + 1.5 * BOUNDS[0, 1]
+        gap = np.maximum(lo - y_d, 0.0) + np.maximum(y_d - hi, 0.0)
+        drags.append(float(w @ ((0.02 + 0.04 * s0) ** 2 + gap**2)))
+    return now, np.array(drags)
+
+
+def test_decision_scoops_when_the_soil_state_is_already_ideal(ideal_state_fill, models):
+    _, soil = models
+    s = np.array([1.0, 0.0])
+    dec = decide_transition(ideal_state_fill, soil, s, 0.65, 0.2, DRAG_STEP, BOUNDS)
+    lengths = [o.length for o in dec.drag_options]
+    true_now, true_drag = _true_costs(s, dec.scoop.action, 0.65, lengths)
+    # in the world, the scoop the controller chose beats every drag (0.0036 against >= 0.0042),
+    # so a controller that always drags fails here
+    assert true_now < true_drag.min()
     assert dec.decision == "scoop"
     assert dec.scoop_cost <= min(o.cost for o in dec.drag_options)
     assert abs(dec.scoop.mean - 0.65) < 0.05
+    # the model's costs are the world's to within the fill model's error (measured: the scoop
+    # 0.0032-0.0042 and the first drag 0.0034-0.0052 on six draws of 400 points; the world
+    # 0.0036 and 0.0042); each option's Monte Carlo error is a few 1e-5
+    assert dec.scoop_cost == pytest.approx(true_now, rel=0.3)
+    assert dec.drag_options[0].cost == pytest.approx(true_drag[0], rel=0.3)
 
 
 def test_decision_drags_when_the_bucket_would_be_nearly_empty(models):
@@ -339,10 +388,11 @@ def test_finer_quadrature_moves_the_cost_less_than_its_error_estimate(models):
         assert abs(o5.cost - o9.cost) <= o5.stderr + 1e-12, (o5, o9)
 
 
-def test_quadrature_decides_as_the_method_on_the_clear_cases(models):
+def test_quadrature_decides_as_the_method_on_the_clear_cases(models, ideal_state_fill):
     fill, soil = models
-    ideal = decide_transition(fill, soil, np.array([1.0, 0.0]), 0.65, 0.2, DRAG_STEP, BOUNDS,
-                              settings=QUAD)
+    # the ideal state's decision needs the fill model that resolves it (see ideal_state_fill)
+    ideal = decide_transition(ideal_state_fill, soil, np.array([1.0, 0.0]), 0.65, 0.2,
+                              DRAG_STEP, BOUNDS, settings=QUAD)
     empty = decide_transition(fill, soil, np.array([0.05, 0.0]), 0.65, 0.2, DRAG_STEP, BOUNDS,
                               settings=QUAD)
     assert ideal.decision == "scoop" and empty.decision == "drag"

@@ -23,7 +23,7 @@ from bucketfill.models.likelihood import (
 )
 
 NEWTON = NumericalSettings(lambda_solver="newton")
-"""The Newton path of λ (opt-in; see NumericalSettings.lambda_solver)."""
+"""The Newton path of λ (the default; named so that these tests keep it if the default moves)."""
 
 def _problem(seed: int, n: int = 40, d: int = 2, ls_g: float = 0.8):
     """Covariances k_f, k_g (n, n), a random λ, μ0 and heteroscedastic targets y."""
@@ -246,6 +246,7 @@ def test_lambda_solver_setting_is_checked_and_travels() -> None:
         NumericalSettings(hyper_first_step=0.0)
     s = NumericalSettings(lambda_solver="lbfgs", lambda_tol=1e-7)
     assert NumericalSettings.from_dict(s.to_dict()) == s
+    assert NumericalSettings().lambda_solver == "newton"
 
 
 @pytest.mark.parametrize(("field", "value"), [
