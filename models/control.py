@@ -20,6 +20,7 @@ volume-swept heuristic of :mod:`bucketfill.models.heuristic` all do.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -533,6 +534,11 @@ def _newton_step_np(g: np.ndarray, H: np.ndarray, free: np.ndarray,
     return step * np.minimum(settings.max_step / np.maximum(norm, 1e-300), 1.0)
 
 
+_ALL_STEPS_ROWS = 36
+""":func:`_minimise_dense_np` evaluates all step sizes of the line search at once while the
+problems that take a step times the step sizes are at most this many rows."""
+
+
 def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.ndarray,
                        settings: ControlSettings, should_stop: StopCheck | None) -> _BoxArrays:
     """:func:`_minimise_dense` on numpy arrays, with the same saddle-free Newton steps,
@@ -583,7 +589,27 @@ def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.nd
         gs = np.where(go[:, None], gf, 0.0)
         step = _newton_step_np(gs, Hs, free, settings)
         pending = go.copy()
-        for k, alpha in enumerate(settings.line_search):
+        alphas = np.asarray(settings.line_search, dtype=np.float64)
+        sub = np.nonzero(pending)[0]
+        together = sub.size * alphas.size <= _ALL_STEPS_ROWS
+        if together:
+            # few problems: every step size in one evaluation (its cost is the pass over the
+            # n × n inverses, whatever the rows), then each problem's first that decreases,
+            # as the backtracking below takes it
+            n_a = alphas.size
+            cand = np.clip(zi[sub][:, None, :] + alphas[None, :, None] * step[sub][:, None, :],
+                           0.0, 1.0).reshape(-1, p)
+            fc, gc, Hc, ac, sc = derivs(cand, np.repeat(idx[sub], n_a))
+            fc = np.where(np.isfinite(fc), fc, math.inf).reshape(-1, n_a)
+            ok = fc < fi[sub][:, None] - settings.ftol
+            hit = ok.any(axis=1)
+            pick = np.arange(sub.size)[hit] * n_a + ok[hit].argmax(axis=1)
+            at = idx[sub[hit]]
+            z[at], f[at], g[at], H[at], aux[at], state[at] = (
+                cand[pick], fc.reshape(-1)[pick], gc[pick], Hc[pick], ac[pick], sc[pick])
+            exact[at] = False  # an accepted point's Hessian lacks the curvature terms
+            pending[sub[hit]] = False
+        for k, alpha in enumerate(() if together else alphas):
             if k:
                 _check_stop(should_stop)
             sub = np.nonzero(pending)[0]
@@ -812,6 +838,7 @@ def soil_predictive(
     return torch.stack(means, dim=-1), torch.stack(vars_, dim=-1)
 
 
+@functools.lru_cache(maxsize=8)
 def _quadrature_rule(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gauss–Hermite nodes ``t`` (n,) for a standard normal, their log weights, and the log
     weights of the rule embedded in the inner three nodes (exact to degree 2 on the same
@@ -828,6 +855,12 @@ def _quadrature_rule(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return (torch.as_tensor(t), torch.as_tensor(np.log(w)), torch.as_tensor(np.log(w3)))
 
 
+@functools.lru_cache(maxsize=8)
+def _product_grid(n: int, n_s: int) -> torch.Tensor:
+    """The indices (n^{n_s}, n_s) of the product rule's nodes (cached: read only)."""
+    return torch.cartesian_prod(*([torch.arange(n)] * n_s)).reshape(-1, n_s)
+
+
 def _quadrature_nodes(
     soil_models: Sequence[SoilModel], lats: Sequence[Any], mean: torch.Tensor,
     var: torch.Tensor, n: int,
@@ -837,7 +870,7 @@ def _quadrature_nodes(
     ratio ``P(s*|ξ) / N(s*; mean, var)`` (the soil models' predictive is not exactly Gaussian)."""
     n_v, n_s = mean.shape
     t, lw, lw3 = _quadrature_rule(n)
-    grid = torch.cartesian_prod(*([torch.arange(n)] * n_s)).reshape(-1, n_s)  # (m, n_s)
+    grid = _product_grid(n, n_s)  # (m, n_s)
     eps = t[grid]
     m = eps.shape[0]
     sd = var.sqrt()

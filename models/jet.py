@@ -290,6 +290,11 @@ class FusedJetPlan:
         self.y_mean = float(y_mean)
         self.mu_const = float(mu0) + 2.0 * math.log(y_std)
         self.p = self.cols.size
+        # per channel (each term's mean, then its variance): the derivative factors
+        self.g1 = np.stack([t.g1 for t in self.terms for _ in range(2)])  # (2 n_t, p)
+        self.g2 = np.stack([t.g2 for t in self.terms for _ in range(2)])
+        self.diag_d2 = np.stack([t.diag_d2 for t in self.terms for _ in range(2)])
+        self.prior = np.array([t.prior for t in self.terms])
 
     def bind(self, X: np.ndarray) -> BoundFusedJet:
         """Bind raw inputs X (b, d) whose columns outside ``cols`` stay fixed."""
@@ -313,10 +318,12 @@ class BoundFusedJet:
             z = (xn[:, None, t.fixed] - t.X[None, :, t.fixed]) / t.ls[t.fixed]
             self._log_c.append(t.log_os - 0.5 * (z * z).sum(-1) - t.half_v2[None, :])
         self.b = X.shape[0]
-        p = plan.p
-        # a state row: per term its kernel row k (n), then y (p) and Σ(q∘k), Σ(q∘k)V (1 + p)
+        p, n_t = plan.p, len(plan.terms)
+        # a state row: y (p), each term's kernel row k (n), then per term Σ(q∘k) and Σ(q∘k)V
         self._widths = [t.X.shape[0] for t in plan.terms]
-        self.state_width = sum(self._widths) + p + len(plan.terms) * (1 + p)
+        self._s0q = p + sum(self._widths)
+        self._s1q = self._s0q + n_t
+        self.state_width = self._s1q + n_t * p
 
     def at(self, rows: np.ndarray | None, values: np.ndarray, curvature: bool = True
            ) -> JetArrays:
@@ -336,53 +343,52 @@ class BoundFusedJet:
         plan = self.plan
         y = (values - plan.x_mean[plan.cols]) / plan.x_std[plan.cols]  # (r, p) normalised
         r, p = y.shape
+        n_t = len(plan.terms)
         state = np.empty((r, self.state_width))
         state[:, :p] = y
-        off, soff = p, p + sum(self._widths)
-        parts = []
+        off = p
+        moms = []
         for t, log_c in zip(plan.terms, self._log_c, strict=True):
             n = t.X.shape[0]
             lc = torch.from_numpy(log_c if rows is None else log_c[rows])
             y1 = np.concatenate([y, -0.5 * ((y * y) @ t.inv_l2)[:, None]], axis=1)
             kn = state[:, off:off + n]
-            k = torch.from_numpy(kn)
+            off += n
             # k = exp(log c + y·V/L² − ½|y/L|²) (r, n): one product and one exponential,
             # written into the state
-            torch.addmm(lc, torch.from_numpy(y1), t.VT1, out=k).exp_()
-            off += n
+            k = torch.addmm(lc, torch.from_numpy(y1), t.VT1, out=torch.from_numpy(kn)).exp_()
             qm = k.mm(t.A_wphi).numpy()  # A k (A symmetric) and the mean's moments
-            q = qm[:, :n]
-            mom = np.stack([qm[:, n:], _mm(q * kn, t.phi)], axis=1)  # (r, 2, n_mom)
-            s0, s1 = mom[..., 0], mom[..., 1:1 + p]
-            state[:, soff] = s0[:, 1]
-            state[:, soff + 1:soff + 1 + p] = s1[:, 1]
-            soff += 1 + p
-            S2 = mom[..., 1 + p:].reshape(r, 2, p, p)
-            ys1 = y[:, None, :, None] * s1[:, :, None, :]
-            yy = y[:, :, None] * y[:, None, :]
-            T = yy[:, None] * s0[..., None, None] - ys1 - ys1.swapaxes(-1, -2) + S2
-            grad = -(y[:, None, :] * s0[..., None] - s1) * t.g1  # Σ ω ∂k (raw columns)
-            hess = T * t.g2 - s0[..., None, None] * t.diag_d2  # Σ ω ∇²k
-            var = t.prior - s0[:, 1]
-            var_grad = -2.0 * grad[:, 1]
-            var_hess = -2.0 * hess[:, 1]
-            neg = var <= 0
-            if neg.any():
-                var = np.maximum(var, 0.0)
-                var_grad = np.where(neg[:, None], 0.0, var_grad)
-                var_hess = np.where(neg[:, None, None], 0.0, var_hess)
-            parts.append((s0[:, 0], grad[:, 0], hess[:, 0], var, var_grad, var_hess))
-        a, da, ha, c2, dc2, hc2 = parts[0]
-        if len(parts) == 2:
-            mu, dmu, hmu, s2, ds2, hs2 = parts[1]
-            mu = mu + plan.mu_const
+            moms += [qm[:, n:], _mm(qm[:, :n] * kn, t.phi)]
+        # every term's two weightings (w ∘ k: the mean; (A k) ∘ k: the variance) as channels
+        mom = np.stack(moms, axis=1)  # (r, 2 n_t, 1 + p + p²)
+        s0, s1 = mom[..., 0], mom[..., 1:1 + p]
+        state[:, self._s0q:self._s1q] = s0[:, 1::2]
+        state[:, self._s1q:] = s1[:, 1::2].reshape(r, -1)
+        S2 = mom[..., 1 + p:].reshape(r, 2 * n_t, p, p)
+        ys1 = y[:, None, :, None] * s1[:, :, None, :]
+        yy = y[:, :, None] * y[:, None, :]
+        T = yy[:, None] * s0[..., None, None] - ys1 - ys1.swapaxes(-1, -2) + S2
+        grad = -(y[:, None, :] * s0[..., None] - s1) * plan.g1  # Σ ω ∂k (raw columns)
+        hess = T * plan.g2 - s0[..., None, None] * plan.diag_d2  # Σ ω ∇²k
+        var = plan.prior - s0[:, 1::2]  # (r, n_t)
+        var_grad = -2.0 * grad[:, 1::2]
+        var_hess = -2.0 * hess[:, 1::2]
+        neg = var <= 0
+        if neg.any():
+            var = np.maximum(var, 0.0)
+            var_grad = np.where(neg[..., None], 0.0, var_grad)
+            var_hess = np.where(neg[..., None, None], 0.0, var_hess)
+        if n_t == 2:
+            mu, dmu, hmu = s0[:, 2] + plan.mu_const, grad[:, 2], hess[:, 2]
+            s2, ds2, hs2 = var[:, 1], var_grad[:, 1], var_hess[:, 1]
         else:
             mu = np.full(r, plan.mu_const)
             s2 = np.zeros(r)
             dmu = ds2 = np.zeros((r, p))
             hmu = hs2 = np.zeros((r, p, p))
-        jet = JetArrays(a=a + plan.y_mean, c2=c2, mu=mu, s2=s2, da=da, dc2=dc2, dmu=dmu,
-                        ds2=ds2, ha=ha, hc2=hc2, hmu=hmu, hs2=hs2)
+        jet = JetArrays(a=s0[:, 0] + plan.y_mean, c2=var[:, 0], mu=mu, s2=s2, da=grad[:, 0],
+                        dc2=var_grad[:, 0], dmu=dmu, ds2=ds2, ha=hess[:, 0], hc2=var_hess[:, 0],
+                        hmu=hmu, hs2=hs2)
         return jet, state
 
     def curvature(self, state: np.ndarray, free: np.ndarray | None = None,
@@ -394,29 +400,35 @@ class BoundFusedJet:
         plan = self.plan
         r, p = state.shape[0], plan.p
         y = state[:, :p]
-        yy = y[:, :, None] * y[:, None, :]
-        off, soff = p, p + sum(self._widths)
-        sel = None if free is None or free.all() else np.nonzero(free.reshape(-1))[0]
+        off = p
+        sel, unsel = None, None
+        if free is not None and not free.all():
+            flat_free = free.reshape(-1)
+            sel, unsel = np.nonzero(flat_free)[0], np.nonzero(~flat_free)[0]
         out = []
-        for t, wanted in zip(plan.terms, terms, strict=False):
+        for i, (t, wanted) in enumerate(zip(plan.terms, terms, strict=False)):
             n = t.X.shape[0]
             kn = state[:, off:off + n]
             off += n
-            s0q, s1q = state[:, soff], state[:, soff + 1:soff + 1 + p]
-            soff += 1 + p
             if not wanted or r == 0:
                 out.append(np.zeros((r, p, p)))
                 continue
-            kv = (kn[:, None, :] * t.VT[None, :, :]).reshape(r * p, n)  # k ∘ V_d
-            if sel is None:
-                akv = _mm(kv, t.A)
+            s0q = state[:, self._s0q + i]
+            s1q = state[:, self._s1q + i * p:self._s1q + (i + 1) * p]
+            kv = torch.from_numpy(kn[:, None, :] * t.VT[None, :, :])  # (r, p, n): k ∘ V_d
+            if sel is None or unsel is None:
+                akv = kv.reshape(r * p, n).mm(t.A).reshape(r, p, n)
             else:
-                kv[np.setdiff1d(np.arange(r * p), sel)] = 0.0
-                akv = np.zeros_like(kv)
-                akv[sel] = _mm(kv[sel], t.A)
-            G = np.matmul(kv.reshape(r, p, n), akv.reshape(r, p, n).swapaxes(1, 2))
+                flat = kv.reshape(r * p, n)
+                chosen = torch.from_numpy(sel)
+                flat[torch.from_numpy(unsel)] = 0.0
+                akv_flat = torch.zeros_like(flat)
+                akv_flat[chosen] = flat[chosen].mm(t.A)
+                akv = akv_flat.reshape(r, p, n)
+            G = torch.bmm(kv, akv.transpose(1, 2)).numpy()
             ys1 = y[:, :, None] * s1q[:, None, :]
-            curv = -2.0 * (yy * s0q[:, None, None] - ys1 - ys1.swapaxes(1, 2) + G) * t.g2
+            curv = (y[:, :, None] * y[:, None, :]) * s0q[:, None, None] - ys1 - ys1.swapaxes(1, 2)
+            curv = -2.0 * (curv + G) * t.g2
             if free is not None:
                 curv = curv * (free[:, :, None] & free[:, None, :])
             neg = t.prior - s0q <= 0
