@@ -249,7 +249,9 @@ bootstrap_base() {
     say "base: bootstrapping Debian bookworm with mmdebstrap (recipe $digest)"
     local include
     include=$(sed -n 's/^include: //p' <<<"$recipe")
-    mmdebstrap --quiet --variant=minbase --include="$include" bookworm "$tarball.part"
+    # --format=tar: the name's .part suffix would make mmdebstrap's automatic choice a directory
+    mmdebstrap --quiet --format=tar --variant=minbase --include="$include" bookworm \
+      "$tarball.part"
     mv "$tarball.part" "$tarball"
     # older recipes' tarballs are of no further use
     find "$cache" -maxdepth 1 -name 'base-rootfs-*.tar' ! -name "base-rootfs-$digest.tar" \
