@@ -521,11 +521,11 @@ def solve_lambda(
     log R_ii moves by more than ``lambda_step_reach`` to first order and no λ_i falls below
     ``lambda_step_floor`` of its value, projected onto ``lambda_bounds``, and keeps it when
     F rises by at least ``lambda_sufficient_rise`` of the rise its gradient predicts;
-    otherwise ν grows (× ``lambda_damping_factor``, from 1) and the step is tried again (at
-    most ``lambda_damping_tries`` times), so far from the optimum the steps turn into damped
-    fixed-point sweeps; after a kept step ν returns to 0 if the step cut the residual to
-    ``lambda_contraction`` or less or ν is below ``lambda_damping_reset``, else falls by the
-    factor. Stops when max_i |λ_i − clip(½ + a_i)| ≤ ``tol`` (default
+    otherwise ν grows (× ``lambda_damping_factor``, from ``lambda_damping_start``) and the
+    step is tried again (at most ``lambda_damping_tries`` times), so far from the optimum the
+    steps turn into damped fixed-point sweeps; after a kept step ν returns to 0 if the step cut
+    the residual to ``lambda_contraction`` or less or ν is below ``lambda_damping_reset``, else
+    falls by the factor. Stops when max_i |λ_i − clip(½ + a_i)| ≤ ``tol`` (default
     ``settings.lambda_tol``; ``"converged"``); when F no longer changes beyond round-off
     (``lambda_flat_rtol`` of |F| + N) and a step does not cut that residual so far
     (``"flat"``: λ is stationary to round-off); when no step raises F (``"stalled"``); or
@@ -598,7 +598,7 @@ def solve_lambda(
                         break
                     if rise <= flat:
                         break
-                shift = max(grow * shift, 1.0)
+                shift = max(grow * shift, settings.lambda_damping_start)
             if accepted is None:
                 status = "stalled"
                 break

@@ -65,8 +65,11 @@ class NumericalSettings:
             rise its gradient predicts (Armijo's condition).
         lambda_damping_tries: Levenberg–Marquardt shifts tried per step before the solve
             stops as ``"stalled"``.
-        lambda_damping_factor: the shift ν grows by this factor (from 1) after a rejected
-            step and falls by it after a kept one that did not contract the residual.
+        lambda_damping_start: the shift ν of the first damped try after a rejected Newton
+            step (ν = 0).
+        lambda_damping_factor: the shift ν grows by this factor (from
+            ``lambda_damping_start``) after a rejected step and falls by it after a kept one
+            that did not contract the residual.
         lambda_damping_reset: a shift below this returns to 0 (Newton's step) after a kept
             step.
         lambda_contraction: a kept step that cuts the residual to this fraction or less
@@ -141,6 +144,7 @@ class NumericalSettings:
     lambda_step_floor: float = 0.25
     lambda_sufficient_rise: float = 1e-4
     lambda_damping_tries: int = 25
+    lambda_damping_start: float = 1.0
     lambda_damping_factor: float = 4.0
     lambda_damping_reset: float = 4e-3
     lambda_contraction: float = 0.5
@@ -178,7 +182,8 @@ class NumericalSettings:
                              f"{self.lambda_solver!r}", field="lambda_solver")
         positive = ("jitter", "max_jitter", "ftol", "gtol", "plateau_tol", "restart_log_spread",
                     "lambda_tol", "lambda_final_tol", "hyper_first_step", "hyper_plateau_tol",
-                    "lambda_step_reach", "lambda_damping_reset", "lambda_flat_rtol",
+                    "lambda_step_reach", "lambda_damping_start", "lambda_damping_reset",
+                    "lambda_flat_rtol",
                     "lambda_gmres_rtol_min",
                     "min_variance",
                     "log_noise_clip", "noise_init_min_outputscale",

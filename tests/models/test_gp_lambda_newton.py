@@ -253,7 +253,7 @@ def test_lambda_solver_setting_is_checked_and_travels() -> None:
     ("lambda_step_reach", 0.0), ("lambda_step_reach", math.inf),
     ("lambda_step_floor", 0.0), ("lambda_step_floor", 1.0),
     ("lambda_sufficient_rise", 1.0), ("lambda_contraction", -0.5),
-    ("lambda_damping_tries", 0), ("lambda_damping_factor", 1.0),
+    ("lambda_damping_tries", 0), ("lambda_damping_factor", 1.0), ("lambda_damping_start", 0.0),
     ("lambda_damping_reset", 0.0), ("lambda_flat_rtol", math.nan),
     ("lambda_gmres_rtol", 1.5), ("lambda_gmres_rtol_min", 0.1),
     ("lambda_gmres_maxiter", 0),
