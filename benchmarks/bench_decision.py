@@ -11,13 +11,17 @@ decided by every path in ``PATHS`` and compared with the reference path:
 - the cost of each drag option against the reference's, in units of the reference's standard
   error; the cost of scooping now (deterministic: relative difference);
 - time: the full-stroke decision (remaining stroke 0.36 m, default samples) at a recorded state,
-  interleaved, median and p99, and the ratio to the reference in the same run.
+  interleaved, median and p99 of the wall time, the median of the thread's CPU time (less
+  inflated than the wall time where other jobs share the cores), and the ratio of each to the
+  reference in the same run; the load average before and after.
 
 The reference is the method's estimator as shipped before the fast path (importance sampling,
 k = 64 per option, forward-difference Hessians, samples warm-started at their option's optimum);
-the fast path adds closed-form derivatives (``hessian="analytic"``), first-order predicted warm
-starts (``warm_start="predicted"``) and the Gauss–Hermite quadrature of the look-ahead
-(``sampler="quadrature"``). Torch runs on ``--threads`` threads.
+the fast path adds closed-form derivatives (``hessian="analytic"``: the fill model's fused jet
+and the numpy Newton loop, the noise variance's curvature term reused while below
+``curvature_reuse_rtol``), first-order predicted warm starts (``warm_start="predicted"``) and
+the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``). Torch runs on
+``--threads`` threads.
 
 Usage: ``python benchmarks/bench_decision.py [--bundle DIR] [--episodes N] [--threads T]``;
 without ``--bundle`` a bundle set is trained at ``bucketfill train``'s defaults from 400
@@ -30,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -57,6 +62,7 @@ PATHS: dict[str, ControlSettings] = {
                                                        warm_start="predicted"),
 }
 FAST = "quadrature, analytic, predicted"
+DEFAULT = "importance, analytic, predicted"
 REFERENCE = "reference (importance, fd)"
 
 
@@ -161,19 +167,26 @@ def agreement(bundle: ControllerBundle, requests: list[Request]) -> dict[str, An
 
 
 def timing(bundle: ControllerBundle, r: Request, repeats: int) -> dict[str, dict[str, float]]:
-    """Full-stroke decision times per path at the recorded request ``r``, interleaved."""
+    """Full-stroke decision times per path at the recorded request ``r``, interleaved: wall
+    time and the thread's CPU time."""
     times: dict[str, list[float]] = {name: [] for name in PATHS}
+    cpu: dict[str, list[float]] = {name: [] for name in PATHS}
     for st in PATHS.values():  # warm-up (the jet's cached inverses are built here)
         _decide(bundle, st, r, FULL_STROKE)
     for _ in range(repeats):
         for name, st in PATHS.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             _decide(bundle, st, r, FULL_STROKE)
+            cpu[name].append(time.thread_time() - c)
             times[name].append(time.perf_counter() - t)
     ref = statistics.median(times[REFERENCE])
+    ref_cpu = statistics.median(cpu[REFERENCE])
     return {name: {"median_ms": 1e3 * statistics.median(ts),
                    "p99_ms": 1e3 * float(np.percentile(ts, 99)),
-                   "speedup": ref / statistics.median(ts)} for name, ts in times.items()}
+                   "cpu_median_ms": 1e3 * statistics.median(cpu[name]),
+                   "speedup": ref / statistics.median(ts),
+                   "cpu_speedup": ref_cpu / statistics.median(cpu[name])}
+            for name, ts in times.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -186,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
+    load_before = os.getloadavg()
     path = a.bundle or default_bundle()
     bundle = ControllerBundle.load(path)
     print(f"bench_decision: bundle {path} (fill n={len(bundle.fill_model.train_y)}, soil "
@@ -199,8 +213,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(_decide(bundle, PATHS[REFERENCE], first_drag, FULL_STROKE).drag_options)} "
           f"options, default samples), interleaved, {a.repeats} each:")
     for name, row in t.items():
-        print(f"    {name:<28} median {row['median_ms']:7.1f} ms  p99 {row['p99_ms']:7.1f} ms  "
-              f"{row['speedup']:5.1f}x")
+        print(f"    {name:<32} median {row['median_ms']:7.1f} ms  p99 {row['p99_ms']:7.1f} ms  "
+              f"{row['speedup']:5.1f}x;  CPU median {row['cpu_median_ms']:7.1f} ms  "
+              f"{row['cpu_speedup']:5.1f}x")
     agree = agreement(bundle, requests)
     for name, row in agree.items():
         zs = row["option_cost_diff_se"]
@@ -209,12 +224,17 @@ def main(argv: list[str] | None = None) -> int:
               f"|option cost − reference| median {zs['median']:.2f} / p95 {zs['p95']:.2f} / "
               f"max {zs['max']:.2f} SE over {zs['n']} options; scoop-now cost rel. diff max "
               f"{row['scoop_cost_rel_diff_max']:.1e}")
-    fast = t[FAST]
-    print(f"  goal in process >= 8x the reference: {fast['speedup']:.1f}x "
-          f"({'met' if fast['speedup'] >= 8 else 'NOT met'})")
+    for name in (DEFAULT, FAST):
+        row = t[name]
+        print(f"  goal in process >= 8x the reference, {name}: {row['speedup']:.1f}x wall, "
+              f"{row['cpu_speedup']:.1f}x CPU ({'met' if row['speedup'] >= 8 else 'NOT met'})")
+    load_after = os.getloadavg()
+    print(f"  load average (1, 5, 15 min) before {load_before}, after {load_after}")
     if a.json:
         a.json.write_text(json.dumps({"bundle": str(path), "threads": a.threads,
-                                      "timing": t, "agreement": agree}, indent=2))
+                                      "timing": t, "agreement": agree,
+                                      "load_before": load_before, "load_after": load_after},
+                                     indent=2))
     return 0
 
 

@@ -7,11 +7,12 @@ field) and target fill 0.65, on a bundle set trained by ``bucketfill train`` at 
 collect``). The soil states cycle through ``STATES`` rows of the fill model's training data
 (with their arm state), the same ones in process and over HTTP.
 
-For every decision path the service can be set to (``BUCKETFILL_DECISION_SAMPLER`` and
-``BUCKETFILL_DECISION_HESSIAN``, i.e. ``ControlSettings.sampler`` and ``.hessian``): the path
-the issue timed (importance sampling, forward-difference Hessians: the reference of the
-ratios), then each sampler with the default Hessian (closed form), the benchmark, in the same
-run:
+For every decision path the service can be set to (``BUCKETFILL_DECISION_SAMPLER``,
+``BUCKETFILL_DECISION_HESSIAN`` and ``BUCKETFILL_DECISION_WARM_START``, i.e.
+``ControlSettings.sampler``, ``.hessian`` and ``.warm_start``): the path the issue timed
+(importance sampling, forward-difference Hessians, option warm starts: the reference of the
+ratios), then each sampler and warm start with the default Hessian (closed form), the
+benchmark, in the same run:
 
 - times ``ControllerBundle.decide_transition`` in this process (one torch thread);
 - starts ``bucketfill serve`` (real uvicorn, the way users start it) on a free loopback port
@@ -163,8 +164,9 @@ class DecisionPath:
         return {f"BUCKETFILL_DECISION_{k.upper()}": v for k, v in self.fields}
 
 
-REFERENCE = DecisionPath.of(sampler="importance", hessian="fd")
-"""The path the issue timed: importance sampling, forward-difference Hessians."""
+REFERENCE = DecisionPath.of(sampler="importance", hessian="fd", warm_start="option")
+"""The path the issue timed: importance sampling, forward-difference Hessians, the samples
+started at their option's optimum."""
 
 
 def decision_paths() -> list[DecisionPath]:
@@ -434,16 +436,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-seconds", type=float, default=30.0,
                         help="seconds per row at most (the row then has fewer requests)")
     parser.add_argument("--paths", default=None,
-                        help="decision paths SAMPLER:HESSIAN, comma-separated (default: the "
-                             "reference importance:fd and every sampler with the default "
-                             "Hessian); the first is the reference of the ratios")
+                        help="decision paths SAMPLER:HESSIAN[:WARM_START], comma-separated "
+                             "(default: the reference importance:fd:option and every sampler "
+                             "and warm start with the default Hessian); the first is the "
+                             "reference of the ratios")
     args = parser.parse_args(argv)
 
     import torch
 
     torch.set_num_threads(1)
     model_dir = args.model_dir or default_bundle_root(args.fresh)
-    paths = ([DecisionPath(tuple(zip(("sampler", "hessian"), p.split(":"), strict=True)))
+    paths = ([DecisionPath(tuple(zip(("sampler", "hessian", "warm_start"), p.split(":"),
+                                     strict=False)))
               for p in args.paths.split(",")] if args.paths else decision_paths())
     ref_path = paths[0]
     print(f"cores={os.cpu_count()}, torch threads=1 (in process and in the server), "

@@ -517,8 +517,9 @@ class _BoxArrays:
 
 
 def _newton_step_np(g: np.ndarray, H: np.ndarray, free: np.ndarray,
-                    settings: ControlSettings) -> np.ndarray:
-    """:func:`_newton_step` on numpy arrays."""
+                    settings: ControlSettings) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_newton_step` on numpy arrays; with whether each free block is positive
+    definite (the step then the quadratic model's minimiser, unless capped)."""
     p = g.shape[1]
     eye = np.eye(p)
     Hf = H * (free[:, :, None] * free[:, None, :]) + eye * (1.0 - free)[:, :, None]
@@ -527,12 +528,17 @@ def _newton_step_np(g: np.ndarray, H: np.ndarray, free: np.ndarray,
     except np.linalg.LinAlgError:  # eigh did not converge: gradient steps this time
         evals, evecs = np.ones(Hf.shape[:2]), np.broadcast_to(eye, Hf.shape).copy()
     scale = np.maximum(np.abs(evals).max(axis=1, keepdims=True), 1e-12)
+    pd = evals.min(axis=1) > 0
     evals = np.maximum(np.abs(evals), 1e-6 * scale)
     coef = np.einsum("rji,rj->ri", evecs, g) / evals
     step = -np.einsum("rij,rj->ri", evecs, coef) * free
     norm = np.sqrt((step * step).sum(axis=1, keepdims=True))
-    return step * np.minimum(settings.max_step / np.maximum(norm, 1e-300), 1.0)
+    return step * np.minimum(settings.max_step / np.maximum(norm, 1e-300), 1.0), pd
 
+
+_MODEL_GAIN_FTOL = 0.1
+""":func:`_minimise_dense_np` stops a problem, without evaluating its step, where the quadratic
+model (positive definite) gains less than this fraction of ``ControlSettings.ftol``."""
 
 _ALL_STEPS_ROWS = 36
 """:func:`_minimise_dense_np` evaluates all step sizes of the line search at once while the
@@ -587,12 +593,18 @@ def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.nd
         # problems that stop take a zero step (finite stand-ins keep eigh well defined)
         Hs = np.where(go[:, None, None], Hi, eye)
         gs = np.where(go[:, None], gf, 0.0)
-        step = _newton_step_np(gs, Hs, free, settings)
-        pending = go.copy()
+        step, pd = _newton_step_np(gs, Hs, free, settings)
+        # where the Hessian is positive definite, the quadratic model's decrease along the
+        # step bounds what any of the step sizes can gain to its third-order error: a problem
+        # whose model gains less than a tenth of ftol has converged by the ftol test (no step
+        # size would decrease the cost by more than ftol), and is not evaluated again
+        gain = -((gs * step).sum(axis=1) + 0.5 * np.einsum("ri,rij,rj->r", step, Hs, step))
+        flat = go & pd & (gain < _MODEL_GAIN_FTOL * settings.ftol)
+        pending = go & ~flat
         alphas = np.asarray(settings.line_search, dtype=np.float64)
         sub = np.nonzero(pending)[0]
         together = sub.size * alphas.size <= _ALL_STEPS_ROWS
-        if together:
+        if together and sub.size:
             # few problems: every step size in one evaluation (its cost is the pass over the
             # n × n inverses, whatever the rows), then each problem's first that decreases,
             # as the backtracking below takes it
@@ -610,6 +622,8 @@ def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.nd
             exact[at] = False  # an accepted point's Hessian lacks the curvature terms
             pending[sub[hit]] = False
         for k, alpha in enumerate(() if together else alphas):
+            if not pending.any():
+                break
             if k:
                 _check_stop(should_stop)
             sub = np.nonzero(pending)[0]
@@ -622,9 +636,8 @@ def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.nd
                                                               ac[ok], sc[ok])
             exact[at] = False  # an accepted point's Hessian lacks the curvature terms
             pending[acc] = False
-            if not pending.any():
-                break
-        done[idx] = stop | pending  # converged, failed, or no step size decreased the cost
+        # converged, failed, or no step size decreased (or could decrease) the cost
+        done[idx] = stop | pending | flat
     return _BoxArrays(z=z, f=f, aux=aux, iterations=iters, converged=done & ~failed,
                       failed=failed)
 

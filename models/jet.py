@@ -239,6 +239,10 @@ class _FusedTerm:
         self.V = V
         self.VT = np.ascontiguousarray(V.T)  # (p, n)
         self.half_v2 = 0.5 * (V**2 * inv_l2).sum(1)  # ½ |V_i / L|² (n,)
+        Xf = X[:, self.fixed] / ls[self.fixed]
+        self.XfT = torch.from_numpy(np.ascontiguousarray(Xf.T))  # (d − p, n): X_i / ℓ, fixed
+        # ½ |X_i/ℓ|² over the fixed columns plus ½ |V_i / L|² (n,)
+        self.half_xf2_v2 = 0.5 * (Xf * Xf).sum(1) + self.half_v2
         n = V.shape[0]
         # the moment basis [1, V, V Vᵀ] (n, 1 + p + p²): a row weighting ω gives Σω, ΣωV, ΣωVVᵀ
         phi = np.concatenate([np.ones((n, 1)), V, (V[:, :, None] * V[:, None, :]).reshape(n, -1)],
@@ -315,8 +319,12 @@ class BoundFusedJet:
         xn = (X - plan.x_mean) / plan.x_std
         self._log_c = []
         for t in plan.terms:
-            z = (xn[:, None, t.fixed] - t.X[None, :, t.fixed]) / t.ls[t.fixed]
-            self._log_c.append(t.log_os - 0.5 * (z * z).sum(-1) - t.half_v2[None, :])
+            # −½ Σ_fixed (x − X_i)²/ℓ² = −½|x/ℓ|² + (x/ℓ)·(X_i/ℓ) − ½|X_i/ℓ|², by one product
+            xf = xn[:, t.fixed] / t.ls[t.fixed]
+            log_c = _mm(xf, t.XfT)
+            log_c += (t.log_os - 0.5 * (xf * xf).sum(1))[:, None]
+            log_c -= t.half_xf2_v2[None, :]
+            self._log_c.append(log_c)
         self.b = X.shape[0]
         p, n_t = plan.p, len(plan.terms)
         # a state row: y (p), each term's kernel row k (n), then per term Σ(q∘k) and Σ(q∘k)V
