@@ -8,7 +8,9 @@ prediction bias (mean predicted − realised) and its sd, the share of fills ins
 the RMSE difference B − A with a paired bootstrap 95 % interval (episodes resampled jointly)
 and the bootstrap share of resamples where B's RMSE is not above A's. Fill in percent points.
 
-Run: ``python benchmarks/pool_closed_loop.py RUN1 RUN2 ... [--a vhgpr] [--b sparse-vhgpr]``.
+Run: ``python benchmarks/pool_closed_loop.py RUN1 RUN2 ... [--a vhgpr] [--b sparse-vhgpr]
+[--b-runs OTHER1 OTHER2 ...]``; with ``--b-runs`` B's episodes come from those folders instead
+(runs of B alone on the same seeds, in the same order: e.g. another bundle set of B's kind).
 """
 
 from __future__ import annotations
@@ -76,8 +78,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("runs", nargs="+", type=Path, help="closed-loop report folders")
     ap.add_argument("--a", default="vhgpr", help="the reference controller")
     ap.add_argument("--b", default="sparse-vhgpr", help="the controller compared with it")
+    ap.add_argument("--b-runs", nargs="+", type=Path, default=None,
+                    help="take B's episodes from these report folders (same seeds, same order)")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
-    res = pooled(load_episodes(args.runs), args.a, args.b)
+    eps = load_episodes(args.runs)
+    if args.b_runs is not None:
+        if len(args.b_runs) != len(args.runs):
+            ap.error("--b-runs needs one folder per run")
+        eps = [e for e in eps if e["controller"] != args.b]
+        eps += [e for e in load_episodes(args.b_runs) if e["controller"] == args.b]
+    res = pooled(eps, args.a, args.b)
     for target, row in res.items():
         for c in (args.a, args.b):
             r = row[c]
