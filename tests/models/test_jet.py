@@ -288,3 +288,48 @@ def replace_sampler(settings, sampler):
     from dataclasses import replace
 
     return replace(settings, sampler=sampler)
+
+
+def _quadratic_problem(Q, z_min):
+    """``derivs``/``curvature`` of f(z) = ½ (z − z*)ᵀ Q (z − z*) for the numpy loop, counting
+    the evaluated rows."""
+    calls = {"rows": 0}
+
+    def derivs(z, idx):
+        calls["rows"] += z.shape[0]
+        d = z - z_min[idx]
+        f = 0.5 * np.einsum("ri,ij,rj->r", d, Q, d)
+        r = z.shape[0]
+        return f, d @ Q, np.broadcast_to(Q, (r, 3, 3)).copy(), np.zeros((r, 1)), np.zeros((r, 1))
+
+    def curvature(idx, state, aux, free, H):
+        return np.zeros((idx.size, 3, 3))
+
+    return derivs, curvature, calls
+
+
+def test_numpy_loop_stops_where_no_step_can_pass_the_ftol_test():
+    from bucketfill.models import control
+
+    Q = 1e-2 * np.eye(3)
+    z_min = np.full((2, 3), 0.5)
+    # problem 0: gradient 2e-7 (above gtol) but the model gains 2e-12 (below ftol / 10);
+    # problem 1: a real step to take
+    z0 = z_min + np.array([[2e-5, 0.0, 0.0], [0.2, -0.1, 0.05]])
+    settings = ControlSettings()
+    derivs, curvature, calls = _quadratic_problem(Q, z_min)
+    res = control._minimise_dense_np(derivs, curvature, z0, settings, None)
+    assert res.converged.all() and not res.failed.any()
+    np.testing.assert_array_equal(res.z[0], z0[0])  # not moved, and never evaluated again
+    np.testing.assert_allclose(res.z[1], z_min[1], atol=1e-9)
+    # without the rule, the line search tries each step size on problem 0 and takes none
+    old = control._MODEL_GAIN_FTOL
+    try:
+        control._MODEL_GAIN_FTOL = 0.0
+        derivs0, curvature0, calls0 = _quadratic_problem(Q, z_min)
+        res0 = control._minimise_dense_np(derivs0, curvature0, z0, settings, None)
+    finally:
+        control._MODEL_GAIN_FTOL = old
+    np.testing.assert_array_equal(res0.z, res.z)
+    np.testing.assert_array_equal(res0.iterations, res.iterations)
+    assert calls["rows"] < calls0["rows"]
