@@ -223,6 +223,18 @@ def test_bundle_metrics_carry_every_models_fit_report(bundle):
     assert isinstance(bundle.metrics["warnings"], list)
 
 
+def test_bundle_models_are_fitted_with_lambda_at_its_optimum_by_default(bundle):
+    # NumericalSettings.lambda_solver "newton": every λ solve reached its tolerance and the
+    # kept λ satisfies METHOD §2's fixed point (the last solve's tolerance is 1e-8; the earlier
+    # L-BFGS-B path left residuals of order 1 along K_g's null space)
+    for m in (bundle.metrics["fill"], *bundle.metrics["soil"].values()):
+        fit = m["fit"]
+        assert fit["stages"]["lambda"]["solver"] == "newton"
+        assert fit["lambda_unconverged_solves"] == 0
+        assert fit["lambda_residual_max"] <= 1e-6
+    assert bundle.fill_model.settings.lambda_solver == "newton"
+
+
 def test_drag_pairs_join_every_earlier_step_to_every_later_one_with_the_length_between():
     from bucketfill.core.trials import TrialRecord
     from bucketfill.models.encoder import PCAEncoder
