@@ -213,3 +213,25 @@ def test_the_optimiser_takes_the_analytic_path_and_finds_the_fd_optimum(model, m
             # optima: actions 4.7e-5 apart at costs equal to 1e-6 were seen)
             assert a.cost == pytest.approx(b.cost, rel=1e-6, abs=1e-9)
             np.testing.assert_allclose(a.action, b.action, atol=1e-3 * BOUNDS[:, 1].max())
+
+
+@pytest.mark.parametrize("cols", [[2, 3, 4], [1]])
+def test_fused_jet_of_a_sparse_model_equals_its_bound_jet_and_latent(model, cols) -> None:
+    """The controller's fused evaluation of the same kernel terms (where the model offers it):
+    the jitter of the prior variance comes through the terms' scaling (``_jet_kernels``)."""
+    if not callable(getattr(model, "bind_fused_jet", None)):
+        pytest.skip("no fused jet in this version")
+    X = _test_inputs(model, m=9, seed=6)
+    ref = model.latent_jet(X, cols)
+    lat = model.latent(X.clone())
+    jet = model.bind_fused_jet(X.numpy(), cols).at(None, X[:, cols].numpy())
+    for name in FIELDS:
+        got = getattr(jet, name)
+        np.testing.assert_allclose(got, getattr(lat, name).detach().numpy(), rtol=0,
+                                   atol=_tol(model, name), err_msg=name)
+        # the derivatives: the values' round-off over the shortest lengthscale, once or twice
+        ell = _shortest_lengthscale(model)
+        for prefix, atol in (("d", _tol(model, name) / ell), ("h", _tol(model, name) / ell**2)):
+            want = getattr(ref, prefix + name).numpy()
+            np.testing.assert_allclose(getattr(jet, prefix + name), want, rtol=1e-9, atol=atol,
+                                       err_msg=prefix + name)
