@@ -31,9 +31,9 @@ Prediction costs O(M²) per test point whatever n: the latent moments are
 (L the Cholesky factor of K_zz, q(v) = N(m, S) the whitened posterior) and likewise μ*, σ*² for
 g plus μ0. Everything that does not depend on the test inputs is cached per fitted model
 (α = L^{-T} m, W = L^{-T}(S − I)L^{-1}, the kernels' scaled inducing inputs), so a batch of test
-inputs costs one batched product and one ``exp`` for both kernels and one batched product with
-``[W | α]``, in plain torch (no GPyTorch objects on this path; ``model.gp(x)``, the GPyTorch
-path, gives the same moments up to K_zz's conditioning, tested).
+inputs costs a small product per function and one ``exp`` for both kernels and one batched
+product with ``[W | α]``, in plain torch (no GPyTorch objects on this path; ``model.gp(x)``, the
+GPyTorch path, gives the same moments up to K_zz's conditioning, tested).
 
 Raw units in and out, as :class:`~bucketfill.models.gp.VHGPR`: ``fit``, ``predict``,
 ``log_predictive_density``, ``latent`` (torch, differentiable in X), ``log_density``,
@@ -583,12 +583,13 @@ class SparseVHGPR(_GPModel):
             log σ_i² − ½ Σ_k w_k (x_k − z_jk)²
               = Σ_k (−½ w_k) x_k² + Σ_k (w_k z_jk) x_k + (log σ_i² − ½ Σ_k w_k z_jk²),
 
-        so ``[x², x, 1] @ zaug`` with ``zaug`` (2, 2d + 1, M) gives the exponents of f's and
-        g's kernels in one batched product and one ``exp``, whatever the two sets of inducing
-        inputs are. ``wa`` (2, M, M + 1) is ``[W | α]`` per function, so one batched product
-        gives both k(x)ᵀα (the mean) and W k(x) (the variance's quadratic form); ``prior``
-        (2, 1) σ0² + jitter. Each function's kernel block is contiguous: a product on a strided
-        half of one (r, 2M) block took 1.8× as long. The exponents are not clamped at log σ²:
+        so ``[x², x, 1] @ zaug[i]`` with ``zaug`` (2, 2d + 1, M) gives the exponents of f's
+        and g's kernels, one small product each into one (2, r, M) block and one ``exp``,
+        whatever the two sets of inducing inputs are. ``wa`` (2, M, M + 1) is ``[W | α]`` per
+        function, so one batched product gives both k(x)ᵀα (the mean) and W k(x) (the
+        variance's quadratic form); ``prior`` (2, 1) σ0² + jitter. Each function's kernel
+        block is contiguous: a product on a strided half of one (r, 2M) block took 1.8× as
+        long. The exponents are not clamped at log σ²:
         where a squared distance rounds below zero the excess is round-off of the expansion's
         terms (~eps · Σ_k w_k (x_k² + z_jk²)), which moves k by that relative amount only."""
         blocks, was, priors = [], [], []
@@ -606,9 +607,10 @@ class SparseVHGPR(_GPModel):
                                m=int(self._cache[0]["z"].shape[0]))
 
     def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
-        """Both latent functions' moments at normalised xn (r, d): one batched product and one
-        ``exp`` for both kernels, one batched product with ``[W | α]`` (:meth:`_build_fast`);
-        differentiable in xn (in-place passes only when no gradient is asked for)."""
+        """Both latent functions' moments at normalised xn (r, d): a small product per function
+        and one ``exp`` for both kernels, one batched product with ``[W | α]``
+        (:meth:`_build_fast`); differentiable in xn (in-place passes only when no gradient is
+        asked for)."""
         fast = self._fast
         m = fast.m
         grad = torch.is_grad_enabled() and xn.requires_grad
@@ -626,7 +628,7 @@ class SparseVHGPR(_GPModel):
             k.exp_()
         p = torch.bmm(k, fast.wa)  # (2, r, M + 1): W k and kᵀα
         mean = p[:, :, m]
-        quad = (p[:, :, :m] * k if grad else p[:, :, :m].mul_(k)).sum(dim=2)
+        quad = torch.einsum("fri,fri->fr", p[:, :, :m], k)  # kᵀ W k per row
         var = (fast.prior + quad).clamp_min(0.0)
         return LatentMoments(a=mean[0], c2=var[0], mu=mean[1] + self._mu0, s2=var[1])
 
