@@ -177,7 +177,8 @@ def ideal_state_fill():
 def _true_costs(s, action, y_d, lengths, nodes=40):
     """The toy world's expected costs at soil state s: scooping now with ``action``, and each
     drag of ``lengths`` followed by the world's best scoop (its noise variance plus the squared
-    distance from y_d to the fills the action box can reach, over s0' ~ the soil truth)."""
+    distance from y_d to the fills the action box can reach, over s0' ~ the soil truth of the
+    ``models`` fixture, s0 + 5 v + (0.02 + 0.1 v) N(0, 1))."""
     mean, sd = _fill_truth(s[None], np.asarray(action)[None])
     now = float(sd[0] ** 2 + (mean[0] - y_d) ** 2)
     z, w = np.polynomial.hermite_e.hermegauss(nodes)
@@ -185,7 +186,8 @@ def _true_costs(s, action, y_d, lengths, nodes=40):
     drags = []
     for v in lengths:
         s0 = s[0] + 5.0 * v + (0.02 + 0.1 * v) * z
-        lo = s0 * 0.5 + 1.5 * BOUNDS[0, 0]  # the box's least and largest mean fills
+        # the least and largest mean fills the action box reaches (s0' > 0)
+        lo = s0 * (0.5 + 2.5 * BOUNDS[1, 0]) + 1.5 * BOUNDS[0, 0]
         hi = s0 * (0.5 + 2.5 * BOUNDS[1, 1]) + 1.5 * BOUNDS[0, 1]
         gap = np.maximum(lo - y_d, 0.0) + np.maximum(y_d - hi, 0.0)
         drags.append(float(w @ ((0.02 + 0.04 * s0) ** 2 + gap**2)))
@@ -198,8 +200,8 @@ def test_decision_scoops_when_the_soil_state_is_already_ideal(ideal_state_fill, 
     dec = decide_transition(ideal_state_fill, soil, s, 0.65, 0.2, DRAG_STEP, BOUNDS)
     lengths = [o.length for o in dec.drag_options]
     true_now, true_drag = _true_costs(s, dec.scoop.action, 0.65, lengths)
-    # in the world, the scoop the controller chose beats every drag (0.0036 against >= 0.0042),
-    # so a controller that always drags fails here
+    # in the world, the scoop the controller offers beats every drag (0.0036 against >= 0.0042):
+    # scooping is the right decision, and a controller that always drags fails the next line
     assert true_now < true_drag.min()
     assert dec.decision == "scoop"
     assert dec.scoop_cost <= min(o.cost for o in dec.drag_options)
