@@ -37,6 +37,10 @@ def edge(bundle_root: Path) -> Iterator[tuple[str, int, int]]:
         "BUCKETFILL_MAX_CONNECTIONS": str(MAX_CONNECTIONS),
         "BUCKETFILL_MODEL_CONCURRENCY": "1",
         "BUCKETFILL_MODEL_QUEUE": "0",
+        # the slow decision path keeps the saturating request running while the probes come
+        # (the fast path's largest decision takes a few tenths of a second on this bundle)
+        "BUCKETFILL_DECISION_HESSIAN": "fd",
+        "BUCKETFILL_DECISION_WARM_START": "option",
     }
     with served(bundle_root, env=env) as (url, proc):
         host, port = url.removeprefix("http://").split(":")
