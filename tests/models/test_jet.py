@@ -333,3 +333,24 @@ def test_numpy_loop_stops_where_no_step_can_pass_the_ftol_test():
     np.testing.assert_array_equal(res0.z, res.z)
     np.testing.assert_array_equal(res0.iterations, res.iterations)
     assert calls["rows"] < calls0["rows"]
+
+
+def test_numpy_loop_reports_a_problem_whose_derivatives_overflow_failed():
+    from bucketfill.models import control
+
+    Q = np.eye(3)
+    z_min = np.full((2, 3), 0.3)
+    base, curvature, _ = _quadratic_problem(Q, z_min)
+
+    def derivs(z, idx):
+        f, g, H, aux, state = base(z, idx)
+        wild = idx == 1  # problem 1: its derivatives overflow
+        return (np.where(wild, np.inf, f), np.where(wild[:, None], np.inf, g),
+                np.where(wild[:, None, None], np.inf, H), aux, state)
+
+    res = control._minimise_dense_np(derivs, curvature, np.full((2, 3), 0.8), ControlSettings(),
+                                     None)
+    assert res.failed.tolist() == [False, True]
+    assert res.converged.tolist() == [True, False]
+    np.testing.assert_allclose(res.z[0], 0.3, atol=1e-6)
+    np.testing.assert_array_equal(res.z[1], 0.8)  # stopped where it was
