@@ -693,7 +693,7 @@ def _parse_facts(data: Any, *, named: bool) -> ModelFacts:
         if arr.shape != (3, 2) or not np.all(np.isfinite(arr)) or np.any(arr[:, 0] > arr[:, 1]):
             raise ServiceContractError(f"the service's 'action_bounds' is not [[min, max]] × 3: "
                                        f"{box!r}", field="action_bounds")
-        bounds = tuple((float(lo), float(hi)) for lo, hi in arr)
+        bounds = tuple((float(arr[i, 0]), float(arr[i, 1])) for i in range(3))
     return ModelFacts(name=_text(info, "name"), drag_step=step,
                       depth_map_shape=(int(shape[0]), int(shape[1])),
                       max_samples=_count(info, "limits.max_samples", 1),
