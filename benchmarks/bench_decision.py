@@ -21,7 +21,9 @@ the fast path adds closed-form derivatives (``hessian="analytic"``: the fill mod
 and the numpy Newton loop, the noise variance's curvature term reused while below
 ``curvature_reuse_rtol``), first-order predicted warm starts (``warm_start="predicted"``) and
 the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``). Torch runs on
-``--threads`` threads.
+``--threads`` threads. ``head_starts="predicted"`` (the heads' starts: the current state's
+optimum moved to first order to each option's mean state, plus its nearest training sample or
+not) is compared with the defaults as well as with the reference.
 
 Usage: ``python benchmarks/bench_decision.py [--bundle DIR] [--episodes N] [--threads T]``;
 without ``--bundle`` a bundle set is trained at ``bucketfill train``'s defaults from 400
@@ -60,8 +62,13 @@ PATHS: dict[str, ControlSettings] = {
                                                        warm_start="predicted"),
     "quadrature, analytic, predicted": ControlSettings(sampler="quadrature", hessian="analytic",
                                                        warm_start="predicted"),
+    "defaults, predicted heads": ControlSettings(head_starts="predicted"),
+    "defaults, predicted heads only": ControlSettings(head_starts="predicted",
+                                                      head_training_starts=0),
 }
 FAST = "quadrature, analytic, predicted"
+HEADS = ("defaults, predicted heads", "defaults, predicted heads only")
+"""Compared with the defaults too (the heads' starts should not change the decisions)."""
 DEFAULT = "importance, analytic, predicted"
 REFERENCE = "reference (importance, fd)"
 
@@ -134,12 +141,14 @@ def _decide(bundle: ControllerBundle, settings: ControlSettings, r: Request,
                                     depth=r.depth, dragged=r.dragged)
 
 
-def agreement(bundle: ControllerBundle, requests: list[Request]) -> dict[str, Any]:
-    """Each path against the reference on every recorded request."""
-    ref = [_decide(bundle, PATHS[REFERENCE], r) for r in requests]
+def agreement(bundle: ControllerBundle, requests: list[Request], reference: str = REFERENCE,
+              names: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Each path (of ``names``, default all) against ``reference`` on every recorded
+    request."""
+    ref = [_decide(bundle, PATHS[reference], r) for r in requests]
     out: dict[str, Any] = {}
     for name, settings in PATHS.items():
-        if name == REFERENCE:
+        if name == reference or (names is not None and name not in names):
             continue
         same, margins, z, scoop_rel = 0, [], [], []
         for r, d_ref in zip(requests, ref, strict=True):
@@ -217,14 +226,17 @@ def main(argv: list[str] | None = None) -> int:
               f"{row['speedup']:5.1f}x;  CPU median {row['cpu_median_ms']:7.1f} ms  "
               f"{row['cpu_speedup']:5.1f}x")
     agree = agreement(bundle, requests)
-    for name, row in agree.items():
+    agree_default = agreement(bundle, requests, DEFAULT, HEADS)
+    rows = [(f"{name} vs {REFERENCE}", row) for name, row in agree.items()]
+    rows += [(f"{name} vs {DEFAULT}", row) for name, row in agree_default.items()]
+    for name, row in rows:
         zs = row["option_cost_diff_se"]
         print(f"  {name}: same decision {row['same_decision']}/{row['requests']}; "
               f"disagreements at reference margins {row['disagreement_margins_se']} SE; "
               f"|option cost − reference| median {zs['median']:.2f} / p95 {zs['p95']:.2f} / "
               f"max {zs['max']:.2f} SE over {zs['n']} options; scoop-now cost rel. diff max "
               f"{row['scoop_cost_rel_diff_max']:.1e}")
-    for name in (DEFAULT, FAST):
+    for name in (DEFAULT, FAST, *HEADS):
         row = t[name]
         print(f"  goal in process >= 8x the reference, {name}: {row['speedup']:.1f}x wall, "
               f"{row['cpu_speedup']:.1f}x CPU ({'met' if row['speedup'] >= 8 else 'NOT met'})")
@@ -233,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         a.json.write_text(json.dumps({"bundle": str(path), "threads": a.threads,
                                       "timing": t, "agreement": agree,
+                                      "agreement_with_defaults": agree_default,
                                       "load_before": load_before, "load_after": load_after},
                                      indent=2))
     return 0

@@ -127,6 +127,17 @@ class ControlSettings:
     quadrature_nodes: int = 5
     """Nodes per soil component of the quadrature rule: odd, >= 3 (the inner three carry the
     embedded rule of the error estimate)."""
+    head_starts: Literal["multi", "predicted"] = "multi"
+    """Where :func:`decide_transition` starts the optimisation of each drag option's predicted
+    mean state (its "head"): from ``n_starts`` training samples like the current state, all
+    heads in one batched call ("multi"), or, once the current state's optimum is known, from
+    that optimum moved to first order in the soil and the arm's state (the implicit-function
+    step of ``_predicted_starts`` over every state column) plus ``head_training_starts``
+    training samples ("predicted": fewer problems, each nearer its optimum; models without
+    ``latent_jet`` use "multi")."""
+    head_training_starts: int = 1
+    """Training-sample starts of each option's head beside the predicted one
+    (``head_starts="predicted"``): the nearest in soil state, then as for ``n_starts``."""
 
 
 @dataclass(frozen=True)
@@ -975,6 +986,32 @@ def _predicted_starts(
     return np.maximum(np.minimum(out, hi), lo)
 
 
+def _predicted_heads(
+    fill_model: Any, x_now: np.ndarray, x_opt: np.ndarray, y_d: float, bounds: np.ndarray,
+    settings: ControlSettings, should_stop: StopCheck | None,
+) -> list[ScoopResult]:
+    """The optimal scoop of the current state ``x_now`` (1, d), multi-started from training
+    samples, then of each option's mean state ``x_opt`` (n_v, d) in one batched call, each from
+    the current optimum moved to first order to its state (:func:`_predicted_starts` over
+    every state column: the soil state and the arm's dragged length both change) and from its
+    ``settings.head_training_starts`` training-sample starts (:func:`_starts`)."""
+    if settings.head_training_starts < 0:
+        raise InputError("head_training_starts must be >= 0, got "
+                         f"{settings.head_training_starts}", field="head_training_starts")
+    now = optimise_scoop(fill_model, x_now, y_d, bounds, settings=settings,
+                         should_stop=should_stop)[0]
+    _check_stop(should_stop)
+    d = x_now.shape[1]
+    moved = _predicted_starts(fill_model, x_now, [now], x_opt, x_opt.shape[0], y_d, bounds, d)
+    starts = [moved[:, None, :]]
+    if settings.head_training_starts:
+        starts.append(_starts(fill_model, x_opt, y_d, bounds,
+                              replace(settings, n_starts=settings.head_training_starts)))
+    return [now, *optimise_scoop(fill_model, x_opt, y_d, bounds, settings=settings,
+                                 starts=np.concatenate(starts, axis=1),
+                                 should_stop=should_stop)]
+
+
 def _check_decision_inputs(proprio: Any, k: int | None, n_s: int, settings: ControlSettings
                            ) -> tuple[np.ndarray, int, bool]:
     """The arm's state (1, 0 or 2), the samples per option and whether the look-ahead is the
@@ -1159,8 +1196,14 @@ def decide_transition(
     samples = np.hstack([samples, np.repeat(p_opt, k, axis=0)]) if n_v else samples
     # u_opt of the current state and of each option's predicted mean state, multi-started;
     # then every sample warm-started from its option's optimum (one start each)
-    heads = optimise_scoop(fill_model, np.vstack([x_now, x_opt]) if n_v else x_now,
-                           y_d, bounds, settings=settings, should_stop=should_stop)
+    if n_v and settings.head_starts == "predicted" and callable(getattr(fill_model,
+                                                                         "latent_jet", None)):
+        heads = _predicted_heads(fill_model, x_now, x_opt, y_d, bounds, settings, should_stop)
+    elif settings.head_starts in ("multi", "predicted"):
+        heads = optimise_scoop(fill_model, np.vstack([x_now, x_opt]) if n_v else x_now,
+                               y_d, bounds, settings=settings, should_stop=should_stop)
+    else:
+        raise InputError(f"unknown head_starts {settings.head_starts!r}", field="head_starts")
     now = heads[0]
     options: list[DragOption] = []
     if n_v:
