@@ -128,7 +128,8 @@ def test_heteroscedasticity_sets_each_fill_model_beside_the_groups_spread(suite_
     # a homoscedastic model's noise is one constant, so the same in every group
     homo = [v["noise_sd"] for v in fm["models"]["homoscedastic"].values()]
     assert max(homo) == pytest.approx(min(homo), rel=1e-9)
-    for g, bed in fm["beds"].items():
+    assert set(fm["beds"]) == set(res["groups"])
+    for bed in fm["beds"].values():
         assert bed["within_bed_sd"] > 0 and bed["between_bed_sd"] >= 0
     assert "noise per group" in (out / "report.md").read_text()
 
