@@ -1007,9 +1007,27 @@ def _predicted_heads(
     if settings.head_training_starts:
         starts.append(_starts(fill_model, x_opt, y_d, bounds,
                               replace(settings, n_starts=settings.head_training_starts)))
-    return [now, *optimise_scoop(fill_model, x_opt, y_d, bounds, settings=settings,
-                                 starts=np.concatenate(starts, axis=1),
-                                 should_stop=should_stop)]
+    U0 = np.concatenate(starts, axis=1)
+    if not (settings.hessian == "analytic" and callable(getattr(fill_model, "bind_fused_jet",
+                                                                None))):
+        return [now, *optimise_scoop(fill_model, x_opt, y_d, bounds, settings=settings,
+                                     starts=U0, should_stop=should_stop)]
+    # the fused loop's own values: a head's cost, mean and variance are not part of the
+    # decision (its action anchors its option's samples), so no model evaluation is added
+    res, _ = _fused_scoop(fill_model, x_opt, y_d, bounds, settings, U0, should_stop)
+    n_v, m = U0.shape[:2]
+    f = np.where(np.isfinite(res.f), res.f, math.inf).reshape(n_v, m)
+    flat = np.arange(n_v) * m + f.argmin(axis=1)
+    lo, width = bounds[:, 0], bounds[:, 1] - bounds[:, 0]
+    out = [now]
+    for i in flat:
+        c = float(res.f[i])
+        status: Status = ("failed" if not math.isfinite(c) or res.failed[i] else
+                          "converged" if res.converged[i] else "max_iter")
+        out.append(ScoopResult(action=lo + res.z[i] * width, mean=float(res.aux[i, 0]),
+                               var=float(res.aux[i, 1]), cost=c, status=status,
+                               iterations=int(res.iterations[i])))
+    return out
 
 
 def _check_decision_inputs(proprio: Any, k: int | None, n_s: int, settings: ControlSettings
