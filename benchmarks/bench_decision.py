@@ -21,9 +21,10 @@ the fast path adds closed-form derivatives (``hessian="analytic"``: the fill mod
 and the numpy Newton loop, the noise variance's curvature term reused while below
 ``curvature_reuse_rtol``), first-order predicted warm starts (``warm_start="predicted"``) and
 the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``). Torch runs on
-``--threads`` threads. ``head_starts="predicted"`` (the heads' starts: the current state's
-optimum moved to first order to each option's mean state, plus its nearest training sample or
-not) is compared with the defaults as well as with the reference.
+``--threads`` threads. ``head_starts="predicted"`` (each option's head started only from the
+current state's optimum moved to first order to its mean state) and ``head_starts="nearest"``
+(all heads in one call, each option's from its nearest training sample only) are compared with
+the defaults as well as with the reference.
 
 Usage: ``python benchmarks/bench_decision.py [--bundle DIR] [--episodes N] [--threads T]``;
 without ``--bundle`` a bundle set is trained at ``bucketfill train``'s defaults from 400
@@ -62,12 +63,12 @@ PATHS: dict[str, ControlSettings] = {
                                                        warm_start="predicted"),
     "quadrature, analytic, predicted": ControlSettings(sampler="quadrature", hessian="analytic",
                                                        warm_start="predicted"),
-    "defaults, predicted heads": ControlSettings(head_starts="predicted"),
-    "defaults, predicted heads only": ControlSettings(head_starts="predicted",
-                                                      head_training_starts=0),
+    "defaults, predicted heads": ControlSettings(head_starts="predicted",
+                                                 head_training_starts=0),
+    "defaults, nearest heads": ControlSettings(head_starts="nearest"),
 }
 FAST = "quadrature, analytic, predicted"
-HEADS = ("defaults, predicted heads", "defaults, predicted heads only")
+HEADS = ("defaults, predicted heads", "defaults, nearest heads")
 """Compared with the defaults too (the heads' starts should not change the decisions)."""
 DEFAULT = "importance, analytic, predicted"
 REFERENCE = "reference (importance, fd)"

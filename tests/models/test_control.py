@@ -1,7 +1,6 @@
 """Control (METHOD §3) on fitted models: optimiser, gradients, importance sampling, decision."""
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -456,13 +455,15 @@ def _same_decision(a, b, se_frac):
 
 @pytest.mark.parametrize("s", [[0.3, 0.0], [0.7, 0.2], [1.1, -0.2]])
 @pytest.mark.parametrize("y_d", [0.4, 0.65, 0.95])
-@pytest.mark.parametrize("training_starts", [0, 1])
-def test_predicted_heads_decide_as_the_multi_started_heads(models, s, y_d, training_starts):
+@pytest.mark.parametrize("heads, training_starts", [("predicted", 0), ("predicted", 1),
+                                                     ("nearest", 1)])
+def test_fewer_head_starts_decide_as_the_multi_started_heads(models, s, y_d, heads,
+                                                             training_starts):
     fill, soil = models
     args = (fill, soil, np.array(s), y_d, 6 * DRAG_STEP, DRAG_STEP, BOUNDS)
     multi = decide_transition(*args, k=32)
-    pred = decide_transition(*args, k=32, settings=replace(
-        PRED_HEADS, head_training_starts=training_starts))
+    pred = decide_transition(*args, k=32, settings=ControlSettings(
+        head_starts=heads, head_training_starts=training_starts))
     _same_decision(pred, multi, 0.01)
 
 
@@ -494,8 +495,9 @@ def test_predicted_heads_follow_the_arm_state_as_well():
     for s, dragged in (([0.4, 0.0], 0.0), ([0.9, 0.1], 0.1)):
         args = (fill, soil, np.array(s), 0.65, 5 * DRAG_STEP, DRAG_STEP, BOUNDS)
         multi = decide_transition(*args, k=24, proprio=[0.03, dragged])
-        pred = decide_transition(*args, k=24, proprio=[0.03, dragged], settings=PRED_HEADS)
-        _same_decision(pred, multi, 0.01)
+        for settings in (PRED_HEADS, ControlSettings(head_starts="nearest")):
+            pred = decide_transition(*args, k=24, proprio=[0.03, dragged], settings=settings)
+            _same_decision(pred, multi, 0.01)
 
 
 def _soil_models_for_heads():
@@ -518,24 +520,26 @@ class _StopAt:
         return self.calls >= self.at
 
 
-def test_predicted_heads_can_be_cancelled_in_every_stage(models):
+@pytest.mark.parametrize("settings", [PRED_HEADS, ControlSettings(head_starts="nearest")])
+def test_fewer_head_starts_can_be_cancelled_in_every_stage(models, settings):
     fill, soil = models
     args = (fill, soil, np.array([0.6, 0.1]), 0.65, 4 * DRAG_STEP, DRAG_STEP, BOUNDS)
     count = _StopAt(math.inf)
-    plain = decide_transition(*args, k=16, settings=PRED_HEADS)
-    counted = decide_transition(*args, k=16, settings=PRED_HEADS, should_stop=count)
+    plain = decide_transition(*args, k=16, settings=settings)
+    counted = decide_transition(*args, k=16, settings=settings, should_stop=count)
     assert counted.decision == plain.decision and counted.scoop_cost == plain.scoop_cost
     assert count.calls >= 4
     for at in (1, 2, 3, count.calls // 2, count.calls):
         hook = _StopAt(at)
         with pytest.raises(WorkCancelled):
-            decide_transition(*args, k=16, settings=PRED_HEADS, should_stop=hook)
+            decide_transition(*args, k=16, settings=settings, should_stop=hook)
         assert hook.calls == at
 
 
 @pytest.mark.parametrize("settings, field", [
-    (ControlSettings(head_starts="nearest"), "head_starts"),  # type: ignore[arg-type]
+    (ControlSettings(head_starts="closest"), "head_starts"),  # type: ignore[arg-type]
     (ControlSettings(head_starts="predicted", head_training_starts=-1), "head_training_starts"),
+    (ControlSettings(head_starts="nearest", head_training_starts=0), "head_training_starts"),
 ])
 def test_bad_head_settings_are_refused(models, settings, field):
     fill, soil = models
