@@ -48,7 +48,11 @@ class DemoSettings:
     """The demo's sizes (chosen so that the demo runs in well under 10 minutes on 2 cores).
 
     - ``train_trials``: simulated training trials; ``fill_points`` / ``soil_points``: training
-      points of the fill model and of each soil model (subsampled from the trials).
+      points of the fill model and of each soil model (subsampled from the trials);
+      ``fill_points=None`` (the default) fits the fill model on every training trial's scoop
+      (the trials not held out, 480 of the default 600). Measured at seeds 0 / 1 / 2 against
+      the earlier 400 trials / 250 points (README, "demo"): lower held-out fill error at every
+      seed and lower world-expected RMSE at 0.95, about half a minute more on 2 cores.
     - ``episodes``: closed-loop trials per target and controller.
     - ``targets``: target fill factors (fractions).
     - ``depth``: penetration depth of every closed-loop trial (m), or ``None`` (the default):
@@ -60,8 +64,8 @@ class DemoSettings:
     - ``serve_timeout_s``: how long to wait for the service to become ready.
     """
 
-    train_trials: int = 400
-    fill_points: int = 250
+    train_trials: int = 600
+    fill_points: int | None = None
     soil_points: int = 500
     episodes: int = 10
     targets: tuple[float, ...] = (0.40, 0.65, 0.95)
@@ -73,12 +77,21 @@ class DemoSettings:
     def __post_init__(self) -> None:
         for name in ("train_trials", "fill_points", "soil_points", "episodes"):
             v = getattr(self, name)
+            if name == "fill_points" and v is None:
+                continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InputError(f"{name} must be a positive integer, got {v!r}", field=name)
         if self.train_trials < 4:
             raise InputError("train_trials must be >= 4 (training needs 4 trials)",
                              field="train_trials")
         check_targets(self.targets)
+
+
+    def fill_points_used(self) -> int:
+        """The fill model's training-point cap given to training: ``fill_points``, or with
+        ``None`` the number of trials (each trial has one scoop, so every training trial's
+        scoop is kept)."""
+        return self.train_trials if self.fill_points is None else self.fill_points
 
 
 def free_port() -> int:
@@ -225,7 +238,7 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
     t = time.perf_counter()
     models = workdir / "models"
     bundle = train_bundle_set(data, models, name="bucketfill-demo",
-                              config=TrainConfig(fill_points=s.fill_points,
+                              config=TrainConfig(fill_points=s.fill_points_used(),
                                                  soil_points=s.soil_points, seed=s.seed),
                               log=lambda m: echo(f"[train] {m}"))
     timings["train"] = time.perf_counter() - t
@@ -312,7 +325,9 @@ def _targets(text: str) -> tuple[float, ...]:
 @click.command("demo")
 @click.option("--train-trials", type=int, default=DemoSettings.train_trials, show_default=True,
               help="Simulated training trials.")
-@click.option("--fill-points", type=int, default=DemoSettings.fill_points, show_default=True)
+@click.option("--fill-points", type=int, default=None,
+              help="Training points of the fill model; default: every training trial's scoop "
+              "(the trials not held out, 80 % of --train-trials).")
 @click.option("--soil-points", type=int, default=DemoSettings.soil_points, show_default=True)
 @click.option("--episodes", type=int, default=DemoSettings.episodes, show_default=True,
               help="Closed-loop trials per target and controller.")
@@ -327,9 +342,9 @@ def _targets(text: str) -> tuple[float, ...]:
 @click.option("--workdir", type=click.Path(file_okay=False), default=None,
               help="Keep everything here (default: a temporary folder, removed at the end).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def demo(train_trials: int, fill_points: int, soil_points: int, episodes: int, targets: str,
-         depth: float | None, samples: int | None, seed: int, workdir: str | None,
-         progress: bool) -> None:
+def demo(train_trials: int, fill_points: int | None, soil_points: int, episodes: int,
+         targets: str, depth: float | None, samples: int | None, seed: int,
+         workdir: str | None, progress: bool) -> None:
     """Collect, train, serve and run: achieved fill factors of VHGPR and the heuristic."""
     settings = DemoSettings(train_trials=train_trials, fill_points=fill_points,
                             soil_points=soil_points, episodes=episodes,
