@@ -213,33 +213,10 @@ def scoop_cost_jet(
                                           cols=range(n_x, n_x + U.shape[1])), y_d)
 
 
-def cost_from_jet(jet: Any, y_d: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``C_s``, its gradient and Hessian from a :class:`~bucketfill.models.jet.LatentJet`.
-
-    With ``e = exp(μ + σ²/2)`` and ``t = ∇μ + ½∇σ²``: ``C = c² + e + (a − y_d)²``,
-    ``∇C = ∇c² + e t + 2 (a − y_d) ∇a``, ``∇²C = ∇²c² + e (t tᵀ + ∇²μ + ½∇²σ²) + 2 ∇a ∇aᵀ
-    + 2 (a − y_d) ∇²a`` (without the variances' curvature terms when the jet was computed
-    without them).
-    """
-    e = torch.exp(jet.mu + 0.5 * jet.s2)
-    t = jet.dmu + 0.5 * jet.ds2
-    r = jet.a - y_d
-    cost = jet.c2 + e + r**2
-    grad = jet.dc2 + e[:, None] * t + 2.0 * r[:, None] * jet.da
-    hess = (
-        jet.hc2
-        + e[:, None, None] * (t[:, :, None] * t[:, None, :] + jet.hmu + 0.5 * jet.hs2)
-        + 2.0 * jet.da[:, :, None] * jet.da[:, None, :]
-        + 2.0 * r[:, None, None] * jet.ha
-    )
-    return cost, grad, hess
-
-
-def _cost_from_jet_np(jet: Any, y_d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                     np.ndarray]:
-    """:func:`cost_from_jet` on numpy arrays (:class:`~bucketfill.models.jet.JetArrays`), and
-    ``e = exp(μ + σ²/2)`` (r,), the factor of the noise variance's curvature term."""
-    e = np.exp(jet.mu + 0.5 * jet.s2)
+def _cost_terms(jet: Any, y_d: float, exp: Callable[[Any], Any]) -> tuple[Any, Any, Any, Any]:
+    """``C_s``, its gradient, its Hessian and ``e = exp(μ + σ²/2)`` from a jet of torch tensors
+    or numpy arrays (``exp`` the matching exponential); see :func:`cost_from_jet`."""
+    e = exp(jet.mu + 0.5 * jet.s2)
     t = jet.dmu + 0.5 * jet.ds2
     r = jet.a - y_d
     cost = jet.c2 + e + r**2
@@ -251,6 +228,25 @@ def _cost_from_jet_np(jet: Any, y_d: float) -> tuple[np.ndarray, np.ndarray, np.
         + 2.0 * r[:, None, None] * jet.ha
     )
     return cost, grad, hess, e
+
+
+def cost_from_jet(jet: Any, y_d: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``C_s``, its gradient and Hessian from a :class:`~bucketfill.models.jet.LatentJet`.
+
+    With ``e = exp(μ + σ²/2)`` and ``t = ∇μ + ½∇σ²``: ``C = c² + e + (a − y_d)²``,
+    ``∇C = ∇c² + e t + 2 (a − y_d) ∇a``, ``∇²C = ∇²c² + e (t tᵀ + ∇²μ + ½∇²σ²) + 2 ∇a ∇aᵀ
+    + 2 (a − y_d) ∇²a`` (without the variances' curvature terms when the jet was computed
+    without them).
+    """
+    cost, grad, hess, _ = _cost_terms(jet, y_d, torch.exp)
+    return cost, grad, hess
+
+
+def _cost_from_jet_np(jet: Any, y_d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray]:
+    """:func:`cost_from_jet` on numpy arrays (:class:`~bucketfill.models.jet.JetArrays`), and
+    ``e = exp(μ + σ²/2)`` (r,), the factor of the noise variance's curvature term."""
+    return _cost_terms(jet, y_d, np.exp)
 
 
 # ---------------------------------------------------------------------------------------------
