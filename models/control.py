@@ -574,6 +574,16 @@ def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.nd
     done = np.zeros(b, dtype=bool)
     failed = np.zeros(b, dtype=bool)
     eye = np.eye(p)
+
+    def accept(idx: np.ndarray, pending: np.ndarray, rows: np.ndarray, pick: np.ndarray,
+               *point: np.ndarray) -> None:
+        # the iteration's problems ``rows`` (of ``idx``) move to their candidates ``pick``
+        at = idx[rows]
+        for kept, new in zip((z, f, g, H, aux, state), point, strict=True):
+            kept[at] = new[pick]
+        exact[at] = False  # an accepted point's Hessian lacks the curvature terms
+        pending[rows] = False
+
     for _ in range(settings.max_iter):
         idx = all_idx[~done]
         if idx.size == 0:
@@ -611,6 +621,7 @@ def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.nd
         flat = go & pd & (gain < _MODEL_GAIN_FTOL * settings.ftol)
         pending = go & ~flat
         alphas = np.asarray(settings.line_search, dtype=np.float64)
+
         sub = np.nonzero(pending)[0]
         together = sub.size * alphas.size <= _ALL_STEPS_ROWS
         if together and sub.size:
@@ -625,11 +636,7 @@ def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.nd
             ok = fc < fi[sub][:, None] - settings.ftol
             hit = ok.any(axis=1)
             pick = np.arange(sub.size)[hit] * n_a + ok[hit].argmax(axis=1)
-            at = idx[sub[hit]]
-            z[at], f[at], g[at], H[at], aux[at], state[at] = (
-                cand[pick], fc.reshape(-1)[pick], gc[pick], Hc[pick], ac[pick], sc[pick])
-            exact[at] = False  # an accepted point's Hessian lacks the curvature terms
-            pending[sub[hit]] = False
+            accept(idx, pending, sub[hit], pick, cand, fc.reshape(-1), gc, Hc, ac, sc)
         for k, alpha in enumerate(() if together else alphas):
             if not pending.any():
                 break
@@ -640,11 +647,7 @@ def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.nd
             fc, gc, Hc, ac, sc = derivs(cand, idx[sub])
             fc = np.where(np.isfinite(fc), fc, math.inf)
             ok = fc < fi[sub] - settings.ftol
-            acc, at = sub[ok], idx[sub[ok]]
-            z[at], f[at], g[at], H[at], aux[at], state[at] = (cand[ok], fc[ok], gc[ok], Hc[ok],
-                                                              ac[ok], sc[ok])
-            exact[at] = False  # an accepted point's Hessian lacks the curvature terms
-            pending[acc] = False
+            accept(idx, pending, sub[ok], ok, cand, fc, gc, Hc, ac, sc)
         # converged, failed, or no step size decreased (or could decrease) the cost
         done[idx] = stop | pending | flat
     return _BoxArrays(z=z, f=f, aux=aux, iterations=iters, converged=done & ~failed,
@@ -700,6 +703,11 @@ def _jet_derivatives(
         return cost, grad * width, hess * w2
 
     return derivs
+
+
+def _fused(model: Any, settings: ControlSettings) -> bool:
+    """Whether the analytic path runs on ``model``'s fused jet (``bind_fused_jet``)."""
+    return settings.hessian == "analytic" and callable(getattr(model, "bind_fused_jet", None))
 
 
 def _fused_scoop(
@@ -801,7 +809,7 @@ def optimise_scoop(
         U = lo + z * width
         return scoop_cost(model, S_rep[idx], U, y_d)[0]
 
-    if settings.hessian == "analytic" and callable(getattr(model, "bind_fused_jet", None)):
+    if _fused(model, settings):
         arr = _fused_scoop(model, S, y_d, bounds, settings, U0, should_stop)[0]
         res = BoxResult(z=torch.from_numpy(arr.z), f=torch.from_numpy(arr.f),
                         iterations=torch.from_numpy(arr.iterations),
@@ -824,13 +832,8 @@ def optimise_scoop(
     out: list[ScoopResult] = []
     for i in range(b):
         c = float(cost[i])
-        status: Status
-        if not math.isfinite(c) or (res.failed is not None and bool(res.failed[flat[i]])):
-            status = "failed"
-        elif bool(res.converged[flat[i]]):
-            status = "converged"
-        else:
-            status = "max_iter"
+        status = _status(c, res.failed is not None and bool(res.failed[flat[i]]),
+                         bool(res.converged[flat[i]]))
         out.append(
             ScoopResult(
                 action=U_best[i].numpy().copy(),
@@ -1006,14 +1009,20 @@ def _predicted_heads(
         starts.append(_starts(fill_model, x_opt, y_d, bounds,
                               replace(settings, n_starts=settings.head_training_starts)))
     U0 = np.concatenate(starts, axis=1)
-    if not (settings.hessian == "analytic" and callable(getattr(fill_model, "bind_fused_jet",
-                                                                None))):
+    if not _fused(fill_model, settings):
         return [now, *optimise_scoop(fill_model, x_opt, y_d, bounds, settings=settings,
                                      starts=U0, should_stop=should_stop)]
     # the fused loop's own values: a head's cost, mean and variance are not part of the
     # decision (its action anchors its option's samples), so no model evaluation is added
     res, _ = _fused_scoop(fill_model, x_opt, y_d, bounds, settings, U0, should_stop)
     return [now, *_heads_from_arrays(res, 0, U0.shape[0], U0.shape[1], bounds)]
+
+
+def _status(cost: float, failed: bool, converged: bool) -> Status:
+    """A scoop's status from its cost and its problem's flags."""
+    if not math.isfinite(cost) or failed:
+        return "failed"
+    return "converged" if converged else "max_iter"
 
 
 def _heads_from_arrays(res: _BoxArrays, first: int, n: int, m: int, bounds: np.ndarray
@@ -1027,8 +1036,7 @@ def _heads_from_arrays(res: _BoxArrays, first: int, n: int, m: int, bounds: np.n
     out = []
     for i in flat:
         c = float(res.f[i])
-        status: Status = ("failed" if not math.isfinite(c) or res.failed[i] else
-                          "converged" if res.converged[i] else "max_iter")
+        status = _status(c, bool(res.failed[i]), bool(res.converged[i]))
         out.append(ScoopResult(action=lo + res.z[i] * width, mean=float(res.aux[i, 0]),
                                var=float(res.aux[i, 1]), cost=c, status=status,
                                iterations=int(res.iterations[i])))
@@ -1133,8 +1141,7 @@ def _sample_costs(
     are optimised by :func:`_minimise_dense_np` directly (their costs only, no
     :class:`ScoopResult` per sample)."""
     n_v = x_opt.shape[0]
-    fused = settings.hessian == "analytic" and callable(getattr(fill_model, "bind_fused_jet",
-                                                                None))
+    fused = _fused(fill_model, settings)
     predicted = settings.warm_start == "predicted" and callable(getattr(fill_model, "latent_jet",
                                                                         None))
     jet = _option_jet(fill_model, x_opt, heads, n_s)[0] if fused or predicted else None
@@ -1250,8 +1257,7 @@ def decide_transition(
     if n_v and settings.head_starts == "predicted" and callable(getattr(fill_model,
                                                                          "latent_jet", None)):
         heads = _predicted_heads(fill_model, x_now, x_opt, y_d, bounds, settings, should_stop)
-    elif n_v and settings.head_starts == "nearest" and settings.hessian == "analytic" and \
-            callable(getattr(fill_model, "bind_fused_jet", None)):
+    elif n_v and settings.head_starts == "nearest" and _fused(fill_model, settings):
         heads = _nearest_heads(fill_model, x_now, x_opt, y_d, bounds, settings, should_stop)
     elif settings.head_starts in ("multi", "predicted", "nearest"):
         heads = optimise_scoop(fill_model, np.vstack([x_now, x_opt]) if n_v else x_now,
