@@ -495,15 +495,20 @@ class _GPModel:
         values of ``cols``."""
         self._require_fitted()
         x = _check_tensor(X, "X", self.n_inputs, 2)
-        idx = [int(c) for c in cols]
-        if not idx or len(set(idx)) != len(idx) or min(idx) < 0 or max(idx) >= self.n_inputs:
-            raise InputError(f"cols must be distinct input columns in [0, {self.n_inputs}), "
-                             f"got {list(cols)!r}", field="cols")
+        idx = self._jet_cols(cols)
         ci = torch.as_tensor(idx)
         with torch.no_grad():
             kernels, mu0 = self._jet_kernels()
             xn = (x.detach() - self._x_mean_t) / self._x_std_t
             return BoundLatentJet(self, BoundSEJets(kernels, xn, ci), mu0)
+
+    def _jet_cols(self, cols: Sequence[int]) -> list[int]:
+        """The differentiated columns of a jet, checked: distinct input columns."""
+        idx = [int(c) for c in cols]
+        if not idx or len(set(idx)) != len(idx) or min(idx) < 0 or max(idx) >= self.n_inputs:
+            raise InputError(f"cols must be distinct input columns in [0, {self.n_inputs}), "
+                             f"got {list(cols)!r}", field="cols")
+        return idx
 
     def _jet_kernels(self) -> tuple[list[JetKernel], float | torch.Tensor]:
         """f's kernel term, then g's (absent when g is a constant), and the constant added to
@@ -522,10 +527,7 @@ class _GPModel:
         if x.ndim != 2 or x.shape[1] != self.n_inputs or not np.all(np.isfinite(x)):
             raise InputError(f"X must be a finite (m, {self.n_inputs}) array, got shape "
                              f"{x.shape}", field="X")
-        idx = tuple(int(c) for c in cols)
-        if not idx or len(set(idx)) != len(idx) or min(idx) < 0 or max(idx) >= self.n_inputs:
-            raise InputError(f"cols must be distinct input columns in [0, {self.n_inputs}), "
-                             f"got {list(cols)!r}", field="cols")
+        idx = tuple(self._jet_cols(cols))
         with torch.no_grad():
             kernels, mu0 = self._jet_kernels()
         # the kernel tensors identify the fit: a refit or reload makes new ones
