@@ -173,6 +173,11 @@ def test_fused_jet_equals_the_bound_jet(model, cols):
                 continue
             want = want.numpy()
             scale = float(np.abs(want).max()) + 1e-12
+            if "c2" in name or "s2" in name:
+                # a variance is its prior minus a quadratic form that nearly cancels it: its
+                # round-off is relative to the prior, not to the small difference (a subset of
+                # the rows, blocked differently, reached 1.4e-10 of c2 itself)
+                scale += float(bound.plan.prior.max())
             assert np.abs(got - want).max() <= 1e-9 * scale, (name, curvature)
             # a subset of the rows: the same to round-off (the products block differently)
             assert np.abs(getattr(part, name) - got[rows]).max() <= 1e-10 * scale, name

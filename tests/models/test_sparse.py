@@ -376,7 +376,11 @@ def test_latent_jet_matches_autograd_gradients_and_their_differences(fitted) -> 
         out, = torch.autograd.grad(getattr(model.latent(xg), name).sum(), xg)
         return out
 
-    h = 1e-4  # the variances cancel to ~1e-10 (see the finite-difference test above)
+    # the variances cancel to ~1e-10 (see the finite-difference test above), so a central
+    # difference of their gradients at h carries ~1e-10/h of round-off, which with torch's
+    # thread count (other tests in the same worker) reached the 2e-6 bound at h = 1e-4; at
+    # h = 1e-3 the truncation error (~h² · the third derivative) stays far inside rtol 1e-3
+    h = 1e-3
     for name in ("a", "c2", "mu", "s2"):
         # the variances k** + kᵀWk cancel: W = L^{-T}(S − I)L^{-1} has entries up to ~1/jitter,
         # so the jet's factorised kernel and latent's fused one differ by the kernel's
