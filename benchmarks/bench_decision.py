@@ -21,10 +21,7 @@ the fast path adds closed-form derivatives (``hessian="analytic"``: the fill mod
 and the numpy Newton loop, the noise variance's curvature term reused while below
 ``curvature_reuse_rtol``), first-order predicted warm starts (``warm_start="predicted"``) and
 the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``). Torch runs on
-``--threads`` threads. ``head_starts="predicted"`` (each option's head started only from the
-current state's optimum moved to first order to its mean state) and ``head_starts="nearest"``
-(all heads in one call, each option's from its nearest training sample only) are compared with
-the defaults as well as with the reference.
+``--threads`` threads.
 
 Usage: ``python benchmarks/bench_decision.py [--bundle DIR] [--episodes N] [--threads T]``;
 without ``--bundle`` a bundle set is trained at ``bucketfill train``'s defaults from 400
@@ -63,13 +60,8 @@ PATHS: dict[str, ControlSettings] = {
                                                        warm_start="predicted"),
     "quadrature, analytic, predicted": ControlSettings(sampler="quadrature", hessian="analytic",
                                                        warm_start="predicted"),
-    "defaults, predicted heads": ControlSettings(head_starts="predicted",
-                                                 head_training_starts=0),
-    "defaults, nearest heads": ControlSettings(head_starts="nearest"),
 }
 FAST = "quadrature, analytic, predicted"
-HEADS = ("defaults, predicted heads", "defaults, nearest heads")
-"""Compared with the defaults too (the heads' starts should not change the decisions)."""
 DEFAULT = "importance, analytic, predicted"
 REFERENCE = "reference (importance, fd)"
 
@@ -227,9 +219,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{row['speedup']:5.1f}x;  CPU median {row['cpu_median_ms']:7.1f} ms  "
               f"{row['cpu_speedup']:5.1f}x")
     agree = agreement(bundle, requests)
-    agree_default = agreement(bundle, requests, DEFAULT, HEADS)
     rows = [(f"{name} vs {REFERENCE}", row) for name, row in agree.items()]
-    rows += [(f"{name} vs {DEFAULT}", row) for name, row in agree_default.items()]
     for name, row in rows:
         zs = row["option_cost_diff_se"]
         print(f"  {name}: same decision {row['same_decision']}/{row['requests']}; "
@@ -237,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
               f"|option cost − reference| median {zs['median']:.2f} / p95 {zs['p95']:.2f} / "
               f"max {zs['max']:.2f} SE over {zs['n']} options; scoop-now cost rel. diff max "
               f"{row['scoop_cost_rel_diff_max']:.1e}")
-    for name in (DEFAULT, FAST, *HEADS):
+    for name in (DEFAULT, FAST):
         row = t[name]
         print(f"  goal in process >= 8x the reference, {name}: {row['speedup']:.1f}x wall, "
               f"{row['cpu_speedup']:.1f}x CPU ({'met' if row['speedup'] >= 8 else 'NOT met'})")
@@ -246,7 +236,6 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         a.json.write_text(json.dumps({"bundle": str(path), "threads": a.threads,
                                       "timing": t, "agreement": agree,
-                                      "agreement_with_defaults": agree_default,
                                       "load_before": load_before, "load_after": load_after},
                                      indent=2))
     return 0

@@ -127,19 +127,6 @@ class ControlSettings:
     quadrature_nodes: int = 5
     """Nodes per soil component of the quadrature rule: odd, >= 3 (the inner three carry the
     embedded rule of the error estimate)."""
-    head_starts: Literal["multi", "predicted", "nearest"] = "multi"
-    """Where :func:`decide_transition` starts the optimisation of each drag option's predicted
-    mean state (its "head"): from ``n_starts`` training samples like the current state, all
-    heads in one batched call ("multi"), or, once the current state's optimum is known, from
-    that optimum moved to first order in the soil and the arm's state (the implicit-function
-    step of ``_predicted_starts`` over every state column) plus ``head_training_starts``
-    training samples ("predicted": fewer problems, each nearer its optimum; models without
-    ``latent_jet`` use "multi"); or all heads in one batched call as "multi", each option's
-    head from only ``head_training_starts`` training samples ("nearest", fewer problems;
-    models without the fused jet use "multi")."""
-    head_training_starts: int = 1
-    """Training-sample starts of each option's head (``head_starts="predicted"``: beside the
-    predicted one, >= 0; "nearest": >= 1): the nearest in state, then as for ``n_starts``."""
 
 
 @dataclass(frozen=True)
@@ -987,88 +974,11 @@ def _predicted_starts(
     return np.maximum(np.minimum(out, hi), lo)
 
 
-def _predicted_heads(
-    fill_model: Any, x_now: np.ndarray, x_opt: np.ndarray, y_d: float, bounds: np.ndarray,
-    settings: ControlSettings, should_stop: StopCheck | None,
-) -> list[ScoopResult]:
-    """The optimal scoop of the current state ``x_now`` (1, d), multi-started from training
-    samples, then of each option's mean state ``x_opt`` (n_v, d) in one batched call, each from
-    the current optimum moved to first order to its state (:func:`_predicted_starts` over
-    every state column: the soil state and the arm's dragged length both change) and from its
-    ``settings.head_training_starts`` training-sample starts (:func:`_starts`)."""
-    if settings.head_training_starts < 0:
-        raise InputError("head_training_starts must be >= 0, got "
-                         f"{settings.head_training_starts}", field="head_training_starts")
-    now = optimise_scoop(fill_model, x_now, y_d, bounds, settings=settings,
-                         should_stop=should_stop)[0]
-    _check_stop(should_stop)
-    d = x_now.shape[1]
-    moved = _predicted_starts(fill_model, x_now, [now], x_opt, x_opt.shape[0], y_d, bounds, d)
-    starts = [moved[:, None, :]]
-    if settings.head_training_starts:
-        starts.append(_starts(fill_model, x_opt, y_d, bounds,
-                              replace(settings, n_starts=settings.head_training_starts)))
-    U0 = np.concatenate(starts, axis=1)
-    if not _fused(fill_model, settings):
-        return [now, *optimise_scoop(fill_model, x_opt, y_d, bounds, settings=settings,
-                                     starts=U0, should_stop=should_stop)]
-    # the fused loop's own values: a head's cost, mean and variance are not part of the
-    # decision (its action anchors its option's samples), so no model evaluation is added
-    res, _ = _fused_scoop(fill_model, x_opt, y_d, bounds, settings, U0, should_stop)
-    return [now, *_heads_from_arrays(res, 0, U0.shape[0], U0.shape[1], bounds)]
-
-
 def _status(cost: float, failed: bool, converged: bool) -> Status:
     """A scoop's status from its cost and its problem's flags."""
     if not math.isfinite(cost) or failed:
         return "failed"
     return "converged" if converged else "max_iter"
-
-
-def _heads_from_arrays(res: _BoxArrays, first: int, n: int, m: int, bounds: np.ndarray
-                       ) -> list[ScoopResult]:
-    """The best of each of ``n`` consecutive groups of ``m`` problems of the fused loop's
-    result from problem ``first`` on, with the loop's own cost, mean and variance."""
-    f = res.f[first:first + n * m]
-    f = np.where(np.isfinite(f), f, math.inf).reshape(n, m)
-    flat = first + np.arange(n) * m + f.argmin(axis=1)
-    lo, width = bounds[:, 0], bounds[:, 1] - bounds[:, 0]
-    out = []
-    for i in flat:
-        c = float(res.f[i])
-        status = _status(c, bool(res.failed[i]), bool(res.converged[i]))
-        out.append(ScoopResult(action=lo + res.z[i] * width, mean=float(res.aux[i, 0]),
-                               var=float(res.aux[i, 1]), cost=c, status=status,
-                               iterations=int(res.iterations[i])))
-    return out
-
-
-def _nearest_heads(
-    fill_model: Any, x_now: np.ndarray, x_opt: np.ndarray, y_d: float, bounds: np.ndarray,
-    settings: ControlSettings, should_stop: StopCheck | None,
-) -> list[ScoopResult]:
-    """The heads in one batched fused call as ``head_starts="multi"``, each option's mean state
-    from only its ``settings.head_training_starts`` (>= 1) training-sample starts (the current
-    state from ``n_starts``; its result, the decision's scoop now, evaluated as
-    :func:`optimise_scoop` evaluates it)."""
-    h = settings.head_training_starts
-    if h < 1:
-        raise InputError(f"head_training_starts must be >= 1 for head_starts='nearest', got {h}",
-                         field="head_training_starts")
-    u_now = _starts(fill_model, x_now, y_d, bounds, settings).reshape(-1, 3)
-    u_opt = _starts(fill_model, x_opt, y_d, bounds, replace(settings, n_starts=h))
-    m, n_v = u_now.shape[0], x_opt.shape[0]
-    S = np.vstack([np.repeat(x_now, m, axis=0), np.repeat(x_opt, u_opt.shape[1], axis=0)])
-    U0 = np.vstack([u_now, u_opt.reshape(-1, 3)])[:, None, :]
-    res, _ = _fused_scoop(fill_model, S, y_d, bounds, settings, U0, should_stop)
-    now = _heads_from_arrays(res, 0, 1, m, bounds)[0]
-    with torch.no_grad():
-        cost, mean, var = scoop_cost(fill_model, torch.as_tensor(x_now),
-                                     torch.as_tensor(now.action[None, :]), y_d)
-    c = float(cost[0])
-    now = replace(now, cost=c, mean=float(mean[0]), var=float(var[0]),
-                  status="failed" if not math.isfinite(c) else now.status)
-    return [now, *_heads_from_arrays(res, m, n_v, u_opt.shape[1], bounds)]
 
 
 def _check_decision_inputs(proprio: Any, k: int | None, n_s: int, settings: ControlSettings
@@ -1254,16 +1164,8 @@ def decide_transition(
     samples = np.hstack([samples, np.repeat(p_opt, k, axis=0)]) if n_v else samples
     # u_opt of the current state and of each option's predicted mean state, multi-started;
     # then every sample warm-started from its option's optimum (one start each)
-    if n_v and settings.head_starts == "predicted" and callable(getattr(fill_model,
-                                                                         "latent_jet", None)):
-        heads = _predicted_heads(fill_model, x_now, x_opt, y_d, bounds, settings, should_stop)
-    elif n_v and settings.head_starts == "nearest" and _fused(fill_model, settings):
-        heads = _nearest_heads(fill_model, x_now, x_opt, y_d, bounds, settings, should_stop)
-    elif settings.head_starts in ("multi", "predicted", "nearest"):
-        heads = optimise_scoop(fill_model, np.vstack([x_now, x_opt]) if n_v else x_now,
-                               y_d, bounds, settings=settings, should_stop=should_stop)
-    else:
-        raise InputError(f"unknown head_starts {settings.head_starts!r}", field="head_starts")
+    heads = optimise_scoop(fill_model, np.vstack([x_now, x_opt]) if n_v else x_now,
+                           y_d, bounds, settings=settings, should_stop=should_stop)
     now = heads[0]
     options: list[DragOption] = []
     if n_v:

@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from bucketfill.core.errors import InputError, WorkCancelled
+from bucketfill.core.errors import InputError
 from bucketfill.models import VHGPR
 from bucketfill.models.control import (
     ControlSettings,
-    _predicted_heads,
     decide_transition,
     drag_options,
     optimise_scoop,
@@ -435,115 +434,3 @@ def test_a_problem_whose_derivatives_overflow_is_reported_failed_not_raised():
     assert res.converged.tolist() == [True, False]
     assert res.z[0] == pytest.approx(torch.full((3,), 0.3, dtype=torch.float64), abs=1e-6)
     assert torch.all(res.z[1] == 0.8)  # stopped where it was
-
-
-# ---------------------------------------------------------------------------------------------
-# the heads' starts (ControlSettings.head_starts = "predicted")
-
-PRED_HEADS = ControlSettings(head_starts="predicted")
-
-
-def _same_decision(a, b, se_frac):
-    assert a.decision == b.decision
-    assert a.scoop_cost == pytest.approx(b.scoop_cost, rel=1e-8)
-    assert np.allclose(a.scoop.action, b.scoop.action, atol=1e-5)
-    assert len(a.drag_options) == len(b.drag_options) > 0
-    for o, q in zip(a.drag_options, b.drag_options, strict=True):
-        assert o.length == q.length
-        assert abs(o.cost - q.cost) <= se_frac * q.stderr + 1e-9 * abs(q.cost)
-
-
-@pytest.mark.parametrize("s", [[0.3, 0.0], [0.7, 0.2], [1.1, -0.2]])
-@pytest.mark.parametrize("y_d", [0.4, 0.65, 0.95])
-@pytest.mark.parametrize("heads, training_starts", [("predicted", 0), ("predicted", 1),
-                                                     ("nearest", 1)])
-def test_fewer_head_starts_decide_as_the_multi_started_heads(models, s, y_d, heads,
-                                                             training_starts):
-    fill, soil = models
-    args = (fill, soil, np.array(s), y_d, 6 * DRAG_STEP, DRAG_STEP, BOUNDS)
-    multi = decide_transition(*args, k=32)
-    pred = decide_transition(*args, k=32, settings=ControlSettings(
-        head_starts=heads, head_training_starts=training_starts))
-    _same_decision(pred, multi, 0.01)
-
-
-def test_predicted_heads_reach_the_multi_started_optima(models):
-    fill, _ = models
-    x_now = np.array([[0.6, 0.1]])
-    x_opt = np.column_stack([np.linspace(0.65, 1.2, 8), np.linspace(0.1, 0.0, 8)])
-    heads = _predicted_heads(fill, x_now, x_opt, 0.65, BOUNDS, PRED_HEADS, None)
-    multi = optimise_scoop(fill, np.vstack([x_now, x_opt]), 0.65, BOUNDS)
-    assert len(heads) == 9
-    for h, m in zip(heads, multi, strict=True):
-        assert h.status == "converged"
-        assert h.cost == pytest.approx(m.cost, rel=1e-8)
-        assert np.allclose(h.action, m.action, atol=1e-4)
-
-
-def test_predicted_heads_follow_the_arm_state_as_well():
-    # a fill model over [s, depth, dragged, u]: the heads' first-order starts move with the
-    # dragged length too, and the decision is the multi-started heads' one
-    rng = np.random.default_rng(5)
-    n = 120
-    S = np.column_stack([rng.uniform(0, 1.6, n), rng.normal(0, 0.3, n)])
-    P = np.column_stack([rng.uniform(0.01, 0.05, n), rng.uniform(0, 0.3, n)])
-    U = rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], size=(n, 3))
-    mean, sd = _fill_truth(S, U)
-    y = mean + 0.8 * P[:, 1] + sd * rng.normal(size=n)
-    fill = VHGPR(seed=0).fit(np.hstack([S, P, U]), y)
-    _, soil = _soil_models_for_heads()
-    for s, dragged in (([0.4, 0.0], 0.0), ([0.9, 0.1], 0.1)):
-        args = (fill, soil, np.array(s), 0.65, 5 * DRAG_STEP, DRAG_STEP, BOUNDS)
-        multi = decide_transition(*args, k=24, proprio=[0.03, dragged])
-        for settings in (PRED_HEADS, ControlSettings(head_starts="nearest")):
-            pred = decide_transition(*args, k=24, proprio=[0.03, dragged], settings=settings)
-            _same_decision(pred, multi, 0.01)
-
-
-def _soil_models_for_heads():
-    rng = np.random.default_rng(6)
-    m = 160
-    S0 = np.column_stack([rng.uniform(0, 1.2, m), rng.normal(0, 0.3, m)])
-    v = DRAG_STEP * rng.integers(1, 9, m)
-    Xi = np.column_stack([S0, v])
-    s0_after = S0[:, 0] + 5.0 * v + (0.02 + 0.1 * v) * rng.normal(size=m)
-    s1_after = S0[:, 1] + 0.03 * rng.normal(size=m)
-    return None, [VHGPR(seed=1).fit(Xi, s0_after), VHGPR(seed=2).fit(Xi, s1_after)]
-
-
-class _StopAt:
-    def __init__(self, at):
-        self.at, self.calls = at, 0
-
-    def __call__(self):
-        self.calls += 1
-        return self.calls >= self.at
-
-
-@pytest.mark.parametrize("settings", [PRED_HEADS, ControlSettings(head_starts="nearest")])
-def test_fewer_head_starts_can_be_cancelled_in_every_stage(models, settings):
-    fill, soil = models
-    args = (fill, soil, np.array([0.6, 0.1]), 0.65, 4 * DRAG_STEP, DRAG_STEP, BOUNDS)
-    count = _StopAt(math.inf)
-    plain = decide_transition(*args, k=16, settings=settings)
-    counted = decide_transition(*args, k=16, settings=settings, should_stop=count)
-    assert counted.decision == plain.decision and counted.scoop_cost == plain.scoop_cost
-    assert count.calls >= 4
-    for at in (1, 2, 3, count.calls // 2, count.calls):
-        hook = _StopAt(at)
-        with pytest.raises(WorkCancelled):
-            decide_transition(*args, k=16, settings=settings, should_stop=hook)
-        assert hook.calls == at
-
-
-@pytest.mark.parametrize("settings, field", [
-    (ControlSettings(head_starts="closest"), "head_starts"),  # type: ignore[arg-type]
-    (ControlSettings(head_starts="predicted", head_training_starts=-1), "head_training_starts"),
-    (ControlSettings(head_starts="nearest", head_training_starts=0), "head_training_starts"),
-])
-def test_bad_head_settings_are_refused(models, settings, field):
-    fill, soil = models
-    with pytest.raises(InputError) as err:
-        decide_transition(fill, soil, np.array([0.6, 0.1]), 0.65, 2 * DRAG_STEP, DRAG_STEP,
-                          BOUNDS, k=4, settings=settings)
-    assert err.value.field == field
