@@ -16,7 +16,8 @@ Its rules, each defined here once:
 - **depth range and steps** (:class:`ExplorationSettings`): penetration depths in
   ``depth_range``, which must lie in the rig's allowed depths, stratified in ``depth_bins``
   equal bins; drag steps between ``min_steps`` and ``max_steps`` (at most what the rig's stroke
-  allows); the scoop action uniform in the rig's scoop box;
+  allows); the scoop action uniform in the rig's scoop box, or with probability
+  ``boundary_share`` on its boundary (a face, an edge or a corner);
 - **weighing** (:func:`fill_factor_of`): the robot's tared weighing (kg) over the rig's mass per
   fill (struck capacity × density), not clipped (a weighing may read a little below its tare).
 
@@ -59,6 +60,19 @@ class ExplorationSettings:
       count) cell once, in a seeded order, the depth uniform within its bin. Early-drag states,
       the ones a controller scoops from at low targets, are then as well covered as late ones in
       every data set, not only on average.
+    - ``boundary_share``: the probability (0 <= share <= 1) that a trial's scoop action lies on
+      the boundary of the rig's scoop box rather than uniformly inside it (0, the default: every
+      action uniform, the same trials as before for a given seed). A boundary action starts
+      from the uniform draw and snaps a non-empty subset of its coordinates, each of the seven
+      subsets equally likely (each coordinate snapped with probability ½, given at least one
+      is), every snapped coordinate to its lower or upper bound with probability ½: of the
+      boundary actions 3/7 lie inside a face, 3/7 on an edge and 1/7 at a corner, the free
+      coordinates uniform. Why: uniform draws in a 3-D box almost never come near its faces,
+      edges and corners, yet the deepest scoops (high targets) use its upper faces and the
+      seed's heteroscedasticity groups sit at two of its corners; this puts a controlled share
+      of the training scoops there and leaves the rest as they were (a trial's depth, steps,
+      world and a non-boundary action do not depend on the share, so collections with and
+      without it are paired trial by trial).
     """
 
     depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE
@@ -66,6 +80,7 @@ class ExplorationSettings:
     max_steps: int | None = None
     spec: DepthMapSpec = field(default_factory=DepthMapSpec)
     depth_bins: int = 5
+    boundary_share: float = 0.0
 
     def __post_init__(self) -> None:
         try:
@@ -87,6 +102,12 @@ class ExplorationSettings:
                              f"got {self.max_steps!r}", field="max_steps")
         if not isinstance(self.spec, DepthMapSpec):
             raise InputError("spec must be a DepthMapSpec", field="spec")
+        share = self.boundary_share
+        if (isinstance(share, bool) or not isinstance(share, int | float)
+                or not 0.0 <= float(share) <= 1.0):
+            raise InputError(f"boundary_share must be a probability in [0, 1], got {share!r}",
+                             field="boundary_share")
+        object.__setattr__(self, "boundary_share", float(share))
 
     def step_range(self, rig: RigSpec) -> tuple[int, int]:
         """(fewest, most) drag steps of a trial on ``rig``; raises :class:`InputError` when
@@ -135,6 +156,22 @@ def _stratum(trial_id: int, seed: int, n_bins: int, n_steps: int) -> tuple[int, 
     return cell // n_steps, cell % n_steps
 
 
+def _boundary_action(u: np.ndarray, box: np.ndarray, rng: np.random.Generator,
+                     share: float) -> np.ndarray:
+    """``u`` or, with probability ``share``, ``u`` with a non-empty subset of its coordinates
+    (the seven equally likely) snapped each to its lower or upper bound (½ each) of ``box``
+    (:class:`ExplorationSettings`, ``boundary_share``)."""
+    if rng.uniform() >= share:
+        return u
+    mask = int(rng.integers(1, 8))
+    upper = rng.integers(0, 2, size=3)
+    out = u.copy()
+    for j in range(3):
+        if mask >> j & 1:
+            out[j] = box[j, 1] if upper[j] else box[j, 0]
+    return out
+
+
 def plan_exploration(trial_id: int, collection_seed: int | None, rig: RigSpec,
                      settings: ExplorationSettings | None = None, *,
                      seed: int | None = None) -> ExplorationTrial:
@@ -158,6 +195,8 @@ def plan_exploration(trial_id: int, collection_seed: int | None, rig: RigSpec,
         depth = float(lo + width * (b + rng.uniform()))
     box = rig.scoop_box_array
     u = rng.uniform(box[:, 0], box[:, 1])
+    if s.boundary_share > 0.0:  # drawn after u: share 0 draws exactly what it always did
+        u = _boundary_action(u, box, rng, s.boundary_share)
     return ExplorationTrial(trial_id=trial_id, seed=int(seed),
                             world_seed=int(wseed.generate_state(1, np.uint32)[0]), depth=depth,
                             steps=steps, action=u)

@@ -40,6 +40,7 @@ import click
 import numpy as np
 
 from bucketfill.core.errors import InputError, ServiceError
+from bucketfill.core.exploration import ExplorationSettings
 from bucketfill.core.limits import check_targets
 
 
@@ -60,6 +61,9 @@ class DemoSettings:
       it.
     - ``samples``: importance samples per drag option of a transition decision (None: the
       service's default).
+    - ``boundary_share``: share of the training collection's scoop actions on the scoop box's
+      faces, edges and corners (:class:`bucketfill.core.exploration.ExplorationSettings`;
+      0: all uniform in the box).
     - ``seed``: seeds the training collection, the training and the closed-loop worlds.
     - ``serve_timeout_s``: how long to wait for the service to become ready.
     """
@@ -71,6 +75,7 @@ class DemoSettings:
     targets: tuple[float, ...] = (0.40, 0.65, 0.95)
     depth: float | None = None
     samples: int | None = None
+    boundary_share: float = 0.0
     seed: int = 0
     serve_timeout_s: float = 180.0
 
@@ -85,6 +90,7 @@ class DemoSettings:
             raise InputError("train_trials must be >= 4 (training needs 4 trials)",
                              field="train_trials")
         check_targets(self.targets)
+        ExplorationSettings(boundary_share=self.boundary_share)  # raises on a bad share
 
 
     def fill_points_used(self) -> int:
@@ -230,7 +236,8 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
 
     t = time.perf_counter()
     data = workdir / "trials"
-    res = collect(data, s.train_trials, seed=s.seed, progress=progress)
+    res = collect(data, s.train_trials, seed=s.seed,
+                  settings=CollectSettings(boundary_share=s.boundary_share), progress=progress)
     timings["collect"] = time.perf_counter() - t
     echo(f"[demo] collected {s.train_trials} training trials ({res.written} new) in "
          f"{timings['collect']:.1f} s -> {data}")
@@ -338,17 +345,22 @@ def _targets(text: str) -> tuple[float, ...]:
               "over the training collection's depth range (0.005-0.05 m).")
 @click.option("--samples", type=int, default=None,
               help="Importance samples per drag option (default: the service's).")
+@click.option("--boundary-share", type=float, default=DemoSettings.boundary_share,
+              show_default=True,
+              help="Share of the training scoops on the scoop box's faces, edges and corners "
+              "(0: all uniform in the box).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workdir", type=click.Path(file_okay=False), default=None,
               help="Keep everything here (default: a temporary folder, removed at the end).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def demo(train_trials: int, fill_points: int | None, soil_points: int, episodes: int,
-         targets: str, depth: float | None, samples: int | None, seed: int,
-         workdir: str | None, progress: bool) -> None:
+         targets: str, depth: float | None, samples: int | None, boundary_share: float,
+         seed: int, workdir: str | None, progress: bool) -> None:
     """Collect, train, serve and run: achieved fill factors of VHGPR and the heuristic."""
     settings = DemoSettings(train_trials=train_trials, fill_points=fill_points,
                             soil_points=soil_points, episodes=episodes,
-                            targets=_targets(targets), depth=depth, samples=samples, seed=seed)
+                            targets=_targets(targets), depth=depth, samples=samples,
+                            boundary_share=boundary_share, seed=seed)
     if seed < 0:
         raise InputError("--seed must be >= 0", field="seed")
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import click
 
 from bucketfill.core.trials import TrialDataset
+from bucketfill.sim.collector import CollectSettings, explained_variance_ratio, hetero_study
 from bucketfill.sim.collector import collect as _collect
-from bucketfill.sim.collector import explained_variance_ratio, hetero_study
 
 
 @click.group()
@@ -19,10 +19,16 @@ def sim() -> None:
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), required=True,
               help="Data-set directory (created, or resumed if it exists).")
+@click.option("--boundary-share", type=float, default=CollectSettings.boundary_share,
+              show_default=True,
+              help="Probability that a trial's scoop action lies on a face, edge or corner of "
+              "the scoop box instead of uniformly inside it (0: all uniform).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def collect_cmd(trials: int, seed: int, out: str, progress: bool) -> None:
+def collect_cmd(trials: int, seed: int, out: str, boundary_share: float,
+                progress: bool) -> None:
     """Run random trials into a resumable data set; print the PCA explained variance."""
-    res = _collect(out, trials, seed, progress=progress)
+    res = _collect(out, trials, seed, settings=CollectSettings(boundary_share=boundary_share),
+                   progress=progress)
     ds = TrialDataset(out)
     click.echo(f"{res.written} trials written, {res.skipped} already present; "
                f"{len(ds)} in {out}")

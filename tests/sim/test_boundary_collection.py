@@ -1,0 +1,67 @@
+"""Collections with boundary scoop actions (ExplorationSettings.boundary_share): the CLI option,
+the demo's setting, and the replay of such trials."""
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bucketfill.core.errors import InputError
+from bucketfill.core.trials import TrialDataset
+from bucketfill.experiments.demo import DemoSettings
+from bucketfill.sim.cli import sim
+from bucketfill.sim.collector import (
+    CollectSettings,
+    check_replay,
+    collect,
+    world_before_scoop,
+)
+from bucketfill.sim.params import WorldParams
+
+
+def _on_boundary(u, box):
+    return bool(np.any((u == box[:, 0]) | (u == box[:, 1])))
+
+
+def test_sim_collect_boundary_share_one_puts_every_scoop_on_the_box_boundary(tmp_path):
+    res = CliRunner().invoke(sim, ["collect", "--trials", "4", "--seed", "3", "--out",
+                                   str(tmp_path / "d"), "--boundary-share", "1",
+                                   "--no-progress"])
+    assert res.exit_code == 0, res.output
+    ds = TrialDataset(tmp_path / "d")
+    box = np.asarray(ds.manifest["scoop_box"], dtype=float).reshape(3, 2)
+    assert len(ds) == 4
+    assert all(_on_boundary(np.asarray(r.u, dtype=float), box) for r in ds)
+
+
+def test_sim_collect_default_share_draws_uniform_scoops(tmp_path):
+    res = CliRunner().invoke(sim, ["collect", "--trials", "3", "--seed", "3", "--out",
+                                   str(tmp_path / "d"), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    ds = TrialDataset(tmp_path / "d")
+    box = np.asarray(ds.manifest["scoop_box"], dtype=float).reshape(3, 2)
+    assert not any(_on_boundary(np.asarray(r.u, dtype=float), box) for r in ds)
+
+
+@pytest.mark.parametrize("bad", ["-0.5", "1.5", "nan"])
+def test_sim_collect_refuses_a_bad_share(tmp_path, bad):
+    res = CliRunner().invoke(sim, ["collect", "--trials", "2", "--out", str(tmp_path / "d"),
+                                   "--boundary-share", bad, "--no-progress"])
+    assert res.exit_code != 0
+    assert isinstance(res.exception, InputError) and "boundary_share" in str(res.exception)
+    assert not (tmp_path / "d").exists()
+
+
+def test_boundary_trials_replay_exactly_from_their_records(tmp_path):
+    s = CollectSettings(max_steps=3, boundary_share=1.0)
+    collect(tmp_path, 3, seed=4, settings=s, progress=False)
+    params = WorldParams()
+    for rec in TrialDataset(tmp_path):
+        # the world seed does not depend on the share: the default settings rebuild it
+        check_replay(rec, world_before_scoop(rec, params, CollectSettings(max_steps=3)))
+
+
+@pytest.mark.parametrize("bad", [-0.01, 2.0])
+def test_demo_settings_refuse_a_bad_share(bad):
+    with pytest.raises(InputError, match="boundary_share"):
+        DemoSettings(boundary_share=bad)
+    assert DemoSettings(boundary_share=0.3).boundary_share == 0.3
