@@ -128,16 +128,20 @@ def _closed_loop_settings(episodes: int, seed: int, targets: str, depth_range: s
 @click.option("--controllers", default="vhgpr,homoscedastic,heuristic", show_default=True)
 @click.option("--bootstrap", type=int, default=StatsSettings.resamples, show_default=True,
               help="Bootstrap resamples.")
+@click.option("--boundary-share", type=float, default=0.0, show_default=True,
+              help="Share of the collected training scoops on the scoop box's faces, edges and "
+              "corners (0: all uniform in the box).")
 def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | None,
                 trials: int, fill_points: int, soil_points: int, bundles: str | None,
                 episodes: int, targets: str, depth_range: str, samples: int | None,
-                controllers: str, bootstrap: int) -> None:
+                controllers: str, bootstrap: int, boundary_share: float) -> None:
     """Closed-loop fill control: VHGPR, homoscedastic GP and heuristic (seed Fig 4-6)."""
     from bucketfill.experiments.closed_loop import run_closed_loop
 
     _threads(threads)
     t0 = time.perf_counter()
-    ds = DataSettings(trials=trials, fill_points=fill_points, soil_points=soil_points, seed=seed)
+    ds = DataSettings(trials=trials, fill_points=fill_points, soil_points=soil_points, seed=seed,
+                      boundary_share=boundary_share)
     s = _closed_loop_settings(episodes, seed, targets, depth_range, samples, controllers,
                               bootstrap, ds)
     res = run_closed_loop(_out(out), s, data=data, bundles=bundles, progress=progress,
@@ -166,9 +170,13 @@ def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | N
               help="Target fill factors (fractions), comma-separated.")
 @click.option("--samples", type=int, default=None,
               help="Importance samples per drag option (default: the controller's).")
+@click.option("--boundary-share", type=float, default=0.0, show_default=True,
+              help="Share of the collected training scoops on the scoop box's faces, edges and "
+              "corners (0: all uniform in the box).")
 def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, episodes: int,
              initial_trials: int, reference_trials: int, eval_episodes: int, fill_points: int,
-             soil_points: int, targets: str, samples: int | None) -> None:
+             soil_points: int, targets: str, samples: int | None,
+             boundary_share: float) -> None:
     """The data flywheel: start from random trials, then collect with the model, retrain."""
     from bucketfill.experiments.flywheel import FlywheelSettings, run_flywheel
 
@@ -176,7 +184,8 @@ def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, epi
     s = FlywheelSettings(rounds=rounds, episodes=episodes, initial_trials=initial_trials,
                          reference_trials=reference_trials, eval_episodes=eval_episodes,
                          fill_points=fill_points, soil_points=soil_points,
-                         targets=_floats(targets, "targets"), samples=samples, seed=seed)
+                         targets=_floats(targets, "targets"), samples=samples,
+                         boundary_share=boundary_share, seed=seed)
     res = run_flywheel(_out(out), s, progress=progress, echo=_say)
     for key, ev in res["evaluation"].items():
         click.echo(f"{key:<10} {ev['n_trials']:4d} trials  " + "  ".join(

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from bucketfill.core.errors import InputError
+from bucketfill.core.exploration import ExplorationSettings
 from bucketfill.core.limits import check_targets
 from bucketfill.core.trials import TrialDataset, TrialRecord, TrialWriter
 from bucketfill.experiments.closed_loop import prediction_scores
@@ -53,7 +54,10 @@ class FlywheelSettings:
     reference model; ``eval_episodes`` evaluation episodes per target and model (the same worlds
     for every model); ``fill_points`` / ``soil_points`` training sizes; ``samples`` importance
     samples per drag option (None: the controller's default); ``depth_range`` penetration depths
-    (m) of every episode; ``seed`` seeds everything.
+    (m) of every episode; ``boundary_share`` the share of the random collections' scoop actions
+    (model 0's and the reference's) on the scoop box's faces, edges and corners
+    (:class:`bucketfill.core.exploration.ExplorationSettings`; 0: all uniform); ``seed`` seeds
+    everything.
     """
 
     rounds: int = 3
@@ -66,6 +70,7 @@ class FlywheelSettings:
     soil_points: int = 500
     samples: int | None = None
     depth_range: tuple[float, float] = (0.005, 0.05)
+    boundary_share: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -84,6 +89,7 @@ class FlywheelSettings:
             raise InputError(f"seed must be a non-negative integer, got {self.seed!r}",
                              field="seed")
         check_targets(self.targets)
+        ExplorationSettings(boundary_share=self.boundary_share)  # raises on a bad share
         lo, hi = self.depth_range
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
             raise InputError(f"depth_range must be MIN < MAX (m), got {self.depth_range}",
@@ -185,9 +191,10 @@ def run_flywheel(out: str | Path, settings: FlywheelSettings, *, progress: bool 
     content."""
     from bucketfill.client.store import TrialStore
     from bucketfill.models.training import TrainConfig, train_bundle_set
-    from bucketfill.sim.collector import collect
+    from bucketfill.sim.collector import CollectSettings, collect
 
     s = settings
+    design = CollectSettings(boundary_share=s.boundary_share)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
@@ -202,7 +209,7 @@ def run_flywheel(out: str | Path, settings: FlywheelSettings, *, progress: bool 
         return bundle
 
     random_data = out / "random"
-    collect(random_data, s.initial_trials, seed=s.seed, progress=progress)
+    collect(random_data, s.initial_trials, seed=s.seed, settings=design, progress=progress)
     rig = _Rig(random_data, s.seed)
     data = random_data
     models: list[tuple[int, Path, ControllerBundle]] = [(0, data, train(data, "round0"))]
@@ -233,7 +240,8 @@ def run_flywheel(out: str | Path, settings: FlywheelSettings, *, progress: bool 
         models.append((r, data, train(data, f"round{r}")))
 
     reference_data = out / "reference"
-    collect(reference_data, s.reference_trials, seed=s.seed + 1, progress=progress)
+    collect(reference_data, s.reference_trials, seed=s.seed + 1, settings=design,
+            progress=progress)
     reference = train(reference_data, "reference")
 
     eval_plans = _plans(rig.rig, s, s.eval_episodes, seed=s.seed + 7777)

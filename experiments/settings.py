@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bucketfill.core.errors import InputError
+from bucketfill.core.exploration import ExplorationSettings
 from bucketfill.core.limits import MAX_TARGET_FILL
 
 TARGETS: tuple[float, ...] = (0.40, 0.65, 0.95)
@@ -69,18 +70,23 @@ class DataSettings:
       when no data set is given; 20 % of them are held out by the training.
     - ``fill_points``, ``soil_points``: training points of the fill model and of each soil
       model (METHOD §2; the seed's saturation sizes are 250 and 1000).
+    - ``boundary_share``: share of the collected trials' scoop actions on the scoop box's faces,
+      edges and corners (:class:`bucketfill.core.exploration.ExplorationSettings`; 0: all
+      uniform in the box).
     """
 
     trials: int = 400
     fill_points: int = 250
     soil_points: int = 1000
     seed: int = 0
+    boundary_share: float = 0.0
 
     def __post_init__(self) -> None:
         _pos_int(self, "trials", 4)
         _pos_int(self, "fill_points", 2)
         _pos_int(self, "soil_points", 2)
         _seed(self)
+        ExplorationSettings(boundary_share=self.boundary_share)  # raises on a bad share
 
 
 @dataclass(frozen=True)

@@ -65,3 +65,35 @@ def test_demo_settings_refuse_a_bad_share(bad):
     with pytest.raises(InputError, match="boundary_share"):
         DemoSettings(boundary_share=bad)
     assert DemoSettings(boundary_share=0.3).boundary_share == 0.3
+
+
+@pytest.mark.parametrize("bad", [-0.01, 2.0])
+def test_experiment_settings_refuse_a_bad_share(bad):
+    from bucketfill.experiments.flywheel import FlywheelSettings
+    from bucketfill.experiments.settings import DataSettings
+
+    for make in (DataSettings, FlywheelSettings):
+        with pytest.raises(InputError, match="boundary_share"):
+            make(boundary_share=bad)
+
+
+@pytest.mark.parametrize("command", ["closed-loop", "flywheel"])
+def test_experiment_cli_refuses_a_bad_share(tmp_path, capsys, command):
+    from bucketfill.cli import main
+
+    out = tmp_path / "r"
+    code = main(["experiment", command, "--out", str(out), "--boundary-share", "1.5"])
+    assert code == 2
+    assert "boundary_share" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_experiment_data_collection_uses_the_share(tmp_path):
+    from bucketfill.experiments.data import ensure_data
+    from bucketfill.experiments.settings import DataSettings
+
+    path = ensure_data(tmp_path, None, DataSettings(trials=4, boundary_share=1.0))
+    ds = TrialDataset(path)
+    box = np.asarray(ds.manifest["scoop_box"], dtype=float).reshape(3, 2)
+    assert len(ds) == 4
+    assert all(_on_boundary(np.asarray(r.u, dtype=float), box) for r in ds)
