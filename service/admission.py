@@ -61,6 +61,10 @@ class Admission:
         lane = self._lanes.get(key)
         return (lane.running, len(lane.waiting)) if lane else (0, 0)
 
+    def running_total(self) -> int:
+        """Requests running model work now, over every model."""
+        return sum(lane.running for lane in self._lanes.values())
+
     def work_seconds(self, key: str) -> float | None:
         """The moving average of the time (s) a slot of ``key`` was held; None before any."""
         return self._work_s.get(key)

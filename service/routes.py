@@ -9,7 +9,6 @@ batch and sample limits) raise :class:`InputError` naming the field; the handler
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -21,7 +20,7 @@ from bucketfill.core.errors import InputError, ModelFitError
 from bucketfill.core.geometry import scoop_trajectory
 from bucketfill.core.trials import PLAUSIBLE_HEIGHT_M
 from bucketfill.models.control import drag_options
-from bucketfill.service.admission import admit, stop_check
+from bucketfill.service.admission import Admission, admit, stop_check
 from bucketfill.service.auth import require_token
 from bucketfill.service.errors import ApiError
 from bucketfill.service.metrics import CONTENT_TYPE, ServiceMetrics
@@ -101,16 +100,12 @@ def _metrics(request: Request) -> ServiceMetrics:
     return metrics
 
 
-_thread_state = threading.local()
-
-
 def _limit_torch_threads(n: int) -> None:
-    """Apply the torch thread limit in this worker thread (OpenMP's limit is per thread: a
+    """Apply the torch thread limit in this worker thread. OpenMP's limit is per thread (a
     limit set in the main thread does not reach the pool's threads, which then oversubscribe
-    the cores and run small GP predictions tens of times slower)."""
-    if getattr(_thread_state, "torch_threads", None) != n:
-        torch.set_num_threads(n)
-        _thread_state.torch_threads = n
+    the cores and run small GP predictions tens of times slower) and MKL's is per process,
+    so it is set at the start of every request's model work (a fraction of a microsecond)."""
+    torch.set_num_threads(n)
 
 
 def _use(request: Request, response: Response, name: str | None) -> LoadedModel:
@@ -118,7 +113,12 @@ def _use(request: Request, response: Response, name: str | None) -> LoadedModel:
 
     Called first in every model endpoint, in the worker thread that runs it.
     """
-    _limit_torch_threads(_settings(request).torch_threads)
+    settings = _settings(request)
+    admission: Admission = request.app.state.admission
+    # a request whose model work runs alone (this one holds the only slot) takes the cores
+    # that concurrent requests would share
+    alone = admission.running_total() <= 1
+    _limit_torch_threads(settings.solo_threads() if alone else settings.torch_threads)
     model = _registry(request).get(name)
     request.state.model_ref = (model.name, model.version)
     response.headers["X-Model-Name"] = model.name

@@ -8,6 +8,7 @@ service's "Settings").
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -33,6 +34,15 @@ class ServiceSettings(BaseSettings):
     )
     torch_threads: int = Field(
         1, ge=1, le=256, description="torch intra-op threads per worker (torch.set_num_threads)."
+    )
+    solo_torch_threads: int = Field(
+        0,
+        ge=0,
+        le=256,
+        description="torch intra-op threads of model work that starts while no other model "
+        "work runs in this worker process, so that a lone request (a dig loop's decision) "
+        "uses the cores that concurrent ones share; 0: the CPUs this process may use divided "
+        "by workers, at least torch_threads; equal to torch_threads turns the rule off.",
     )
     thread_pool_size: int = Field(
         8, ge=1, le=1024, description="Threads that run model work (endpoints) concurrently."
@@ -175,6 +185,16 @@ class ServiceSettings(BaseSettings):
         """The ``ControlSettings`` fields the ``decision_<field>`` settings set."""
         return {name.removeprefix("decision_"): getattr(self, name)
                 for name in type(self).model_fields if name.startswith("decision_")}
+
+    def solo_threads(self) -> int:
+        """The torch threads of model work that runs alone (``solo_torch_threads`` resolved)."""
+        if self.solo_torch_threads:
+            return self.solo_torch_threads
+        try:
+            cpus = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):  # pragma: no cover - not Linux
+            cpus = os.cpu_count() or 1
+        return max(self.torch_threads, cpus // self.workers)
 
     @property
     def auth_enabled(self) -> bool:
