@@ -37,7 +37,13 @@ from bucketfill.experiments.controllers import BundleController, RecordingContro
 from bucketfill.experiments.data import ensure_data, load_controllers, train_controllers
 from bucketfill.experiments.report import Report, fmt, new_figure, text_table
 from bucketfill.experiments.settings import ClosedLoopSettings, target_key
-from bucketfill.experiments.stats import paired_difference, summarise
+from bucketfill.experiments.stats import (
+    mean_interval,
+    paired_difference,
+    proportion_interval,
+    sd_interval,
+    summarise,
+)
 from bucketfill.models.bundleset import ControllerBundle
 from bucketfill.sim.params import WorldParams
 
@@ -89,16 +95,26 @@ def prediction_scores(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     ``episodes`` (records of :func:`_episode_record`, fills as fractions): ``pred_bias`` (mean of
     predicted − realised, points), ``pred_err_sd`` (their sd, n − 1, points), ``coverage_90``
     (share of episodes whose fill lies in the logged central 90 % predictive interval; ``None``
-    when the model logs no interval, e.g. the deterministic heuristic), ``n_scored``."""
+    when the model logs no interval, e.g. the deterministic heuristic), ``n_scored``; with
+    their 95 % intervals, so that a score outside its goal can be told from the sampling error
+    of n episodes (at n = 30 a perfectly calibrated 90 % interval covers 26 to 28 of them, a
+    share within 0.85–0.95, only 64 % of the time): ``pred_bias_ci`` (Student t),
+    ``pred_err_sd_ci`` (chi-square) and ``coverage_90_ci`` (Wilson score interval of the
+    binomial share)."""
     pairs = [(e["predicted_fill"], e["fill"], e.get("interval_90")) for e in episodes
              if e.get("fill") is not None and e.get("predicted_fill") is not None]
     err = np.array([100.0 * (p - y) for p, y, _ in pairs])
     inside = [lo <= y <= hi for _, y, iv in pairs if iv is not None for lo, hi in [iv]]
+    covered = bool(inside) and len(inside) == len(pairs)
     return {
         "pred_bias": float(err.mean()) if err.size else None,
         "pred_err_sd": float(err.std(ddof=1)) if err.size > 1 else None,
-        "coverage_90": float(np.mean(inside)) if inside and len(inside) == len(pairs) else None,
+        "coverage_90": float(np.mean(inside)) if covered else None,
         "n_scored": int(err.size),
+        "pred_bias_ci": mean_interval(err) if err.size > 1 else None,
+        "pred_err_sd_ci": sd_interval(err) if err.size > 1 else None,
+        "coverage_90_ci": proportion_interval(int(sum(inside)), len(inside)) if covered
+        else None,
     }
 
 
@@ -174,13 +190,25 @@ def _goals(stats: dict[str, dict[str, dict[str, Any]]],
     return g
 
 
+def _interval(ci: list[float] | None, digits: int = 2) -> str:
+    return "-" if ci is None else f"[{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
+
+
+def pooled_calibration(episodes: list[dict[str, Any]], controllers: tuple[str, ...]
+                       ) -> dict[str, dict[str, Any]]:
+    """:func:`prediction_scores` per controller over every target's episodes together: the
+    model's calibration with ~1/sqrt(targets) of one target's sampling error."""
+    return {c: prediction_scores([e for e in episodes if e["controller"] == c])
+            for c in controllers}
+
+
 def results_table(stats: dict[str, dict[str, dict[str, Any]]],
                   episodes: list[dict[str, Any]]) -> str:
     """The printed table: per target and controller, n, mean, std, RMSE, share within ±10
     (percent / share) with 95 % bootstrap intervals, mean drags and seconds per decision."""
     header = ["target", "controller", "n", "mean [95% CI]", "std", "RMSE [95% CI]",
-              "within ±10 [95% CI]", "pred bias", "pred err sd", "cov 90", "drags",
-              "s/decision"]
+              "within ±10 [95% CI]", "pred bias", "pred err sd", "cov 90", "cov 90 95% CI",
+              "drags", "s/decision"]
     rows = []
     keys = sorted({k for c in stats.values() for k in c}, key=float)
     for k in keys:
@@ -200,6 +228,7 @@ def results_table(stats: dict[str, dict[str, dict[str, Any]]],
                     (st.get("prediction", {}).get("pred_bias"), 1),
                     (st.get("prediction", {}).get("pred_err_sd"), 1),
                     (st.get("prediction", {}).get("coverage_90"), 2))),
+                _interval(st.get("prediction", {}).get("coverage_90_ci")),
                 fmt(np.mean([e["drags"] for e in eps]) if eps else math.nan),
                 fmt(np.mean(lat) if lat else math.nan, 2),
             ])
@@ -286,6 +315,7 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     report.json("closed_loop_details.json", {
         "settings": asdict(s), "stats": stats, "paired_rmse_vs_vhgpr": paired,
         "model_predicted": model_floor, "reachability": reach, "goals": goals,
+        "calibration_pooled": pooled_calibration(episodes, s.controllers),
         "timings_s": timings, "episodes": episodes,
         "bundles": {k: {"name": b.name, "version": b.version, "metrics": b.metrics}
                     for k, b in models.items()},
@@ -436,7 +466,8 @@ def _score(s: ClosedLoopSettings, episodes: list[dict[str, Any]], kinds: tuple[s
             eps = [e for e in episodes if e["controller"] == ctrl_name and e["target"] == t]
             scores = prediction_scores(eps)
             summary[ctrl_name][target_key(t)].update(
-                {k: scores[k] for k in ("pred_bias", "pred_err_sd", "coverage_90")})
+                {k: scores[k] for k in ("pred_bias", "pred_err_sd", "coverage_90",
+                                        "pred_bias_ci", "pred_err_sd_ci", "coverage_90_ci")})
             stats[ctrl_name][target_key(t)]["prediction"] = scores
     summary["bins"] = depth_bins_by_controller(episodes, s)
     return stats, summary, _paired(s, episodes), _model_floor(s, episodes, kinds)
@@ -505,6 +536,15 @@ intervals over episodes ({s.stats.resamples} resamples).""")
     report.text("`pred bias`: mean of (predicted − realised) fill of the executed scoop, points; "
                 "`pred err sd`: its standard deviation; `cov 90`: share of episodes whose fill "
                 "lies in the model's central 90 % predictive interval.")
+    pooled = pooled_calibration(episodes, s.controllers)
+    report.table(["controller, all targets", "n", "pred bias [95% CI]", "pred err sd [95% CI]",
+                  "cov 90 [95% CI]"],
+                 [[c, p["n_scored"],
+                   f"{fmt(p['pred_bias'], 1)} {_interval(p['pred_bias_ci'], 1)}",
+                   f"{fmt(p['pred_err_sd'], 1)} {_interval(p['pred_err_sd_ci'], 1)}",
+                   f"{fmt(p['coverage_90'], 2)} {_interval(p['coverage_90_ci'])}"
+                   if p["coverage_90"] is not None else "-"]
+                  for c, p in pooled.items() if p["n_scored"]])
     bins = depth_bins_by_controller(episodes, s)
     rows = [[c] + [f"{fmt(b['bias'], 1) if b['bias'] is not None else '-'} (n {b['n']})"
                    for b in per] for c, per in bins.items()]

@@ -89,3 +89,42 @@ def paired_difference(fills_a: Any, fills_b: Any, target: float,
     return {"n": int(a.size), "rmse_diff": diff,
             "ci": [float(np.percentile(boot, q)), float(np.percentile(boot, 100.0 - q))],
             "p_better": float(np.mean(boot < 0))}
+
+
+def mean_interval(values: Any, level: float = 0.95) -> list[float]:
+    """The Student-t interval of the mean of ``values`` (n >= 2) at ``level``."""
+    from scipy import stats
+
+    x = _fills(values, "values")
+    if x.size < 2:
+        raise InputError("an interval of the mean needs at least 2 values", field="values")
+    half = float(stats.t.ppf(0.5 + level / 2, x.size - 1)) * float(x.std(ddof=1)) \
+        / math.sqrt(x.size)
+    return [float(x.mean()) - half, float(x.mean()) + half]
+
+
+def sd_interval(values: Any, level: float = 0.95) -> list[float]:
+    """The chi-square interval of the standard deviation of ``values`` (n >= 2) at ``level``
+    (exact for normal values)."""
+    from scipy import stats
+
+    x = _fills(values, "values")
+    if x.size < 2:
+        raise InputError("an interval of the sd needs at least 2 values", field="values")
+    dof = x.size - 1
+    ss = float(((x - x.mean()) ** 2).sum())
+    return [math.sqrt(ss / float(stats.chi2.ppf(0.5 + level / 2, dof))),
+            math.sqrt(ss / float(stats.chi2.ppf(0.5 - level / 2, dof)))]
+
+
+def proportion_interval(k: int, n: int, level: float = 0.95) -> list[float]:
+    """The Wilson score interval of a binomial share ``k / n`` at ``level`` (scipy's
+    ``binomtest``; it keeps its coverage near the level for shares near 0 or 1, where the
+    normal approximation does not)."""
+    from scipy import stats
+
+    if isinstance(k, bool) or isinstance(n, bool) or not 0 <= int(k) <= int(n) or int(n) < 1:
+        raise InputError(f"a share needs 0 <= k <= n and n >= 1, got k={k!r}, n={n!r}",
+                         field="n")
+    ci = stats.binomtest(int(k), int(n)).proportion_ci(confidence_level=level, method="wilson")
+    return [float(ci.low), float(ci.high)]

@@ -45,14 +45,22 @@ def test_closed_loop_json_has_the_documented_schema(suite_out) -> None:
         assert set(per) == set(TARGETS)
         for st in per.values():
             assert set(st) == {"n", "mean", "std", "rmse", "within_10", "pred_bias",
-                               "pred_err_sd", "coverage_90"}
+                               "pred_err_sd", "coverage_90", "pred_bias_ci", "pred_err_sd_ci",
+                               "coverage_90_ci"}
+            lo, hi = st["pred_bias_ci"]
+            assert lo <= st["pred_bias"] <= hi
+            lo, hi = st["pred_err_sd_ci"]
+            assert lo <= st["pred_err_sd"] <= hi
             assert st["n"] == EPISODES
             assert all(math.isfinite(st[k]) for k in ("mean", "std", "rmse", "pred_bias"))
             assert 0.0 <= st["within_10"] <= 1.0
             if ctrl == "heuristic":
                 assert st["coverage_90"] is None  # deterministic: no interval
+                assert st["coverage_90_ci"] is None
             else:
                 assert 0.0 <= st["coverage_90"] <= 1.0
+                lo, hi = st["coverage_90_ci"]
+                assert 0.0 <= lo <= st["coverage_90"] <= hi <= 1.0
         assert len(bins[ctrl]) == 5
         assert sum(b["n"] for b in bins[ctrl]) == EPISODES * len(TARGETS)
 
@@ -151,3 +159,18 @@ def test_heteroscedasticity_table_f_is_the_variance_ratio(suite_out) -> None:
         assert 0.0 <= t["p"] <= 1.0
         assert t["significant"] == (t["p"] < het["alpha"])
     assert het["significant"] == sum(t["significant"] for t in het["tests"])
+
+
+def test_pooled_calibration_scores_every_target_of_a_controller_together(suite_out) -> None:
+    details = _json(suite_out / "closed-loop" / "closed_loop_details.json")
+    pooled = details["calibration_pooled"]
+    assert set(pooled) == set(CONTROLLERS)
+    for ctrl, p in pooled.items():
+        eps = [e for e in details["episodes"] if e["controller"] == ctrl
+               and e["fill"] is not None and e["predicted_fill"] is not None]
+        assert p["n_scored"] == len(eps)
+        err = [100 * (e["predicted_fill"] - e["fill"]) for e in eps]
+        assert p["pred_bias"] == pytest.approx(sum(err) / len(err))
+        if ctrl != "heuristic":
+            inside = [e["interval_90"][0] <= e["fill"] <= e["interval_90"][1] for e in eps]
+            assert p["coverage_90"] == pytest.approx(sum(inside) / len(inside))

@@ -40,3 +40,43 @@ def test_depth_bins_split_the_range_in_five_and_average_the_bias_per_bin():
     assert bins[4]["bias"] == pytest.approx(-2.0)
     assert bins[0]["depth_lo"] == pytest.approx(0.005) and bins[4]["depth_hi"] == \
         pytest.approx(0.05)
+
+
+def test_scores_carry_their_95_percent_intervals():
+    eps = [_ep(0.42, 0.40, interval=[0.38, 0.42]), _ep(0.40, 0.40, interval=[0.38, 0.42]),
+           _ep(0.44, 0.40, interval=[0.38, 0.42]), _ep(0.40, 0.45, interval=[0.38, 0.42])]
+    s = prediction_scores(eps)
+    # errors +2, 0, +4, −5 points: mean 0.25, sd 3.86; t(3) 97.5 % = 3.182
+    lo, hi = s["pred_bias_ci"]
+    assert (lo + hi) / 2 == pytest.approx(0.25)
+    assert (hi - lo) / 2 == pytest.approx(3.182446 * s["pred_err_sd"] / 2, rel=1e-5)
+    sd_lo, sd_hi = s["pred_err_sd_ci"]
+    assert sd_lo < s["pred_err_sd"] < sd_hi
+    # chi-square(3) quantiles 9.348 and 0.2158: sd·sqrt(3/q)
+    assert sd_lo == pytest.approx(s["pred_err_sd"] * (3 / 9.348404) ** 0.5, rel=1e-5)
+    assert sd_hi == pytest.approx(s["pred_err_sd"] * (3 / 0.2157953) ** 0.5, rel=1e-5)
+    assert s["coverage_90"] == pytest.approx(0.75)
+    c_lo, c_hi = s["coverage_90_ci"]
+    # Wilson: (p + z²/2n ± z sqrt(p(1−p)/n + z²/4n²)) / (1 + z²/n), z = 1.96, n = 4
+    z, n, p = 1.959964, 4, 0.75
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / (1 + z * z / n)
+    assert (c_lo, c_hi) == pytest.approx((centre - half, centre + half), rel=1e-5)
+
+
+def test_intervals_are_null_where_there_is_too_little_to_say():
+    s = prediction_scores([_ep(0.4, 0.41)])
+    assert s["pred_bias_ci"] is None and s["pred_err_sd_ci"] is None
+    assert s["coverage_90_ci"] is None
+
+
+def test_interval_helpers_refuse_what_they_cannot_score():
+    from bucketfill.core.errors import InputError
+    from bucketfill.experiments.stats import mean_interval, proportion_interval, sd_interval
+
+    for bad in ((5, 3), (-1, 3), (0, 0)):
+        with pytest.raises(InputError):
+            proportion_interval(*bad)
+    for fn in (mean_interval, sd_interval):
+        with pytest.raises(InputError):
+            fn([1.0])
