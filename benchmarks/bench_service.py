@@ -16,7 +16,9 @@ benchmark, in the same run:
 
 - times ``ControllerBundle.decide_transition`` in this process (one torch thread);
 - starts ``bucketfill serve`` (real uvicorn, the way users start it) on a free loopback port
-  with that path and its default settings otherwise, and times the same requests from a
+  with that path and its default settings otherwise (one torch thread per request beside
+  other model work; a request whose work runs alone takes ``--solo-threads``, default the
+  service's: the CPUs), and times the same requests from a
   separate load process at concurrency 1, 4 and 8 (threads, one keep-alive connection each;
   a client refused with 503 waits its ``Retry-After``): p50 / p95 / p99 latency of the
   decisions (200 answers), decisions per second, errors (any other answer, by code; ``n``
@@ -440,7 +442,13 @@ def main(argv: list[str] | None = None) -> int:
                              "(default: the reference importance:fd:option and every sampler "
                              "and warm start with the default Hessian); the first is the "
                              "reference of the ratios")
+    parser.add_argument("--solo-threads", type=int, default=0,
+                        help="the server's BUCKETFILL_SOLO_TORCH_THREADS: torch threads of a "
+                             "request whose model work runs alone (0, the service default: "
+                             "the CPUs per worker; 1: one thread, as a concurrent request)")
     args = parser.parse_args(argv)
+    if args.solo_threads < 0:
+        parser.error(f"--solo-threads must be >= 0, got {args.solo_threads}")
 
     import torch
 
@@ -450,8 +458,14 @@ def main(argv: list[str] | None = None) -> int:
                                      strict=False)))
               for p in args.paths.split(",")] if args.paths else decision_paths())
     ref_path = paths[0]
-    print(f"cores={os.cpu_count()}, torch threads=1 (in process and in the server), "
-          f"load average {load_average()}")
+    from bucketfill.service.settings import ServiceSettings
+
+    solo = ServiceSettings(model_dir=model_dir, torch_threads=1,
+                           solo_torch_threads=args.solo_threads).solo_threads()
+    print(f"cores={os.cpu_count()}, torch threads 1 in process; in the server 1 per request "
+          f"beside other model work, {solo} for a request whose model work runs alone "
+          f"(BUCKETFILL_SOLO_TORCH_THREADS={args.solo_threads}); load average "
+          f"{load_average()}")
 
     rows: list[tuple[str, str, int, dict[str, Any]]] = []
     decisions: dict[str, list[str]] = {}
@@ -471,7 +485,9 @@ def main(argv: list[str] | None = None) -> int:
 
         rows.append((path.label, "in process", 1,
                      measure_inprocess(call, args.requests, args.max_seconds)))
-        proc, url = start_server(model_dir, {**path.env(), "BUCKETFILL_TORCH_THREADS": "1"})
+        proc, url = start_server(model_dir, {**path.env(), "BUCKETFILL_TORCH_THREADS": "1",
+                                             "BUCKETFILL_SOLO_TORCH_THREADS":
+                                             str(args.solo_threads)})
         try:
             for c in CONCURRENCY:
                 http_row = measure_http(url, "/v1/decide-transition", bodies, args.requests, c,
