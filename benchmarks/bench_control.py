@@ -149,7 +149,8 @@ FULL_STROKE = 0.36
 def full_stroke(fill: VHGPR, soil: list[VHGPR], s: np.ndarray, y_d: float,
                 repeats: int = 9) -> None:
     """The full-stroke decision, importance sampling against quadrature, interleaved."""
-    paths = {"importance": ControlSettings(), "quadrature": ControlSettings(sampler="quadrature")}
+    paths = {"importance": ControlSettings(sampler="importance"),
+             "quadrature": ControlSettings(sampler="quadrature")}
     times: dict[str, list[float]] = {name: [] for name in paths}
     last = {}
     for name, st in paths.items():  # warm-up

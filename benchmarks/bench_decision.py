@@ -20,8 +20,8 @@ k = 64 per option, forward-difference Hessians, samples warm-started at their op
 the fast path adds closed-form derivatives (``hessian="analytic"``: the fill model's fused jet
 and the numpy Newton loop, the noise variance's curvature term reused while below
 ``curvature_reuse_rtol``), first-order predicted warm starts (``warm_start="predicted"``) and
-the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``). Torch runs on
-``--threads`` threads.
+the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``, the default). Torch
+runs on ``--threads`` threads.
 
 Usage: ``python benchmarks/bench_decision.py [--bundle DIR] [--episodes N] [--threads T]``;
 without ``--bundle`` a bundle set is trained at ``bucketfill train``'s defaults from 400
@@ -54,15 +54,17 @@ FULL_STROKE = 0.36
 CACHE = Path.home() / ".cache" / "bucketfill" / "bench"
 
 PATHS: dict[str, ControlSettings] = {
-    "reference (importance, fd)": ControlSettings(hessian="fd", warm_start="option"),
-    "importance, analytic": ControlSettings(hessian="analytic", warm_start="option"),
-    "importance, analytic, predicted": ControlSettings(hessian="analytic",
+    "reference (importance, fd)": ControlSettings(sampler="importance", hessian="fd",
+                                                  warm_start="option"),
+    "importance, analytic": ControlSettings(sampler="importance", hessian="analytic",
+                                            warm_start="option"),
+    "importance, analytic, predicted": ControlSettings(sampler="importance", hessian="analytic",
                                                        warm_start="predicted"),
-    "quadrature, analytic, predicted": ControlSettings(sampler="quadrature", hessian="analytic",
-                                                       warm_start="predicted"),
+    "defaults (quadrature, analytic, predicted)": ControlSettings(),
 }
-FAST = "quadrature, analytic, predicted"
-DEFAULT = "importance, analytic, predicted"
+DEFAULT = "defaults (quadrature, analytic, predicted)"
+IMPORTANCE = "importance, analytic, predicted"
+"""The fast path with the method's importance sampling (the default before the quadrature)."""
 REFERENCE = "reference (importance, fd)"
 
 
@@ -227,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
               f"|option cost − reference| median {zs['median']:.2f} / p95 {zs['p95']:.2f} / "
               f"max {zs['max']:.2f} SE over {zs['n']} options; scoop-now cost rel. diff max "
               f"{row['scoop_cost_rel_diff_max']:.1e}")
-    for name in (DEFAULT, FAST):
+    for name in (IMPORTANCE, DEFAULT):
         row = t[name]
         print(f"  goal in process >= 8x the reference, {name}: {row['speedup']:.1f}x wall, "
               f"{row['cpu_speedup']:.1f}x CPU ({'met' if row['speedup'] >= 8 else 'NOT met'})")

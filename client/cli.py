@@ -248,7 +248,9 @@ def _count(trials: int, seed: int) -> None:
 @click.option("--random-depth", is_flag=True, help="Draw each trial's depth in --depth-range.")
 @click.option("--depth-range", type=(float, float), default=(0.005, 0.05), show_default=True,
               help="Range (m) of --random-depth.")
-@click.option("--samples", type=int, default=None, help="Importance samples per drag option.")
+@click.option("--samples", type=int, default=None,
+              help="Importance samples per drag option (default: the service's decision "
+              "sampler, the quadrature unless set otherwise).")
 @click.option("--deadline", type=float, default=30.0, show_default=True,
               help="Deadline of each service call (s), retries included.")
 @click.option("--wait-ready", "wait_ready", type=float, default=WAIT_READY_S, show_default=True,

@@ -124,7 +124,8 @@ def _closed_loop_settings(episodes: int, seed: int, targets: str, depth_range: s
 @click.option("--depth-range", default="0.005,0.05", show_default=True,
               help="Penetration depths drawn uniformly in MIN,MAX (m).")
 @click.option("--samples", type=int, default=None,
-              help="Importance samples per drag option (default: the controller's).")
+              help="Decide by importance sampling with this many samples per drag option "
+              "(default: the controller's quadrature).")
 @click.option("--controllers", default="vhgpr,homoscedastic,heuristic", show_default=True)
 @click.option("--bootstrap", type=int, default=StatsSettings.resamples, show_default=True,
               help="Bootstrap resamples.")
@@ -169,7 +170,8 @@ def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | N
 @click.option("--targets", default=",".join(f"{t:.2f}" for t in TARGETS), show_default=True,
               help="Target fill factors (fractions), comma-separated.")
 @click.option("--samples", type=int, default=None,
-              help="Importance samples per drag option (default: the controller's).")
+              help="Decide by importance sampling with this many samples per drag option "
+              "(default: the controller's quadrature).")
 @click.option("--boundary-share", type=float, default=0.0, show_default=True,
               help="Share of the collected training scoops on the scoop box's faces, edges and "
               "corners (0: all uniform in the box).")
@@ -262,7 +264,8 @@ def noise_ceiling(out: str, seed: int, threads: int, progress: bool, data: str |
 @click.option("--replays", type=int, default=CostTraceSettings.replays, show_default=True,
               help="Replays of the optimal scoop per step.")
 @click.option("--samples", type=int, default=None,
-              help="Importance samples per drag option (default: the controller's).")
+              help="Decide by importance sampling with this many samples per drag option "
+              "(default: the controller's quadrature).")
 def cost_trace(out: str, seed: int, threads: int, progress: bool, data: str | None,
                trials: int, fill_points: int, soil_points: int, bundles: str | None,
                target: float, depth: float, replays: int, samples: int | None) -> None:
@@ -328,7 +331,8 @@ def heteroscedasticity(out: str, seed: int, threads: int, progress: bool, repeat
 @click.option("--episodes", type=int, default=ClosedLoopSettings.episodes, show_default=True,
               help="Closed-loop episodes per target and controller.")
 @click.option("--samples", type=int, default=None,
-              help="Importance samples per drag option (default: the controller's).")
+              help="Decide by importance sampling with this many samples per drag option "
+              "(default: the controller's quadrature).")
 @click.option("--fill-sizes", default=",".join(map(str, LearningCurveSettings.fill_sizes)),
               show_default=True)
 @click.option("--soil-sizes", default=",".join(map(str, LearningCurveSettings.soil_sizes)),

@@ -119,11 +119,15 @@ class ControlSettings:
     per problem (or take its option's, for a look-ahead sample) and reuse it while it is below
     this fraction of the Hessian's norm (a relative error of that order in the step's Hessian
     only: the values, gradients and stopping tests stay exact); 0 computes it at every step."""
-    sampler: Literal["importance", "quadrature"] = "importance"
-    """How ``C_d`` integrates over the soil state after a drag: ``k`` importance samples from
-    the widened proposal (the method's estimator), or a deterministic Gauss–Hermite product
-    rule of ``quadrature_nodes``² nodes on the moment-matched Gaussian, weighted by the soil
-    models' density ratio (``k`` is then not used)."""
+    sampler: Literal["importance", "quadrature"] = "quadrature"
+    """How ``C_d`` integrates over the soil state after a drag when the caller gives no sample
+    count: a deterministic Gauss–Hermite product rule of ``quadrature_nodes``² nodes on the
+    moment-matched Gaussian, weighted by the soil models' density ratio (the default: the
+    same decisions as the method's 64 importance samples on 230 of 231 recorded requests, in
+    about 60 % of the time, see the README), or ``samples`` importance samples from the
+    widened proposal (the method's estimator). A caller that asks for ``k`` samples
+    (:func:`decide_transition`'s ``k``) gets importance sampling with ``k`` draws whatever
+    this says."""
     quadrature_nodes: int = 5
     """Nodes per soil component of the quadrature rule: odd, >= 3 (the inner three carry the
     embedded rule of the error estimate)."""
@@ -992,25 +996,26 @@ def _check_decision_inputs(proprio: Any, k: int | None, n_s: int, settings: Cont
         if p_now.shape[0] != 1 or np.any(p_now < 0):
             raise InputError("proprio must be one [depth, dragged] pair of lengths >= 0 (m)",
                              field="proprio")
+    if settings.sampler not in ("importance", "quadrature"):
+        raise InputError(f"unknown sampler {settings.sampler!r}", field="sampler")
+    # a sample count asked for is importance sampling with that many draws
+    quadrature = settings.sampler == "quadrature" and k is None
     k = settings.samples if k is None else int(k)
     if not 1 <= k <= settings.max_samples:
         raise InputError(
             f"samples must be in [1, {settings.max_samples}], got {k}", field="samples"
         )
-    quadrature = settings.sampler == "quadrature"
     if quadrature:
         if settings.quadrature_nodes not in (5, 7, 9):
             raise InputError(f"quadrature_nodes must be 5, 7 or 9, got "
                              f"{settings.quadrature_nodes}", field="quadrature_nodes")
         k = settings.quadrature_nodes**n_s
-    elif settings.sampler != "importance":
-        raise InputError(f"unknown sampler {settings.sampler!r}", field="sampler")
     return p_now, k, quadrature
 
 
 def _lookahead(
     soil_models: Sequence[SoilModel], s_now: np.ndarray, lengths: np.ndarray, k: int,
-    settings: ControlSettings,
+    settings: ControlSettings, quadrature: bool,
 ) -> tuple[np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The soil states after each drag option: samples (n_v · k, n_s), each option's predicted
     mean (n_v, n_s), the samples' log weights (n_v, k) and, for the quadrature, the log weights
@@ -1024,7 +1029,7 @@ def _lookahead(
         lats = [mdl.latent(Xi) for mdl in soil_models]  # one evaluation per option
         mean = torch.stack([lat.a for lat in lats], dim=-1)  # (n_v, n_s)
         var = torch.stack([lat.variance for lat in lats], -1)
-        if settings.sampler == "quadrature":
+        if quadrature:
             nodes, log_w, log_w3 = _quadrature_nodes(
                 soil_models, lats, mean, var, settings.quadrature_nodes
             )
@@ -1130,16 +1135,18 @@ def decide_transition(
     exactly: after dragging v the fill model sees ``[s*, depth, dragged + v]`` with ``s*`` drawn
     from the soil models (which take ``ξ = [s′, v]`` either way).
 
-    For every allowed drag length v, ``k`` soil states are drawn from a proposal ``q`` (a
+    For every allowed drag length v, ``k`` soil states (``k`` given, or ``settings.sampler``
+    "importance"; default ``settings.samples``) are drawn from a proposal ``q`` (a
     Gaussian moment-matched to the soil models' predictive distribution, its standard deviation
     widened by ``settings.proposal_widening``), weighted by ``P(s*|ξ)/q(s*)`` with ``P`` from the
     soil models' Gauss–Hermite densities, and scored by their optimal scoop cost. The current
     state and each option's predicted mean state are optimised multi-started; then all samples
     of all v are optimised in one batched call, each warm-started from its option's optimum.
-    The draws are common across v. With ``settings.sampler == "quadrature"`` the draws are
-    the nodes of a Gauss–Hermite product rule instead (see :class:`ControlSettings`), optimised
-    the same way, and ``stderr`` is the rule's error estimate. ``should_stop`` is asked before
-    each stage and every optimiser iteration (see :func:`minimise_on_unit_box`).
+    The draws are common across v. With ``settings.sampler == "quadrature"`` (the default)
+    and no ``k`` the draws are the nodes of a Gauss–Hermite product rule instead (see
+    :class:`ControlSettings`), optimised the same way, and ``stderr`` is the rule's error
+    estimate. ``should_stop`` is asked before each stage and every optimiser iteration (see
+    :func:`minimise_on_unit_box`).
     """
     settings = settings or ControlSettings()
     y_d = check_target(y_d)
@@ -1154,7 +1161,8 @@ def decide_transition(
     lengths = drag_options(remaining_stroke, drag_step)
     n_v = lengths.size
     _check_stop(should_stop)
-    samples, mean, log_w, log_w3 = _lookahead(soil_models, s_now, lengths, k, settings)
+    samples, mean, log_w, log_w3 = _lookahead(soil_models, s_now, lengths, k, settings,
+                                              quadrature)
     # the arm's own state after each option: same depth, dragged + v (exact)
     p_opt = np.repeat(p_now, n_v, axis=0)
     if p_now.shape[1]:

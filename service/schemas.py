@@ -298,7 +298,9 @@ class DecideTransitionRequest(SoilInput, ArmInput):
         description="Drag stroke left in the workspace L (m)."
     )
     samples: count(1) | None = Field(  # type: ignore[valid-type]
-        None, description="Importance samples per drag option k."
+        None, description="Importance samples per drag option k; given, the decision is "
+        "importance sampling with k draws per option; omitted, the service's decision "
+        "sampler (default the Gauss–Hermite quadrature, n_samples nodes per option)."
     )
     bounds: BoundsRows | None = Field(
         None, description="Tighter action box [[min, max]] × 3 (m), inside the model's."
@@ -308,7 +310,9 @@ class DecideTransitionRequest(SoilInput, ArmInput):
 class DragOptionOut(BaseModel):
     length: float = Field(description="Drag length v (m).")
     cost: float | None = Field(description="Expected cost after dragging v; null if no estimate.")
-    stderr: float | None = Field(description="Its Monte Carlo standard error; null if none.")
+    stderr: float | None = Field(description="Its error estimate: the importance samples' "
+                                 "standard error, or the quadrature's difference to its "
+                                 "embedded rule; null if none.")
     n_samples: int
     ess: float | None = Field(description="Effective sample size of the importance weights.")
 

@@ -122,11 +122,12 @@ class ServiceSettings(BaseSettings):
         "else 408 and the connection is closed.",
     )
     decision_sampler: str = Field(
-        "importance",
+        "quadrature",
         description="How /v1/decide-transition integrates over the soil state after a drag "
-        "(ControlSettings.sampler): 'importance', the method's importance sampling (the "
-        "request's samples per drag option), or 'quadrature', the Gauss–Hermite product rule "
-        "(a fixed node count; samples is not used).",
+        "when the request gives no samples (ControlSettings.sampler): 'quadrature', the "
+        "Gauss–Hermite product rule (a fixed node count, the fast path), or 'importance', the "
+        "method's importance sampling with the controller's default sample count. A request "
+        "that gives samples is decided by importance sampling with that many per drag option.",
     )
     decision_hessian: str = Field(
         "analytic",

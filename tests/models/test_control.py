@@ -370,13 +370,27 @@ def test_quadrature_drag_cost_agrees_with_plain_monte_carlo(models):
         assert abs(opt.cost - mc) <= 4 * math.hypot(opt.stderr, mc_se), (opt, mc, mc_se)
 
 
-def test_quadrature_is_deterministic_and_ignores_seed_and_sample_count(models):
+def test_quadrature_is_the_default_deterministic_and_ignores_the_seed(models):
     fill, soil = models
     args = (fill, soil, np.array([0.3, 0.0]), 0.65, 3 * DRAG_STEP, DRAG_STEP, BOUNDS)
     a = decide_transition(*args, settings=QUAD)
-    b = decide_transition(*args, k=7, settings=ControlSettings(sampler="quadrature", seed=5))
+    b = decide_transition(*args, settings=ControlSettings(seed=5))
     assert [(o.cost, o.stderr, o.ess) for o in a.drag_options] == \
         [(o.cost, o.stderr, o.ess) for o in b.drag_options]
+    assert [o.n_samples for o in b.drag_options] == [25, 25, 25]
+
+
+def test_a_sample_count_asked_for_is_importance_sampling_whatever_the_sampler(models):
+    fill, soil = models
+    args = (fill, soil, np.array([0.3, 0.0]), 0.65, 3 * DRAG_STEP, DRAG_STEP, BOUNDS)
+    asked = decide_transition(*args, k=7, settings=QUAD)
+    importance = decide_transition(*args, k=7, settings=ControlSettings(sampler="importance"))
+    assert [o.n_samples for o in asked.drag_options] == [7, 7, 7]
+    assert [(o.cost, o.stderr, o.ess) for o in asked.drag_options] == \
+        [(o.cost, o.stderr, o.ess) for o in importance.drag_options]
+    # and the importance default count without k
+    plain = decide_transition(*args, settings=ControlSettings(sampler="importance"))
+    assert [o.n_samples for o in plain.drag_options] == [64, 64, 64]
 
 
 def test_finer_quadrature_moves_the_cost_less_than_its_error_estimate(models):

@@ -24,9 +24,9 @@ def _body(bundle: ControllerBundle) -> dict[str, object]:
 
 
 @pytest.fixture(scope="module")
-def quadrature_client(bundle_root: Path) -> Iterator[TestClient]:
+def importance_client(bundle_root: Path) -> Iterator[TestClient]:
     settings = ServiceSettings(model_dir=bundle_root, load_in_background=False,
-                               decision_sampler="quadrature")
+                               decision_sampler="importance")
     with TestClient(create_app(settings)) as client:
         yield client
 
@@ -51,7 +51,7 @@ def test_decision_sampler_is_read_from_the_environment(
     assert load_settings(model_dir=tmp_path).decision_sampler == "quadrature"
 
 
-def test_default_service_decides_with_importance_sampling(
+def test_a_request_with_samples_is_decided_by_importance_sampling_with_them(
     client: TestClient, bundle: ControllerBundle
 ):
     response = client.post("/v1/decide-transition", json=_body(bundle))
@@ -59,22 +59,34 @@ def test_default_service_decides_with_importance_sampling(
     assert [o["n_samples"] for o in response.json()["drag_options"]] == [8, 8, 8]
 
 
-def test_quadrature_service_decides_as_the_quadrature_controller(
-    quadrature_client: TestClient, bundle_root: Path, bundle: ControllerBundle
+def test_default_service_decides_as_the_quadrature_controller(
+    client: TestClient, bundle_root: Path, bundle: ControllerBundle
 ):
-    body = _body(bundle)
-    response = quadrature_client.post("/v1/decide-transition", json=body)
+    body = {k: v for k, v in _body(bundle).items() if k != "samples"}
+    response = client.post("/v1/decide-transition", json=body)
     assert response.status_code == 200
     got = response.json()
     reference = ControllerBundle.load(
         bundle_root / NAME / VERSION, settings=ControlSettings(sampler="quadrature")
-    ).decide_transition([body["soil_state"]], 0.65, body["remaining_stroke"], k=8,
+    ).decide_transition([body["soil_state"]], 0.65, body["remaining_stroke"],
                         **bundle_arm(arm_state(bundle)))
     nodes = ControlSettings().quadrature_nodes ** bundle.n_soil
-    assert [o["n_samples"] for o in got["drag_options"]] == [nodes] * 3  # not the 8 asked for
+    assert [o["n_samples"] for o in got["drag_options"]] == [nodes] * 3
     assert got["decision"] == reference.decision
     assert [o["cost"] for o in got["drag_options"]] == pytest.approx(
         [o.cost for o in reference.drag_options], rel=1e-9)
+    assert [o["stderr"] for o in got["drag_options"]] == pytest.approx(
+        [o.stderr for o in reference.drag_options], rel=1e-9)
+
+
+def test_importance_service_without_samples_uses_the_controllers_count(
+    importance_client: TestClient, bundle: ControllerBundle
+):
+    body = {k: v for k, v in _body(bundle).items() if k != "samples"}
+    response = importance_client.post("/v1/decide-transition", json=body)
+    assert response.status_code == 200
+    k = ControlSettings().samples
+    assert [o["n_samples"] for o in response.json()["drag_options"]] == [k, k, k]
 
 
 def test_service_defaults_are_the_controller_defaults(tmp_path: Path):
