@@ -109,6 +109,21 @@ class ExplorationSettings:
                              field="boundary_share")
         object.__setattr__(self, "boundary_share", float(share))
 
+    def design(self) -> dict[str, Any]:
+        """The fields that differ from their defaults (the depth-map grid aside: the data-set
+        manifest records it as ``depth_map``), JSON-ready. A simulated collection's manifest
+        records them as ``exploration``, so a data set is never resumed with another design
+        (the trial writer refuses a different manifest); empty at the defaults, so data sets
+        collected before the record resume as they did."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            if f.name == "spec" or f.default is dataclasses.MISSING:
+                continue
+            value, default = getattr(self, f.name), f.default
+            if value != default:
+                out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
     def step_range(self, rig: RigSpec) -> tuple[int, int]:
         """(fewest, most) drag steps of a trial on ``rig``; raises :class:`InputError` when
         ``min_steps`` exceeds what the rig's stroke allows."""

@@ -98,9 +98,10 @@ class FlywheelSettings:
 
 def merge_datasets(sources: Sequence[Path], out: Path) -> int:
     """Write every trial of the data sets ``sources`` into the new data set ``out``, numbered
-    0, 1, … in order (the manifest of the first source, its seed cleared). Returns the trial
-    count. Raises :class:`InputError` when the sources were recorded on different rigs (their
-    world, scoop box, drag step, depth-map grid or bucket differ) or ``out`` exists."""
+    0, 1, … in order (the manifest of the first source, its seed and its ``exploration``
+    design record cleared). Returns the trial count. Raises :class:`InputError` when the
+    sources were recorded on different rigs (their world, scoop box, drag step, depth-map grid
+    or bucket differ) or ``out`` exists."""
     if out.exists():
         raise InputError(f"{out} exists already: a merged data set is written once", field="out")
     sets = [TrialDataset(p) for p in sources]
@@ -112,7 +113,9 @@ def merge_datasets(sources: Sequence[Path], out: Path) -> int:
         if diff:
             raise InputError(f"{p} was recorded on another rig (differs in {diff})",
                              field="sources")
-    writer = TrialWriter(out, {**first, "seed": None})
+    # a merged set mixes designs (random trials and closed-loop episodes): no exploration record
+    merged = {k: v for k, v in first.items() if k != "exploration"}
+    writer = TrialWriter(out, {**merged, "seed": None})
     n = 0
     for ds in sets:
         for rec in ds:

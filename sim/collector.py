@@ -113,7 +113,10 @@ def collect(out: str | Path, trials: int, seed: int, params: WorldParams | None 
     p = params or WorldParams()
     s = settings or CollectSettings()
     sim = _SimCollector(p, s)
-    writer = TrialWriter(out, sim.rig_spec.manifest(seed))
+    manifest = sim.rig_spec.manifest(seed)
+    if s.design():  # a non-default design is part of the data set's identity
+        manifest["exploration"] = s.design()
+    writer = TrialWriter(out, manifest)
     done = writer.completed_ids()
     todo = [i for i in range(trials) if i not in done]
     bar = None

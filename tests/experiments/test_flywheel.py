@@ -26,6 +26,18 @@ def test_merge_numbers_every_trial_of_every_source_in_order(tmp_path):
         merge_datasets([tmp_path / "a"], tmp_path / "m")
 
 
+def test_merge_of_a_boundary_design_set_drops_its_design_record(tmp_path):
+    from bucketfill.sim.collector import CollectSettings
+
+    collect(tmp_path / "a", 2, seed=1, settings=CollectSettings(boundary_share=0.5),
+            progress=False)
+    collect(tmp_path / "b", 1, seed=2, progress=False)
+    assert merge_datasets([tmp_path / "a", tmp_path / "b"], tmp_path / "m") == 3
+    merged = TrialDataset(tmp_path / "m").manifest
+    assert "exploration" not in merged
+    assert merged["scoop_box"] == TrialDataset(tmp_path / "a").manifest["scoop_box"]
+
+
 def test_merge_refuses_data_of_another_rig(tmp_path):
     from bucketfill.sim.params import WorldParams
 

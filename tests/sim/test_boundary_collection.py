@@ -97,3 +97,31 @@ def test_experiment_data_collection_uses_the_share(tmp_path):
     box = np.asarray(ds.manifest["scoop_box"], dtype=float).reshape(3, 2)
     assert len(ds) == 4
     assert all(_on_boundary(np.asarray(r.u, dtype=float), box) for r in ds)
+
+
+def _files(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_collection_records_its_design_and_is_not_resumed_with_another(tmp_path):
+    out = tmp_path / "d"
+    collect(out, 2, seed=3, settings=CollectSettings(boundary_share=0.3), progress=False)
+    assert TrialDataset(out).manifest["exploration"] == {"boundary_share": 0.3}
+    before = _files(out)
+    for other in (CollectSettings(), CollectSettings(boundary_share=0.5),
+                  CollectSettings(depth_bins=0, boundary_share=0.3)):
+        with pytest.raises(InputError) as err:
+            collect(out, 4, seed=3, settings=other, progress=False)
+        assert "exploration" in str(err.value)
+    assert _files(out) == before  # nothing written by the refused resumes
+    res = collect(out, 4, seed=3, settings=CollectSettings(boundary_share=0.3), progress=False)
+    assert (res.written, res.skipped) == (2, 2)
+
+
+def test_a_default_design_adds_nothing_to_the_manifest(tmp_path):
+    # data sets collected before the design was recorded resume as they did
+    collect(tmp_path / "d", 1, seed=3, progress=False)
+    assert "exploration" not in TrialDataset(tmp_path / "d").manifest
+    assert CollectSettings().design() == {}
+    assert CollectSettings(depth_range=(0.01, 0.04), min_steps=1).design() == {
+        "depth_range": [0.01, 0.04], "min_steps": 1}
