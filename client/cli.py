@@ -350,7 +350,11 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
     exploration trial of bucketfill.core.exploration, the one bucketfill sim collect runs."""
     from bucketfill.client.loop import DigLoop, summary_table
     from bucketfill.client.store import TrialStore
-    from bucketfill.core.exploration import ExplorationSettings, plan_exploration
+    from bucketfill.core.exploration import (
+        ExplorationSettings,
+        collection_manifest,
+        plan_exploration,
+    )
 
     if log is None and out is None:
         raise InputError("give --log PATH and/or --out DIR", field="out")
@@ -364,10 +368,11 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
                                   depth_bins=depth_bins)
     explore.check(devices.spec)
     plans = [plan_exploration(i, seed, devices.spec, explore) for i in range(trials)]
+    dataset = collection_manifest(devices.spec, seed, explore)
     if out is not None:
         from bucketfill.core.trials import TrialWriter
 
-        TrialWriter(out, devices.spec.manifest(seed))  # refuses another data set up front
+        TrialWriter(out, dataset)  # refuses another data set up front
     tmp = None
     if log is None:
         tmp = tempfile.TemporaryDirectory(prefix="bucketfill-collect-")
@@ -392,7 +397,7 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
                 loop = DigLoop(devices.robot, devices.camera, store, None, devices.spec,
                                prepare_trial=devices.prepare(), on_step=_tracer(trace),
                                run_config={"command": "collect", "seed": seed}, run_seed=seed,
-                               start_pose=pose)
+                               start_pose=pose, dataset=dataset)
                 if progress:
                     from tqdm import tqdm
 

@@ -362,7 +362,9 @@ class DigLoop:
     called with each plan before its trial (the simulator resets its world there; on the rig it
     may wait for the operator). ``on_step(trial_id, index, kind)``: called after each step is
     committed. ``run_config``: extra JSON stored in every trial's config (the command line);
-    ``run_seed``: the seed recorded in the data-set manifest. ``start_pose``: where the bucket
+    ``run_seed``: the seed recorded in the data-set manifest; ``dataset``: that manifest
+    (default the rig's, :meth:`RigSpec.manifest`; an exploration collection passes
+    :func:`~bucketfill.core.exploration.collection_manifest`). ``start_pose``: where the bucket
     goes (``robot.move_to``) at the start of every trial, its cutting edge on the soil surface
     (the real rig; the simulator's reset puts the bucket at its start pose itself).
     """
@@ -382,6 +384,7 @@ class DigLoop:
         run_config: dict[str, Any] | None = None,
         run_seed: int | None = None,
         start_pose: BucketPose | None = None,
+        dataset: dict[str, Any] | None = None,
     ) -> None:
         if fallback not in FALLBACKS:
             raise InputError(f"fallback must be one of {FALLBACKS}, got {fallback!r}",
@@ -399,6 +402,7 @@ class DigLoop:
         self.on_step = on_step
         self.run_config = dict(run_config or {})
         self.run_seed = run_seed
+        self.dataset = dataset
         self.start_pose = None if start_pose is None else check_pose(start_pose, "start_pose")
         self._heuristic: HeuristicController | None = None
         if fallback == "heuristic":  # built now: a problem with it shows before the arm moves
@@ -439,7 +443,8 @@ class DigLoop:
             "camera": self.camera.name,
             "settings": {k: getattr(self.settings, k) for k in
                          self.settings.__dataclass_fields__},
-            "dataset": self.rig.manifest(self.run_seed),
+            "dataset": self.dataset if self.dataset is not None
+            else self.rig.manifest(self.run_seed),
         }
 
     # -- one trial --------------------------------------------------------------------------

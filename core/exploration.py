@@ -187,6 +187,19 @@ def _boundary_action(u: np.ndarray, box: np.ndarray, rng: np.random.Generator,
     return out
 
 
+def collection_manifest(rig: RigSpec, seed: int | None,
+                        settings: ExplorationSettings | None = None) -> dict[str, Any]:
+    """The data-set manifest of an exploration collection on ``rig`` seeded ``seed``: the
+    rig's (:meth:`RigSpec.manifest`) with the design's fields off their defaults as
+    ``exploration`` (:meth:`ExplorationSettings.design`; absent at the defaults). The one
+    manifest of ``bucketfill sim collect`` and ``bucketfill-edge collect``."""
+    manifest = rig.manifest(seed)
+    design = (settings or ExplorationSettings()).design()
+    if design:  # a non-default design is part of the data set's identity
+        manifest["exploration"] = design
+    return manifest
+
+
 def plan_exploration(trial_id: int, collection_seed: int | None, rig: RigSpec,
                      settings: ExplorationSettings | None = None, *,
                      seed: int | None = None) -> ExplorationTrial:

@@ -20,7 +20,12 @@ import numpy as np
 from scipy import stats
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.exploration import ExplorationSettings, plan_exploration, run_exploration
+from bucketfill.core.exploration import (
+    ExplorationSettings,
+    collection_manifest,
+    plan_exploration,
+    run_exploration,
+)
 from bucketfill.core.geometry import DepthMapSpec
 from bucketfill.core.perception import depth_map
 from bucketfill.core.trials import TrialRecord, TrialWriter, trial_seed
@@ -113,10 +118,7 @@ def collect(out: str | Path, trials: int, seed: int, params: WorldParams | None 
     p = params or WorldParams()
     s = settings or CollectSettings()
     sim = _SimCollector(p, s)
-    manifest = sim.rig_spec.manifest(seed)
-    if s.design():  # a non-default design is part of the data set's identity
-        manifest["exploration"] = s.design()
-    writer = TrialWriter(out, manifest)
+    writer = TrialWriter(out, collection_manifest(sim.rig_spec, seed, s))
     done = writer.completed_ids()
     todo = [i for i in range(trials) if i not in done]
     bar = None
