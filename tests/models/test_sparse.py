@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import scipy.integrate
 import torch
+from sparse_roundoff import roundoff_tol
 
 from bucketfill.core.errors import BundleError, InputError
 from bucketfill.models import VHGPR, HeteroscedasticGaussianLikelihood, SparseVHGPR
@@ -384,9 +385,10 @@ def test_latent_jet_matches_autograd_gradients_and_their_differences(fitted) -> 
     for name in ("a", "c2", "mu", "s2"):
         # the variances k** + kᵀWk cancel: W = L^{-T}(S − I)L^{-1} has entries up to ~1/jitter,
         # so the jet's factorised kernel and latent's fused one differ by the kernel's
-        # round-off times Σ|W| (test_sparse_jet.py bounds it; ~1e-11 here)
+        # round-off times Σ|W| (sparse_roundoff; ~1e-11 at one BLAS thread, 1.1e-9 seen with
+        # the thread count an earlier service test in the worker left)
         torch.testing.assert_close(getattr(jet, name), getattr(lat, name), rtol=1e-9,
-                                   atol=1e-9)
+                                   atol=max(1e-9, roundoff_tol(model, name)))
         torch.testing.assert_close(getattr(jet, "d" + name), grad_of(name, x0),
                                    rtol=1e-5, atol=1e-5)
         for j in range(2):

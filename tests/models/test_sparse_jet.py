@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from sparse_roundoff import roundoff_tol
 
 from bucketfill.core.errors import InputError
 from bucketfill.models import SparseSettings, SparseVHGPR
@@ -21,7 +22,6 @@ from bucketfill.models.jet import LatentJet
 
 BOUNDS = np.array([[0.0, 0.04], [0.0, 0.12], [0.0, 0.08]])
 FIELDS = ("a", "c2", "mu", "s2")
-EPS = torch.finfo(torch.float64).eps
 
 
 @pytest.fixture(scope="module")
@@ -44,15 +44,7 @@ def _test_inputs(model: SparseVHGPR, m: int = 7, seed: int = 1) -> torch.Tensor:
     return torch.as_tensor(rng.uniform(lo, hi, size=(m, X.shape[1])))
 
 
-def _tol(model: SparseVHGPR, name: str) -> float:
-    """The round-off scale (raw units) of a latent moment evaluated two ways: eps · Σ|α| σ0²
-    for a mean, eps · Σ|W| σ0⁴ for a variance (module docstring), times 10."""
-    c = model._cache[0 if name in ("a", "c2") else 1]
-    if name in ("a", "mu"):
-        return 10 * EPS * float(c["alpha"].abs().sum() * c["os"]) * (
-            model._y_std if name == "a" else 1.0)
-    return 10 * EPS * float(c["w"].abs().sum() * c["os"] ** 2) * (
-        model._y_std**2 if name == "c2" else 1.0)
+_tol = roundoff_tol
 
 
 def _shortest_lengthscale(model: SparseVHGPR) -> float:
