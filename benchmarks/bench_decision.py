@@ -136,14 +136,12 @@ def _decide(bundle: ControllerBundle, settings: ControlSettings, r: Request,
                                     depth=r.depth, dragged=r.dragged)
 
 
-def agreement(bundle: ControllerBundle, requests: list[Request], reference: str = REFERENCE,
-              names: tuple[str, ...] | None = None) -> dict[str, Any]:
-    """Each path (of ``names``, default all) against ``reference`` on every recorded
-    request."""
-    ref = [_decide(bundle, PATHS[reference], r) for r in requests]
+def agreement(bundle: ControllerBundle, requests: list[Request]) -> dict[str, Any]:
+    """Each path against the reference on every recorded request."""
+    ref = [_decide(bundle, PATHS[REFERENCE], r) for r in requests]
     out: dict[str, Any] = {}
     for name, settings in PATHS.items():
-        if name == reference or (names is not None and name not in names):
+        if name == REFERENCE:
             continue
         same, margins, z, scoop_rel = 0, [], [], []
         for r, d_ref in zip(requests, ref, strict=True):
@@ -221,10 +219,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{row['speedup']:5.1f}x;  CPU median {row['cpu_median_ms']:7.1f} ms  "
               f"{row['cpu_speedup']:5.1f}x")
     agree = agreement(bundle, requests)
-    rows = [(f"{name} vs {REFERENCE}", row) for name, row in agree.items()]
-    for name, row in rows:
+    for name, row in agree.items():
         zs = row["option_cost_diff_se"]
-        print(f"  {name}: same decision {row['same_decision']}/{row['requests']}; "
+        print(f"  {name} vs {REFERENCE}: same decision {row['same_decision']}/{row['requests']}; "
               f"disagreements at reference margins {row['disagreement_margins_se']} SE; "
               f"|option cost − reference| median {zs['median']:.2f} / p95 {zs['p95']:.2f} / "
               f"max {zs['max']:.2f} SE over {zs['n']} options; scoop-now cost rel. diff max "

@@ -23,6 +23,7 @@ from bucketfill.experiments.settings import (
     LearningCurveSettings,
     StatsSettings,
 )
+from bucketfill.sim.options import boundary_share_option
 
 
 def _floats(text: str, name: str) -> tuple[float, ...]:
@@ -129,9 +130,7 @@ def _closed_loop_settings(episodes: int, seed: int, targets: str, depth_range: s
 @click.option("--controllers", default="vhgpr,homoscedastic,heuristic", show_default=True)
 @click.option("--bootstrap", type=int, default=StatsSettings.resamples, show_default=True,
               help="Bootstrap resamples.")
-@click.option("--boundary-share", type=float, default=0.0, show_default=True,
-              help="Share of the collected training scoops on the scoop box's faces, edges and "
-              "corners (0: all uniform in the box).")
+@boundary_share_option
 def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | None,
                 trials: int, fill_points: int, soil_points: int, bundles: str | None,
                 episodes: int, targets: str, depth_range: str, samples: int | None,
@@ -172,9 +171,7 @@ def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | N
 @click.option("--samples", type=int, default=None,
               help="Decide by importance sampling with this many samples per drag option "
               "(default: the controller's quadrature).")
-@click.option("--boundary-share", type=float, default=0.0, show_default=True,
-              help="Share of the collected training scoops on the scoop box's faces, edges and "
-              "corners (0: all uniform in the box).")
+@boundary_share_option
 def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, episodes: int,
              initial_trials: int, reference_trials: int, eval_episodes: int, fill_points: int,
              soil_points: int, targets: str, samples: int | None,

@@ -42,6 +42,7 @@ import numpy as np
 from bucketfill.core.errors import InputError, ServiceError
 from bucketfill.core.exploration import ExplorationSettings
 from bucketfill.core.limits import check_targets
+from bucketfill.sim.options import boundary_share_option
 
 
 @dataclass(frozen=True)
@@ -345,10 +346,7 @@ def _targets(text: str) -> tuple[float, ...]:
               "over the training collection's depth range (0.005-0.05 m).")
 @click.option("--samples", type=int, default=None,
               help="Importance samples per drag option (default: the service's).")
-@click.option("--boundary-share", type=float, default=DemoSettings.boundary_share,
-              show_default=True,
-              help="Share of the training scoops on the scoop box's faces, edges and corners "
-              "(0: all uniform in the box).")
+@boundary_share_option
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workdir", type=click.Path(file_okay=False), default=None,
               help="Keep everything here (default: a temporary folder, removed at the end).")

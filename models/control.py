@@ -123,11 +123,11 @@ class ControlSettings:
     """How ``C_d`` integrates over the soil state after a drag when the caller gives no sample
     count: a deterministic Gauss–Hermite product rule of ``quadrature_nodes``² nodes on the
     moment-matched Gaussian, weighted by the soil models' density ratio (the default: the
-    same decisions as the method's 64 importance samples on 230 of 231 recorded requests, in
-    about 60 % of the time, see the README), or ``samples`` importance samples from the
-    widened proposal (the method's estimator). A caller that asks for ``k`` samples
-    (:func:`decide_transition`'s ``k``) gets importance sampling with ``k`` draws whatever
-    this says."""
+    same decisions as the method's 64 importance samples on all but one near-tie of 230–231
+    recorded requests, in about three quarters of the time, see the README), or ``samples``
+    importance samples from the widened proposal (the method's estimator). A caller that
+    asks for ``k`` samples (:func:`decide_transition`'s ``k``) gets importance sampling with
+    ``k`` draws whatever this says."""
     quadrature_nodes: int = 5
     """Nodes per soil component of the quadrature rule: odd, >= 3 (the inner three carry the
     embedded rule of the error estimate)."""

@@ -7,6 +7,7 @@ import click
 from bucketfill.core.trials import TrialDataset
 from bucketfill.sim.collector import CollectSettings, explained_variance_ratio, hetero_study
 from bucketfill.sim.collector import collect as _collect
+from bucketfill.sim.options import boundary_share_option
 
 
 @click.group()
@@ -19,10 +20,7 @@ def sim() -> None:
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), required=True,
               help="Data-set directory (created, or resumed if it exists).")
-@click.option("--boundary-share", type=float, default=CollectSettings.boundary_share,
-              show_default=True,
-              help="Probability that a trial's scoop action lies on a face, edge or corner of "
-              "the scoop box instead of uniformly inside it (0: all uniform).")
+@boundary_share_option
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def collect_cmd(trials: int, seed: int, out: str, boundary_share: float,
                 progress: bool) -> None:

@@ -125,3 +125,12 @@ def test_a_default_design_adds_nothing_to_the_manifest(tmp_path):
     assert CollectSettings().design() == {}
     assert CollectSettings(depth_range=(0.01, 0.04), min_steps=1).design() == {
         "depth_range": [0.01, 0.04], "min_steps": 1}
+
+
+def test_every_boundary_share_option_defaults_to_the_exploration_default():
+    from bucketfill.experiments.cli import closed_loop, flywheel
+    from bucketfill.experiments.demo import demo
+
+    for cmd in (sim.commands["collect"], closed_loop, flywheel, demo):
+        opt = next(p for p in cmd.params if p.name == "boundary_share")
+        assert opt.default == CollectSettings().boundary_share == 0.0, cmd.name

@@ -1,0 +1,13 @@
+"""Command-line options shared by the commands that collect simulated training data
+(``bucketfill sim collect``, ``bucketfill demo``, ``bucketfill experiment closed-loop`` and
+``flywheel``); click only, so a command group imports it without the simulator."""
+
+from __future__ import annotations
+
+import click
+
+boundary_share_option = click.option(
+    "--boundary-share", type=float, default=0.0, show_default=True,
+    help="Share of the collected training scoops on the scoop box's faces, edges and corners "
+    "instead of uniformly inside it (ExplorationSettings.boundary_share; 0: all uniform).")
+"""``--boundary-share`` (default 0, ``ExplorationSettings.boundary_share``'s default)."""
