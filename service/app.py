@@ -22,7 +22,7 @@ from fastapi.openapi.utils import get_openapi
 
 from bucketfill.models.bundleset import ControllerBundle
 from bucketfill.models.control import ControlSettings
-from bucketfill.service.admission import Admission
+from bucketfill.service.admission import Admission, LaneBounds
 from bucketfill.service.errors import install_error_handlers
 from bucketfill.service.examples import add_examples
 from bucketfill.service.metrics import ServiceMetrics
@@ -136,6 +136,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.state.admission = Admission(
         settings.model_concurrency, settings.model_queue, settings.retry_after_s,
         max_wait_s=settings.model_queue_wait_s,
+        light=LaneBounds(settings.light_concurrency, settings.light_queue,
+                         settings.model_queue_wait_s),
     )
     install_error_handlers(app)
     app.include_router(router)

@@ -20,7 +20,7 @@ from bucketfill.core.errors import InputError, ModelFitError
 from bucketfill.core.geometry import scoop_trajectory
 from bucketfill.core.trials import PLAUSIBLE_HEIGHT_M
 from bucketfill.models.control import drag_options
-from bucketfill.service.admission import Admission, admit, stop_check
+from bucketfill.service.admission import Admission, admit, admit_light, stop_check
 from bucketfill.service.auth import require_token
 from bucketfill.service.errors import ApiError
 from bucketfill.service.metrics import CONTENT_TYPE, ServiceMetrics
@@ -77,8 +77,10 @@ _MODEL_ERRORS: dict[int | str, dict[str, Any]] = {
         "its admission limit (`overloaded`, with `Retry-After`)."
     ),
 }
-# the model endpoints hold a slot of their model's admission lane while they run
+# the model endpoints hold a slot of their model's admission lane while they run: the heavy
+# lane for the optimisations, the light lane for predict (so heavy work never queues it)
 _ADMITTED = [Depends(admit, scope="function")]
+_ADMITTED_LIGHT = [Depends(admit_light, scope="function")]
 
 router = APIRouter()
 v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_token)])
@@ -115,8 +117,9 @@ def _use(request: Request, response: Response, name: str | None) -> LoadedModel:
     """
     settings = _settings(request)
     admission: Admission = request.app.state.admission
-    # a request whose model work runs alone (this one holds the only slot) takes the cores
-    # that concurrent requests would share
+    # a request whose model work runs alone (this one holds the only slot, over both lanes of
+    # every model: a predict beside a decision means neither is alone) takes the cores that
+    # concurrent requests would share
     alone = admission.running_total() <= 1
     _limit_torch_threads(settings.solo_threads() if alone else settings.torch_threads)
     model = _registry(request).get(name)
@@ -454,7 +457,7 @@ def reload_model(name: str, request: Request, response: Response) -> ReloadRespo
     tags=["control"],
     summary="Predict fill factors and soil states",
     responses=_MODEL_ERRORS,
-    dependencies=_ADMITTED,
+    dependencies=_ADMITTED_LIGHT,
 )
 def predict(body: PredictRequest, request: Request, response: Response) -> PredictResponse:
     """Fill-factor predictive moments of (soil, scoop action) pairs and soil-state predictions

@@ -81,24 +81,43 @@ class ServiceSettings(BaseSettings):
         2,
         ge=1,
         le=1024,
-        description="Requests of one model (predict, optimise-scoop, decide-transition) running "
-        "its model work at once, per worker process; keep the sum over the models below "
-        "thread_pool_size so that light requests always find a thread.",
+        description="Heavy requests of one model (optimise-scoop, decide-transition) running "
+        "its model work at once, per worker process (its heavy admission lane); keep the sum "
+        "of model_concurrency + light_concurrency over the models at most thread_pool_size so "
+        "that every admitted request finds a thread.",
     )
     model_queue: int = Field(
         8,
         ge=0,
         le=10_000,
-        description="Requests of one model waiting for a slot (per worker process); one more "
-        "is refused at once with 503 overloaded and Retry-After.",
+        description="Heavy requests of one model waiting for a slot of its heavy lane (per "
+        "worker process); one more is refused at once with 503 overloaded and Retry-After.",
     )
     model_queue_wait_s: float = Field(
         0.5,
         gt=0,
-        description="The longest a request waits for a slot of its model: one whose wait the "
-        "model's recent work time puts over it is refused at once, one still waiting at it "
-        "leaves, both with 503 overloaded and Retry-After (503 timeout if its deadline, "
-        "request_timeout_s, comes first).",
+        description="The longest a request waits for a slot of its model's lane (heavy or "
+        "light): one whose wait the lane's recent work time puts over it is refused at once, "
+        "one still waiting at it leaves, both with 503 overloaded and Retry-After (503 "
+        "timeout if its deadline, request_timeout_s, comes first).",
+    )
+    light_concurrency: int = Field(
+        2,
+        ge=1,
+        le=1024,
+        description="Light requests of one model (predict, a few ms of model work) running at "
+        "once, per worker process, in a light admission lane beside the heavy one, so that a "
+        "predict never waits behind, nor is refused because of, optimise-scoop or "
+        "decide-transition; model_concurrency + light_concurrency must not exceed "
+        "thread_pool_size (a predict must find a thread while the heavy lane is full).",
+    )
+    light_queue: int = Field(
+        8,
+        ge=0,
+        le=10_000,
+        description="Light requests of one model waiting for a slot of its light lane (per "
+        "worker process, each for model_queue_wait_s at most); one more is refused at once "
+        "with 503 overloaded and Retry-After.",
     )
     retry_after_s: int = Field(
         1, ge=0, le=3600, description="Retry-After (s) of a 503 overloaded answer."
@@ -160,6 +179,18 @@ class ServiceSettings(BaseSettings):
         options = control_options(name.removeprefix("decision_"))
         if value not in options:
             raise ValueError(f"must be one of {', '.join(options)}, got {value!r}")
+        return value
+
+    @field_validator("light_concurrency")
+    @classmethod
+    def _lanes_fit_the_pool(cls, value: int, info: ValidationInfo) -> int:
+        """A model's heavy and light slots together fit the worker-thread pool, so that a
+        predict finds a thread while the heavy lane is full."""
+        heavy, pool = info.data.get("model_concurrency"), info.data.get("thread_pool_size")
+        if isinstance(heavy, int) and isinstance(pool, int) and heavy + value > pool:
+            raise ValueError(
+                f"model_concurrency ({heavy}) + light_concurrency ({value}) must not exceed "
+                f"thread_pool_size ({pool}): a predict would wait for a thread behind heavy work")
         return value
 
     @field_validator("auth_tokens", mode="before")
