@@ -9,15 +9,17 @@ default samples) back to back for ``--seconds`` (30). A client that gets 503 wit
 ``Retry-After`` waits that long before its next request, as the contract asks (``--no-backoff``:
 it does not, the harsher load). Throughout, the server's resident memory is sampled every 0.1
 s and a prober sends a light request every 0.5 s (``/healthz``; a one-item ``/v1/predict``,
-which shares the model's admission lane and so may be refused with 503 ``overloaded``). From
-the moment the load stops (the clients send nothing more; their last requests may still run),
-the prober sends ``/healthz`` and a predict every 0.05 s and records when each first gets 200.
+which has its model's light admission lane, beside the heavy lane the decisions fill, so it is
+neither queued behind them nor refused because of them); the report counts the predicts
+answered 200 and refused (503 ``overloaded``) during the load. From the moment the load stops
+(the clients send nothing more; their last requests may still run), the prober sends
+``/healthz`` and a predict every 0.05 s and records when each first gets 200.
 ``--largest``: the clients send the largest decision the request limits allow instead
 (``max_drag_options`` options of ``max_samples`` samples), the bound on memory per request.
 
 Goals (issue 12): every answer within 1 s, a result or 503 ``overloaded`` with Retry-After;
 RSS <= 1.5 GB throughout; after the load stops, light requests answered normally (200) within
-1 s.
+1 s; during the load, ``/healthz`` and every predict answered 200 within 1 s.
 
 **Probes** (``--probes``, also run by default): each on its own connection(s), the server's
 edge limits at their defaults (``max_header_bytes`` 32768, ``header_timeout_s`` 10,
@@ -239,8 +241,12 @@ def run_overload(url: str, pid: int, bundle: Any, clients: int, seconds: float,
                 worst[name] = res
     for name, (status, code, dt) in worst.items():
         n_ok = sum(1 for _, p in during if p[name][0] == 200)
-        print(f"  light {name} during the load: {n_ok}/{len(during)} answered 200, slowest "
-              f"{dt * 1e3:.1f} ms ({status} {code})")
+        n_refused = sum(1 for _, p in during if p[name][1] == "overloaded")
+        other = len(during) - n_ok - n_refused
+        print(f"  light {name} during the load: {n_ok} of {len(during)} answered 200, "
+              f"{n_refused} refused 503 overloaded"
+              + (f", {other} other" if other else "")
+              + f"; slowest {dt * 1e3:.1f} ms ({status} {code})")
     for name in light:
         if name in recovered:
             print(f"  light {name} after the load: first 200 {recovered[name][2]:.2f} s after "
@@ -259,6 +265,9 @@ def run_overload(url: str, pid: int, bundle: Any, clients: int, seconds: float,
          and all(dt <= GOAL_LIGHT_AFTER_S for _, _, dt in recovered.values())),
         ("healthz 200 within 1 s during the load",
          all(p["healthz"][0] == 200 and p["healthz"][2] <= GOAL_ANSWER_S for _, p in during)),
+        ("predict 200 within 1 s during the load (light lane)",
+         len(during) > 0
+         and all(p["predict"][0] == 200 and p["predict"][2] <= GOAL_ANSWER_S for _, p in during)),
     ]
     for label, met in checks:
         print(f"  goal: {label:<58} {'met' if met else 'MISSED'}")
