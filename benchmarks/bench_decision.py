@@ -17,11 +17,16 @@ decided by every path in ``PATHS`` and compared with the reference path:
 
 The reference is the method's estimator as shipped before the fast path (importance sampling,
 k = 64 per option, forward-difference Hessians, samples warm-started at their option's optimum);
-the fast path adds closed-form derivatives (``hessian="analytic"``: the fill model's fused jet
+the fast paths add closed-form derivatives (``hessian="analytic"``: the fill model's fused jet
 and the numpy Newton loop, the noise variance's curvature term reused while below
 ``curvature_reuse_rtol``), first-order predicted warm starts (``warm_start="predicted"``) and
-the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``, the default). Torch
-runs on ``--threads`` threads.
+the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``), and the defaults
+add the amortised starts of the scoop optimiser (``starts="amortised"``: each problem starts
+from the optimum of its nearest training state solved once per grid target, see
+:mod:`bucketfill.models.starts`; the other paths start from training samples, the method's
+multi-start). The warm-up decision of each path solves the start table of the timed request's
+target (its one-time cost is printed), so the timed decisions do not include it. Torch runs on
+``--threads`` threads.
 
 Usage: ``python benchmarks/bench_decision.py [--bundle DIR] [--episodes N] [--threads T]``;
 without ``--bundle`` a bundle set is trained at ``bucketfill train``'s defaults from 400
@@ -49,20 +54,23 @@ import torch
 
 from bucketfill.models.bundleset import ControllerBundle, find_bundle_sets
 from bucketfill.models.control import ControlSettings, TransitionDecision
+from bucketfill.models.starts import drop_tables
 
 FULL_STROKE = 0.36
 CACHE = Path.home() / ".cache" / "bucketfill" / "bench"
 
 PATHS: dict[str, ControlSettings] = {
     "reference (importance, fd)": ControlSettings(sampler="importance", hessian="fd",
-                                                  warm_start="option"),
+                                                  warm_start="option", starts="training"),
     "importance, analytic": ControlSettings(sampler="importance", hessian="analytic",
-                                            warm_start="option"),
+                                            warm_start="option", starts="training"),
     "importance, analytic, predicted": ControlSettings(sampler="importance", hessian="analytic",
-                                                       warm_start="predicted"),
-    "defaults (quadrature, analytic, predicted)": ControlSettings(),
+                                                       warm_start="predicted",
+                                                       starts="training"),
+    "quadrature, analytic, predicted": ControlSettings(starts="training"),
+    "defaults (quadrature, amortised starts)": ControlSettings(),
 }
-DEFAULT = "defaults (quadrature, analytic, predicted)"
+DEFAULT = "defaults (quadrature, amortised starts)"
 IMPORTANCE = "importance, analytic, predicted"
 """The fast path with the method's importance sampling (the default before the quadrature)."""
 REFERENCE = "reference (importance, fd)"
@@ -144,6 +152,7 @@ def agreement(bundle: ControllerBundle, requests: list[Request]) -> dict[str, An
         if name == REFERENCE:
             continue
         same, margins, z, scoop_rel = 0, [], [], []
+        lower = higher = 0  # options whose cost is below / above the reference's by > 3 SE
         for r, d_ref in zip(requests, ref, strict=True):
             d = _decide(bundle, settings, r)
             if d.decision == d_ref.decision:
@@ -156,13 +165,17 @@ def agreement(bundle: ControllerBundle, requests: list[Request]) -> dict[str, An
                              / max(abs(d_ref.scoop_cost), 1e-12))
             for o, o_ref in zip(d.drag_options, d_ref.drag_options, strict=True):
                 if math.isfinite(o.cost) and math.isfinite(o_ref.cost) and o_ref.stderr > 0:
-                    z.append(abs(o.cost - o_ref.cost) / o_ref.stderr)
+                    dz = (o.cost - o_ref.cost) / o_ref.stderr
+                    z.append(abs(dz))
+                    lower += dz < -3
+                    higher += dz > 3
         out[name] = {
             "requests": len(requests), "same_decision": same,
             "disagreement_margins_se": sorted(round(m, 2) for m in margins),
             "option_cost_diff_se": {"median": statistics.median(z) if z else None,
                                     "p95": float(np.percentile(z, 95)) if z else None,
-                                    "max": max(z) if z else None, "n": len(z)},
+                                    "max": max(z) if z else None, "n": len(z),
+                                    "lower_by_3se": lower, "higher_by_3se": higher},
             "scoop_cost_rel_diff_max": max(scoop_rel) if scoop_rel else None,
         }
     return out
@@ -173,8 +186,12 @@ def timing(bundle: ControllerBundle, r: Request, repeats: int) -> dict[str, dict
     time and the thread's CPU time."""
     times: dict[str, list[float]] = {name: [] for name in PATHS}
     cpu: dict[str, list[float]] = {name: [] for name in PATHS}
-    for st in PATHS.values():  # warm-up (the jet's cached inverses are built here)
+    first: dict[str, float] = {}
+    for name, st in PATHS.items():  # warm-up (the jet's cached inverses, the start tables)
+        drop_tables(bundle.fill_model)  # the first decision solves its target's table
+        t = time.perf_counter()
         _decide(bundle, st, r, FULL_STROKE)
+        first[name] = time.perf_counter() - t
     for _ in range(repeats):
         for name, st in PATHS.items():
             t, c = time.perf_counter(), time.thread_time()
@@ -186,6 +203,7 @@ def timing(bundle: ControllerBundle, r: Request, repeats: int) -> dict[str, dict
     return {name: {"median_ms": 1e3 * statistics.median(ts),
                    "p99_ms": 1e3 * float(np.percentile(ts, 99)),
                    "cpu_median_ms": 1e3 * statistics.median(cpu[name]),
+                   "first_ms": 1e3 * first[name],
                    "speedup": ref / statistics.median(ts),
                    "cpu_speedup": ref_cpu / statistics.median(cpu[name])}
             for name, ts in times.items()}
@@ -217,14 +235,15 @@ def main(argv: list[str] | None = None) -> int:
     for name, row in t.items():
         print(f"    {name:<32} median {row['median_ms']:7.1f} ms  p99 {row['p99_ms']:7.1f} ms  "
               f"{row['speedup']:5.1f}x;  CPU median {row['cpu_median_ms']:7.1f} ms  "
-              f"{row['cpu_speedup']:5.1f}x")
+              f"{row['cpu_speedup']:5.1f}x;  first {row['first_ms']:7.1f} ms")
     agree = agreement(bundle, requests)
     for name, row in agree.items():
         zs = row["option_cost_diff_se"]
         print(f"  {name} vs {REFERENCE}: same decision {row['same_decision']}/{row['requests']}; "
               f"disagreements at reference margins {row['disagreement_margins_se']} SE; "
               f"|option cost − reference| median {zs['median']:.2f} / p95 {zs['p95']:.2f} / "
-              f"max {zs['max']:.2f} SE over {zs['n']} options; scoop-now cost rel. diff max "
+              f"max {zs['max']:.2f} SE over {zs['n']} options ({zs['lower_by_3se']} lower, "
+              f"{zs['higher_by_3se']} higher by > 3 SE); scoop-now cost rel. diff max "
               f"{row['scoop_cost_rel_diff_max']:.1e}")
     for name in (IMPORTANCE, DEFAULT):
         row = t[name]

@@ -33,6 +33,7 @@ from bucketfill.core.decision import ScoopResult, Status
 from bucketfill.core.errors import InputError, WorkCancelled
 from bucketfill.core.limits import check_bounds, check_target, drag_options
 from bucketfill.models.jet import JetArrays
+from bucketfill.models.starts import StartTable, anchor_states, start_table
 
 StopCheck = Callable[[], bool]
 """``should_stop()``: asked once per iteration of the batched loops; True stops the work with
@@ -75,9 +76,28 @@ class SoilModel(Protocol):
 class ControlSettings:
     """Numerical settings of the controller (one place for every count and tolerance)."""
 
+    starts: Literal["amortised", "training"] = "amortised"
+    """Where :func:`optimise_scoop` starts a problem when its caller gives no starts:
+    "amortised" (the default), from the solutions of the ``amortised_starts`` nearest anchor
+    states at the nearest grid target (a :class:`~bucketfill.models.starts.StartTable`, solved
+    once per grid target by the "training" multi-start and polished); "training", the method's
+    multi-start from ``n_starts`` training samples (see ``n_starts``). Measured on 235 recorded
+    requests at the default sizes: the same decisions, the scoop cost never higher (lower,
+    by a better local optimum, at 3) and a full-stroke decision about a quarter faster (README)."""
+    amortised_starts: int = 1
+    """Starts per problem from the table (its nearest anchors' solutions)."""
+    amortised_target_step: float = 0.05
+    """Spacing of the table's grid of targets (fill fraction)."""
+    amortised_anchors: int = 500
+    """Anchor states at most (the fill model's distinct training states; a seeded subset
+    beyond this)."""
+    amortised_polish: int = 5
+    """Each anchor's problem is solved again from its own solution and those of this many
+    nearest anchors, the best kept (0: no second pass)."""
     n_starts: int = 3
-    """Multi-start count per soil state: the nearest training samples in soil state, plus the
-    sample among the ``neighbours`` nearest whose fill was closest to the target."""
+    """Multi-start count per soil state of the "training" starts: the nearest training samples
+    in soil state, plus the sample among the ``neighbours`` nearest whose fill was closest to
+    the target."""
     neighbours: int = 20
     max_iter: int = 30
     """Projected-Newton iterations at most."""
@@ -678,6 +698,51 @@ def _starts(
     return np.clip(starts, bounds[:, 0], bounds[:, 1])
 
 
+def _check_start_settings(settings: ControlSettings) -> None:
+    """``InputError`` naming a bad start setting."""
+    if settings.starts not in ("amortised", "training"):
+        raise InputError(f"unknown starts {settings.starts!r} (amortised or training)",
+                         field="starts")
+    for name in ("amortised_starts", "n_starts", "amortised_anchors"):
+        v = getattr(settings, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise InputError(f"{name} must be an integer >= 1, got {v!r}", field=name)
+    v = settings.amortised_polish
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise InputError(f"amortised_polish must be an integer >= 0, got {v!r}",
+                         field="amortised_polish")
+    step = settings.amortised_target_step
+    if isinstance(step, bool) or not isinstance(step, int | float) or \
+            not (math.isfinite(step) and 0 < step <= 1):
+        raise InputError(f"amortised_target_step must be in (0, 1], got {step!r}",
+                         field="amortised_target_step")
+
+
+def _default_starts(model: FillModel, S: np.ndarray, y_d: float, bounds: np.ndarray,
+                    settings: ControlSettings, should_stop: StopCheck | None) -> np.ndarray:
+    """Starts (b, m, 3) of problems whose caller gives none (``settings.starts``)."""
+    _check_start_settings(settings)
+    if settings.starts == "training":
+        return _starts(model, S, y_d, bounds, settings)
+    n_x = S.shape[1]
+    training = replace(settings, starts="training")
+
+    def solve(A: np.ndarray, target: float, U0: np.ndarray | None) -> np.ndarray:
+        res = optimise_scoop(model, A, target, bounds, settings=training, starts=U0,
+                             should_stop=should_stop)
+        return np.stack([r.action for r in res])
+
+    try:
+        table = start_table(
+            model, (bounds.tobytes(), n_x, training),
+            lambda: StartTable(anchor_states(model.train_X, n_x, settings.amortised_anchors),
+                               settings.amortised_target_step, settings.amortised_polish))
+    except InputError:  # a model that cannot hold a table starts from the training samples
+        return _starts(model, S, y_d, bounds, settings)
+    U0 = table.starts(S, y_d, settings.amortised_starts, solve)
+    return np.clip(U0, bounds[:, 0], bounds[:, 1])
+
+
 def _jet_derivatives(
     model: Any, S_rep: torch.Tensor, y_d: float, lo: torch.Tensor, width: torch.Tensor, n: int,
 ) -> Derivatives:
@@ -785,7 +850,7 @@ def optimise_scoop(
     S = _as_2d("soil_state", S, n_s)
     b = S.shape[0]
     if starts is None:
-        U0 = _starts(model, S, y_d, bounds, settings)
+        U0 = _default_starts(model, S, y_d, bounds, settings, should_stop)
     else:
         U0 = np.clip(
             np.asarray(starts, dtype=np.float64).reshape(b, -1, 3), bounds[:, 0], bounds[:, 1]

@@ -306,8 +306,14 @@ def test_the_look_ahead_advances_the_arm_state_exactly_by_each_drag_option(model
     _, soil = models
     fill = _RecordingFill()
     depth, dragged = 0.03, 0.05
-    d = decide_transition(fill, soil, np.array([0.5, 0.0]), 0.65, 3 * DRAG_STEP, DRAG_STEP,
-                          BOUNDS, k=8, proprio=[depth, dragged])
+
+    def decide():
+        return decide_transition(fill, soil, np.array([0.5, 0.0]), 0.65, 3 * DRAG_STEP,
+                                 DRAG_STEP, BOUNDS, k=8, proprio=[depth, dragged])
+
+    decide()  # the first solves the amortised starts' table at the training states
+    fill.rows.clear()
+    d = decide()
     rows = np.vstack(fill.rows)
     assert np.all(rows[:, 2] == depth)  # the depth never changes during a drag
     seen = set(np.round(rows[:, 3], 12))
@@ -417,8 +423,10 @@ def test_quadrature_decides_as_the_method_on_the_clear_cases(models, ideal_state
 def test_quadrature_look_ahead_advances_the_arm_state_too(models):
     _, soil = models
     fill = _RecordingFill()
-    decide_transition(fill, soil, np.array([0.5, 0.0]), 0.65, 2 * DRAG_STEP, DRAG_STEP,
-                      BOUNDS, proprio=[0.03, 0.05], settings=QUAD)
+    for _ in range(2):  # the first also solves the amortised starts' table
+        fill.rows.clear()
+        decide_transition(fill, soil, np.array([0.5, 0.0]), 0.65, 2 * DRAG_STEP, DRAG_STEP,
+                          BOUNDS, proprio=[0.03, 0.05], settings=QUAD)
     rows = np.vstack(fill.rows)
     assert set(np.round(rows[:, 3], 12)) == {round(0.05 + v, 12)
                                              for v in (0.0, DRAG_STEP, 2 * DRAG_STEP)}

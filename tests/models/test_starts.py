@@ -1,0 +1,168 @@
+"""Amortised starts of the scoop optimiser (bucketfill.models.starts)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bucketfill.core.errors import InputError
+from bucketfill.models import VHGPR
+from bucketfill.models.control import (
+    ControlSettings,
+    decide_transition,
+    optimise_scoop,
+    scoop_cost,
+)
+from bucketfill.models.starts import anchor_states, tables_of
+
+BOUNDS = np.array([[0.0, 0.04], [0.0, 0.12], [0.0, 0.08]])
+DRAG_STEP = 0.025
+TRAINING = ControlSettings(starts="training")
+
+
+def _truth(S, U):
+    return S[:, 0] * (0.5 + 2.5 * U[:, 1]) + 1.5 * U[:, 0], 0.02 + 0.04 * S[:, 0]
+
+
+def _fit(seed: int, n: int = 120) -> VHGPR:
+    rng = np.random.default_rng(seed)
+    S = np.column_stack([rng.uniform(0, 1.6, n), rng.normal(0, 0.3, n)])
+    U = rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], size=(n, 3))
+    mean, sd = _truth(S, U)
+    return VHGPR(seed=0).fit(np.hstack([S, U]), mean + sd * rng.normal(size=n))
+
+
+@pytest.fixture(scope="module")
+def fill():
+    return _fit(5)
+
+
+@pytest.fixture(scope="module")
+def soil():
+    rng = np.random.default_rng(6)
+    m = 150
+    S0 = np.column_stack([rng.uniform(0, 1.2, m), rng.normal(0, 0.3, m)])
+    v = DRAG_STEP * rng.integers(1, 9, m)
+    Xi = np.column_stack([S0, v])
+    return [VHGPR(seed=1).fit(Xi, S0[:, 0] + 5.0 * v + (0.02 + 0.1 * v) * rng.normal(size=m)),
+            VHGPR(seed=2).fit(Xi, S0[:, 1] + 0.03 * rng.normal(size=m))]
+
+
+def _cost(model, S, U, y_d):
+    with torch.no_grad():
+        return scoop_cost(model, torch.as_tensor(S), torch.as_tensor(U), y_d)[0].numpy()
+
+
+def test_the_table_holds_each_anchors_best_optimum(fill):
+    optimise_scoop(fill, np.array([[0.8, 0.0]]), 0.65, BOUNDS)  # builds the 0.65 table
+    (table,) = tables_of(fill)
+    assert table.solved_targets == pytest.approx([0.65])
+    anchors = table.anchors
+    assert np.array_equal(anchors, anchor_states(fill.train_X, 2, 500))
+    U = table.actions(13, solve=None)  # solved: the solver is not asked again
+    trained = optimise_scoop(fill, anchors, 0.65, BOUNDS, settings=TRAINING)
+    c_table = _cost(fill, anchors, U, 0.65)
+    c_training = np.array([r.cost for r in trained])
+    # polished from its own solution: never above the method's multi-start, and below it where
+    # a neighbour's optimum is better
+    assert np.all(c_table <= c_training + 1e-12)
+    assert np.all(U >= BOUNDS[:, 0]) and np.all(U <= BOUNDS[:, 1])
+
+
+def test_a_state_at_an_anchor_starts_at_its_solution(fill):
+    optimise_scoop(fill, np.array([[0.8, 0.0]]), 0.65, BOUNDS)
+    (table,) = [t for t in tables_of(fill) if 13 in t._solved]
+    S = table.anchors[:7]
+    starts = table.starts(S, 0.65, 1, solve=None)
+    assert starts.shape == (7, 1, 3)
+    assert np.array_equal(starts[:, 0], table.actions(13, solve=None)[:7])
+    two = table.starts(S, 0.66, 2, solve=None)  # the same grid target, two nearest anchors
+    assert np.array_equal(two[:, 0], starts[:, 0])
+
+
+def test_amortised_optima_are_never_worse_and_need_fewer_iterations(fill):
+    rng = np.random.default_rng(11)
+    S = np.column_stack([rng.uniform(0.1, 1.5, 40), rng.normal(0, 0.3, 40)])
+    for y_d in (0.4, 0.95):
+        amortised = optimise_scoop(fill, S, y_d, BOUNDS)
+        training = optimise_scoop(fill, S, y_d, BOUNDS, settings=TRAINING)
+        c_a = np.array([r.cost for r in amortised])
+        c_t = np.array([r.cost for r in training])
+        # a local method from other starts may end in another local optimum: almost never
+        # above the method's multi-start, and then by little (on this model, at 0.4: one
+        # state in some runs, by 2e-4 of its cost, from round-off in the table's solves)
+        assert np.sum(c_a > c_t + 1e-9) <= 2
+        assert np.all(c_a <= c_t * (1 + 1e-3))
+        assert all(r.status == "converged" for r in amortised)
+        assert np.mean([r.iterations for r in amortised]) < np.mean(
+            [r.iterations for r in training])
+
+
+def test_targets_share_the_nearest_grid_target_and_solve_lazily():
+    model = _fit(7, 60)
+    s = np.array([[0.8, 0.1]])
+    optimise_scoop(model, s, 0.63, BOUNDS)
+    optimise_scoop(model, s, 0.64, BOUNDS)
+    (table,) = tables_of(model)
+    assert table.solved_targets == pytest.approx([0.65])
+    optimise_scoop(model, s, 0.61, BOUNDS)
+    assert table.solved_targets == pytest.approx([0.60, 0.65])
+    assert table.grid_index(0.01) == 1 and table.grid_index(1.2) == 24
+    # another box is another table
+    tight = BOUNDS.copy()
+    tight[1] = [0.02, 0.05]
+    res = optimise_scoop(model, s, 0.61, tight)[0]
+    assert len(tables_of(model)) == 2
+    assert tight[1, 0] <= res.action[1] <= tight[1, 1]
+
+
+def test_a_refit_drops_the_tables():
+    model = _fit(8, 60)
+    optimise_scoop(model, np.array([[0.8, 0.1]]), 0.65, BOUNDS)
+    assert len(tables_of(model)) == 1
+    rng = np.random.default_rng(9)
+    S = np.column_stack([rng.uniform(0, 1.6, 50), rng.normal(0, 0.3, 50)])
+    U = rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], size=(50, 3))
+    model.fit(np.hstack([S, U]), _truth(S, U)[0])
+    assert tables_of(model) == []
+    optimise_scoop(model, np.array([[0.8, 0.1]]), 0.65, BOUNDS)
+    (table,) = tables_of(model)
+    assert np.array_equal(table.anchors, np.unique(S, axis=0))
+
+
+def test_the_decision_with_amortised_starts_matches_the_training_starts(fill, soil):
+    for s, y_d in (([0.3, 0.0], 0.65), ([1.2, 0.1], 0.65), ([0.8, -0.2], 0.95)):
+        a = decide_transition(fill, soil, np.array(s), y_d, 4 * DRAG_STEP, DRAG_STEP, BOUNDS)
+        t = decide_transition(fill, soil, np.array(s), y_d, 4 * DRAG_STEP, DRAG_STEP, BOUNDS,
+                              settings=TRAINING)
+        assert a.decision == t.decision
+        assert a.scoop_cost <= t.scoop_cost + 1e-9
+        for oa, ot in zip(a.drag_options, t.drag_options, strict=True):
+            assert oa.cost == pytest.approx(ot.cost, rel=1e-4, abs=1e-9)
+
+
+def test_anchor_states_are_distinct_and_capped():
+    X = np.array([[1.0, 2.0, 0, 0, 0], [1.0, 2.0, 1, 1, 1], [3.0, 4.0, 0, 0, 0]])
+    assert np.array_equal(anchor_states(X, 2, 10), [[1.0, 2.0], [3.0, 4.0]])
+    rng = np.random.default_rng(0)
+    big = rng.normal(size=(50, 5))
+    a, b = anchor_states(big, 2, 20), anchor_states(big, 2, 20)
+    assert a.shape == (20, 2) and np.array_equal(a, b)
+    assert all(any(np.array_equal(row, r) for r in big[:, :2]) for row in a)
+
+
+@pytest.mark.parametrize("field,settings", [
+    ("starts", ControlSettings(starts="nope")),  # type: ignore[arg-type]
+    ("amortised_starts", ControlSettings(amortised_starts=0)),
+    ("amortised_anchors", ControlSettings(amortised_anchors=0)),
+    ("amortised_polish", ControlSettings(amortised_polish=-1)),
+    ("amortised_target_step", ControlSettings(amortised_target_step=0.0)),
+    ("amortised_target_step", ControlSettings(amortised_target_step=float("nan"))),
+    ("amortised_target_step", ControlSettings(amortised_target_step=2.0)),
+    ("n_starts", ControlSettings(n_starts=0)),
+])
+def test_bad_start_settings_are_refused(fill, field, settings):
+    with pytest.raises(InputError) as err:
+        optimise_scoop(fill, np.array([[0.8, 0.0]]), 0.65, BOUNDS, settings=settings)
+    assert err.value.field == field
