@@ -865,6 +865,7 @@ def optimise_scoop(
         U = lo + z * width
         return scoop_cost(model, S_rep[idx], U, y_d)[0]
 
+    arr: _BoxArrays | None = None
     if _fused(model, settings):
         arr = _fused_scoop(model, S, y_d, bounds, settings, U0, should_stop)[0]
         res = BoxResult(z=torch.from_numpy(arr.z), f=torch.from_numpy(arr.f),
@@ -883,8 +884,14 @@ def optimise_scoop(
     best = f.argmin(dim=1)
     flat = torch.arange(b) * m + best
     U_best = lo + res.z[flat] * width
-    with torch.no_grad():
-        cost, mean, var = scoop_cost(model, torch.as_tensor(S), U_best, y_d)
+    if arr is not None:  # the fused loop kept each point's cost, mean and variance
+        pick = flat.numpy()
+        cost, mean, var = (torch.from_numpy(v) for v in (
+            np.where(np.isfinite(arr.f[pick]), arr.f[pick], math.inf), arr.aux[pick, 0],
+            arr.aux[pick, 1]))
+    else:
+        with torch.no_grad():
+            cost, mean, var = scoop_cost(model, torch.as_tensor(S), U_best, y_d)
     out: list[ScoopResult] = []
     for i in range(b):
         c = float(cost[i])
@@ -981,15 +988,6 @@ def _soil_log_density(soil_models: Sequence[SoilModel], lats: Sequence[Any],
             for j, (mdl, lat) in enumerate(zip(soil_models, lats, strict=True))
         ]
     ).sum(0)
-
-
-def _weighted_cost(log_w: torch.Tensor, costs: torch.Tensor) -> float:
-    """Self-normalised weighted mean of the finite costs (``inf`` when none is finite)."""
-    finite = torch.isfinite(log_w) & torch.isfinite(costs)
-    if not bool(finite.any()):
-        return math.inf
-    w = torch.softmax(torch.where(finite, log_w, torch.full_like(log_w, -math.inf)), dim=0)
-    return float((w * torch.where(finite, costs, torch.zeros_like(costs))).sum())
 
 
 def _option_jet(fill_model: Any, x_opt: np.ndarray, heads: Sequence[ScoopResult], n_s: int
@@ -1154,29 +1152,36 @@ def _option_estimates(lengths: np.ndarray, costs: torch.Tensor, log_w: torch.Ten
     """``C_d`` of each option from its samples' costs and log weights: the self-normalised
     estimate with its standard error (importance sampling), or the rule's value with the
     difference to its embedded rule as the error (quadrature); the effective sample size."""
-    options: list[DragOption] = []
-    for i in range(lengths.size):
-        lw = log_w[i]
-        finite = torch.isfinite(lw) & torch.isfinite(costs[i])
-        if quadrature:
-            est = _weighted_cost(lw, costs[i])
-            low = _weighted_cost(log_w3[i], costs[i])
-            w = torch.softmax(torch.where(finite, lw, torch.full_like(lw, -math.inf)), dim=0)
-            ess = float(1.0 / (w**2).sum()) if bool(finite.any()) else 0.0
-            err = abs(est - low) if math.isfinite(est) and math.isfinite(low) else math.inf
-            options.append(DragOption(float(lengths[i]), est, err, k, ess))
-            continue
-        if not bool(finite.any()):
-            options.append(DragOption(float(lengths[i]), math.inf, math.inf, k, 0.0))
-            continue
-        lw = torch.where(finite, lw, torch.full_like(lw, -math.inf))
-        w = torch.softmax(lw, dim=0)
-        c = torch.where(finite, costs[i], torch.zeros_like(costs[i]))
-        est = float((w * c).sum())
-        se = float(torch.sqrt((w**2 * (c - est) ** 2).sum()))
-        ess = float(1.0 / (w**2).sum())
-        options.append(DragOption(float(lengths[i]), est, se, k, ess))
-    return options
+    n_v = lengths.size
+    if not n_v:
+        return []
+    c_all = costs.numpy().reshape(n_v, k)
+
+    def weights(lw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # each option's self-normalised weights over its finite samples (rows without any:
+        # zero weights), with the costs there (0 elsewhere) and whether the row has any
+        finite = np.isfinite(lw) & np.isfinite(c_all)
+        lw = np.where(finite, lw, -np.inf)
+        top = lw.max(axis=1, keepdims=True)
+        w = np.exp(lw - np.where(np.isfinite(top), top, 0.0))
+        total = w.sum(axis=1, keepdims=True)
+        some = total[:, 0] > 0
+        w = w / np.where(some[:, None], total, 1.0)
+        return w, np.where(finite, c_all, 0.0), some
+
+    w, c, some = weights(log_w.numpy().reshape(n_v, k))
+    est = np.where(some, (w * c).sum(axis=1), np.inf)
+    ess = np.where(some, 1.0 / np.maximum((w * w).sum(axis=1), 1e-300), 0.0)
+    if quadrature:
+        w3, c3, some3 = weights(log_w3.numpy().reshape(n_v, k))
+        low = np.where(some3, (w3 * c3).sum(axis=1), np.inf)
+        ok = np.isfinite(est) & np.isfinite(low)
+        err = np.where(ok, np.abs(est - np.where(ok, low, 0.0)), np.inf)
+    else:
+        dev = c - np.where(some, est, 0.0)[:, None]
+        err = np.where(some, np.sqrt((w * w * dev * dev).sum(axis=1)), np.inf)
+    return [DragOption(float(lengths[i]), float(est[i]), float(err[i]), k, float(ess[i]))
+            for i in range(n_v)]
 
 
 def decide_transition(
