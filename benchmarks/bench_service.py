@@ -8,10 +8,10 @@ collect``). The soil states cycle through ``STATES`` rows of the fill model's tr
 (with their arm state), the same ones in process and over HTTP.
 
 For every decision path the service can be set to (``BUCKETFILL_DECISION_SAMPLER``,
-``BUCKETFILL_DECISION_HESSIAN`` and ``BUCKETFILL_DECISION_WARM_START``, i.e.
-``ControlSettings.sampler``, ``.hessian`` and ``.warm_start``): the path the issue timed
-(importance sampling, forward-difference Hessians, option warm starts: the reference of the
-ratios), then each sampler and warm start with the default Hessian (closed form), the
+``_HESSIAN``, ``_WARM_START`` and ``_STARTS``, i.e. ``ControlSettings.sampler``, ``.hessian``,
+``.warm_start`` and ``.starts``): the path the issue timed (importance sampling,
+forward-difference Hessians, option warm starts, training-sample starts: the reference of the
+ratios), then the defaults and each other sampler, warm start and starts one at a time, the
 benchmark, in the same run:
 
 - times ``ControllerBundle.decide_transition`` in this process (one torch thread);
@@ -34,7 +34,7 @@ Goals (issue 12, 2 cores): full stroke over HTTP p99 <= 33 ms at concurrency 1 (
 frame); at concurrency 8 >= 30 decisions/s, p99 <= 300 ms, no errors.
 
     python benchmarks/bench_service.py [--model-dir DIR] [--requests N] [--max-seconds S]
-                                       [--paths importance:fd,importance:analytic]
+                                       [--paths importance:fd:option:training,...]
 
 Without ``--model-dir`` the bundle set is built once (collect + train, a few minutes on 2
 cores) and cached under ``$BUCKETFILL_BENCH_CACHE`` (default ``~/.cache/bucketfill-bench``);
@@ -166,29 +166,34 @@ class DecisionPath:
         return {f"BUCKETFILL_DECISION_{k.upper()}": v for k, v in self.fields}
 
 
-REFERENCE = DecisionPath.of(sampler="importance", hessian="fd", warm_start="option")
+REFERENCE = DecisionPath.of(sampler="importance", hessian="fd", warm_start="option",
+                            starts="training")
 """The path the issue timed: importance sampling, forward-difference Hessians, the samples
-started at their option's optimum."""
+started at their option's optimum, every scoop problem multi-started from training samples."""
+
+FIELDS = ("sampler", "hessian", "warm_start", "starts")
+"""The fields of ``--paths`` SAMPLER:HESSIAN[:WARM_START[:STARTS]]."""
 
 
 def decision_paths() -> list[DecisionPath]:
-    """The reference first, then every sampler with the default Hessian (closed form), crossed
-    with every value of each further choice the service exposes (a ``ControlSettings`` field
-    of a ``Literal`` type with a ``decision_<field>`` service setting, e.g. a fast path)."""
-    import itertools
-
+    """The reference first, then the defaults, each sampler at the default of everything else,
+    and each other value of every further choice the service exposes (a ``ControlSettings``
+    field of a ``Literal`` type with a ``decision_<field>`` service setting, e.g. a fast path),
+    one at a time with the rest at the defaults."""
     from bucketfill.models.control import ControlSettings
     from bucketfill.service.settings import ServiceSettings
 
     hints = typing.get_type_hints(ControlSettings)
+    defaults = ControlSettings()
     extra = [name for name in hints
              if name not in ("sampler", "hessian") and f"decision_{name}" in
              ServiceSettings.model_fields and typing.get_args(hints[name])]
-    paths = [REFERENCE]
-    for sampler in typing.get_args(hints["sampler"]):
-        for values in itertools.product(*(typing.get_args(hints[n]) for n in extra)):
-            path = DecisionPath.of(sampler=sampler, hessian=ControlSettings().hessian,
-                                   **dict(zip(extra, values, strict=True)))
+    base = {"sampler": defaults.sampler, "hessian": defaults.hessian,
+            **{n: getattr(defaults, n) for n in extra}}
+    paths = [REFERENCE, DecisionPath.of(**base)]
+    for name in ("sampler", *extra):
+        for value in typing.get_args(hints[name]):
+            path = DecisionPath.of(**{**base, name: value})
             if path not in paths:
                 paths.append(path)
     return paths
@@ -438,9 +443,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-seconds", type=float, default=30.0,
                         help="seconds per row at most (the row then has fewer requests)")
     parser.add_argument("--paths", default=None,
-                        help="decision paths SAMPLER:HESSIAN[:WARM_START], comma-separated "
-                             "(default: the reference importance:fd:option and every sampler "
-                             "and warm start with the default Hessian); the first is the "
+                        help="decision paths SAMPLER:HESSIAN[:WARM_START[:STARTS]], "
+                             "comma-separated (default: the reference "
+                             "importance:fd:option:training, the defaults and each other "
+                             "sampler, warm start and starts one at a time); the first is the "
                              "reference of the ratios")
     parser.add_argument("--solo-threads", type=int, default=0,
                         help="the server's BUCKETFILL_SOLO_TORCH_THREADS: torch threads of a "
@@ -454,8 +460,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     model_dir = args.model_dir or default_bundle_root(args.fresh)
-    paths = ([DecisionPath(tuple(zip(("sampler", "hessian", "warm_start"), p.split(":"),
-                                     strict=False)))
+    paths = ([DecisionPath(tuple(zip(FIELDS, p.split(":"), strict=False)))
               for p in args.paths.split(",")] if args.paths else decision_paths())
     ref_path = paths[0]
     from bucketfill.service.settings import ServiceSettings

@@ -162,6 +162,14 @@ class ServiceSettings(BaseSettings):
         "or 'predicted', at that optimum moved to first order with the sample's soil state "
         "(fewer Newton iterations to the same optimum).",
     )
+    decision_starts: str = Field(
+        "amortised",
+        description="Where the scoop optimiser of /v1/optimise-scoop and /v1/decide-transition "
+        "starts a problem (ControlSettings.starts): 'amortised', at the optimum of its nearest "
+        "training state solved once per 0.05 of target (the fast path; the first request at a "
+        "new target solves that target's table, a few tenths of a second at the default "
+        "sizes), or 'training', the method's multi-start from training samples.",
+    )
     max_connections: int = Field(
         512,
         ge=1,

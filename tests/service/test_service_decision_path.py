@@ -106,6 +106,11 @@ def test_decision_settings_reach_the_controller_settings(tmp_path: Path):
     assert (control.sampler, control.hessian) == ("quadrature", "fd")
     fast = control_settings(load_settings(model_dir=tmp_path, decision_warm_start="predicted"))
     assert fast.warm_start == "predicted"
+    method = control_settings(load_settings(model_dir=tmp_path, decision_starts="training"))
+    assert method.starts == "training"
+    with pytest.raises(InputError) as err:
+        load_settings(model_dir=tmp_path, decision_starts="nearest")
+    assert err.value.field == "decision_starts" and "amortised" in str(err.value)
     assert control.samples == ControlSettings().samples  # the rest at their defaults
 
 
