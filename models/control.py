@@ -85,7 +85,13 @@ class ControlSettings:
     requests at the default sizes: the same decisions, the scoop cost never higher (lower,
     by a better local optimum, at 3) and a full-stroke decision about a quarter faster (README)."""
     amortised_starts: int = 1
-    """Starts per problem from the table (its nearest anchors' solutions)."""
+    """Starts per problem from the table: of the ``amortised_candidates`` nearest anchors'
+    solutions, the ones of lowest cost at the problem's own state."""
+    amortised_candidates: int = 5
+    """Nearest anchors whose solutions are screened (one batched cost evaluation) for a
+    problem's amortised starts. Why screen: where the best of several local optima switches
+    between neighbouring states, the nearest anchor's optimum can sit in the worse basin at the
+    problem's state, and a start converges in its own basin."""
     amortised_target_step: float = 0.05
     """Spacing of the table's grid of targets (fill fraction)."""
     amortised_anchors: int = 500
@@ -703,7 +709,7 @@ def _check_start_settings(settings: ControlSettings) -> None:
     if settings.starts not in ("amortised", "training"):
         raise InputError(f"unknown starts {settings.starts!r} (amortised or training)",
                          field="starts")
-    for name in ("amortised_starts", "n_starts", "amortised_anchors"):
+    for name in ("amortised_starts", "amortised_candidates", "n_starts", "amortised_anchors"):
         v = getattr(settings, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise InputError(f"{name} must be an integer >= 1, got {v!r}", field=name)
@@ -733,14 +739,27 @@ def _default_starts(model: FillModel, S: np.ndarray, y_d: float, bounds: np.ndar
         return np.stack([r.action for r in res])
 
     try:
+        # the key: what the table's solves depend on (the screening of its candidates not)
+        key = (bounds.tobytes(), n_x,
+               replace(training, amortised_starts=1, amortised_candidates=1))
         table = start_table(
-            model, (bounds.tobytes(), n_x, training),
+            model, key,
             lambda: StartTable(anchor_states(model.train_X, n_x, settings.amortised_anchors),
                                settings.amortised_target_step, settings.amortised_polish))
     except InputError:  # a model that cannot hold a table starts from the training samples
         return _starts(model, S, y_d, bounds, settings)
-    U0 = table.starts(S, y_d, settings.amortised_starts, solve)
-    return np.clip(U0, bounds[:, 0], bounds[:, 1])
+    m = max(settings.amortised_candidates, settings.amortised_starts)
+    U0 = np.clip(table.starts(S, y_d, m, solve), bounds[:, 0], bounds[:, 1])
+    keep = min(settings.amortised_starts, U0.shape[1])
+    if keep == U0.shape[1]:
+        return U0
+    b = S.shape[0]
+    with torch.no_grad():
+        cost = scoop_cost(model, torch.as_tensor(np.repeat(S, U0.shape[1], axis=0)),
+                          torch.as_tensor(U0.reshape(-1, 3)), y_d)[0].numpy()
+    cost = np.where(np.isfinite(cost), cost, np.inf).reshape(b, -1)
+    best = np.argsort(cost, axis=1, kind="stable")[:, :keep]
+    return np.take_along_axis(U0, best[:, :, None], axis=1)
 
 
 def _jet_derivatives(

@@ -148,8 +148,10 @@ def test_predicted_warm_starts_give_the_same_decision_and_costs(model, soil_mode
         assert a.decision == b.decision
         assert a.scoop_cost == pytest.approx(b.scoop_cost, rel=1e-9)
         for oa, ob in zip(a.drag_options, b.drag_options, strict=True):
-            # the same optima to the optimiser's resolution: far inside the Monte Carlo error
-            assert abs(oa.cost - ob.cost) <= 1e-3 * oa.stderr + 1e-9 * abs(oa.cost)
+            # the same optima to the optimiser's resolution (a sample stops where no step
+            # gains more than ftol): far inside the Monte Carlo error
+            assert abs(oa.cost - ob.cost) <= (1e-3 * oa.stderr + 1e-9 * abs(oa.cost)
+                                              + ControlSettings().ftol)
 
 
 # --- the fused jet (numpy) and the optimiser on it ------------------------------------------

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -56,29 +58,51 @@ def _cost(model, S, U, y_d):
 
 def test_the_table_holds_each_anchors_best_optimum(fill):
     optimise_scoop(fill, np.array([[0.8, 0.0]]), 0.65, BOUNDS)  # builds the 0.65 table
-    (table,) = tables_of(fill)
-    assert table.solved_targets == pytest.approx([0.65])
+    (table,) = tables_of(fill)  # one for the default settings and box, whatever the targets
+    assert 0.65 in table.solved_targets
     anchors = table.anchors
     assert np.array_equal(anchors, anchor_states(fill.train_X, 2, 500))
     U = table.actions(13, solve=None)  # solved: the solver is not asked again
     trained = optimise_scoop(fill, anchors, 0.65, BOUNDS, settings=TRAINING)
     c_table = _cost(fill, anchors, U, 0.65)
     c_training = np.array([r.cost for r in trained])
-    # polished from its own solution: never above the method's multi-start, and below it where
-    # a neighbour's optimum is better
-    assert np.all(c_table <= c_training + 1e-12)
+    # polished from its own solution: not above the method's multi-start, and below it where
+    # a neighbour's optimum is better (up to round-off: the table's and this solve's summation
+    # orders may differ between runs, and with them which of two near-equal optima a flat
+    # problem ends in, by ~1e-6 here)
+    assert np.all(c_table <= c_training + 1e-5)
+    assert np.median(c_training - c_table) >= -1e-12
     assert np.all(U >= BOUNDS[:, 0]) and np.all(U <= BOUNDS[:, 1])
 
 
 def test_a_state_at_an_anchor_starts_at_its_solution(fill):
     optimise_scoop(fill, np.array([[0.8, 0.0]]), 0.65, BOUNDS)
-    (table,) = [t for t in tables_of(fill) if 13 in t._solved]
+    (table,) = tables_of(fill)
     S = table.anchors[:7]
     starts = table.starts(S, 0.65, 1, solve=None)
     assert starts.shape == (7, 1, 3)
     assert np.array_equal(starts[:, 0], table.actions(13, solve=None)[:7])
     two = table.starts(S, 0.66, 2, solve=None)  # the same grid target, two nearest anchors
     assert np.array_equal(two[:, 0], starts[:, 0])
+
+
+def test_a_problem_starts_at_the_screened_candidate_of_lowest_cost(fill):
+    from bucketfill.models.control import _default_starts
+
+    rng = np.random.default_rng(4)
+    S = np.column_stack([rng.uniform(0.1, 1.5, 12), rng.normal(0, 0.3, 12)])
+    settings = ControlSettings(amortised_candidates=4)
+    starts = _default_starts(fill, S, 0.65, BOUNDS, settings, None)
+    assert starts.shape == (12, 1, 3)
+    (table,) = tables_of(fill)  # the screening settings share the defaults' table
+    cand = table.starts(S, 0.65, 4, solve=None)  # (12, 4, 3)
+    costs = _cost(fill, np.repeat(S, 4, axis=0), cand.reshape(-1, 3), 0.65).reshape(12, 4)
+    assert np.array_equal(starts[:, 0], cand[np.arange(12), costs.argmin(axis=1)])
+    # the nearest anchor's solution is not always the best candidate (else no screening)
+    assert np.any(costs.argmin(axis=1) != 0)
+    two = _default_starts(fill, S, 0.65, BOUNDS, replace(settings, amortised_starts=2), None)
+    order = np.argsort(costs, axis=1, kind="stable")[:, :2]
+    assert np.array_equal(two, np.take_along_axis(cand, order[:, :, None], axis=1))
 
 
 def test_amortised_optima_are_never_worse_and_need_fewer_iterations(fill):
@@ -156,6 +180,7 @@ def test_anchor_states_are_distinct_and_capped():
     ("starts", ControlSettings(starts="nope")),  # type: ignore[arg-type]
     ("amortised_starts", ControlSettings(amortised_starts=0)),
     ("amortised_anchors", ControlSettings(amortised_anchors=0)),
+    ("amortised_candidates", ControlSettings(amortised_candidates=0)),
     ("amortised_polish", ControlSettings(amortised_polish=-1)),
     ("amortised_target_step", ControlSettings(amortised_target_step=0.0)),
     ("amortised_target_step", ControlSettings(amortised_target_step=float("nan"))),
