@@ -562,9 +562,12 @@ def _newton_step_np(g: np.ndarray, H: np.ndarray, free: np.ndarray,
     return step * np.minimum(settings.max_step / np.maximum(norm, 1e-300), 1.0), pd
 
 
-_MODEL_GAIN_FTOL = 0.1
+_MODEL_GAIN_FTOL = 1.0
 """:func:`_minimise_dense_np` stops a problem, without evaluating its step, where the quadratic
-model (positive definite) gains less than this fraction of ``ControlSettings.ftol``."""
+model (positive definite) gains less than this fraction of ``ControlSettings.ftol``. At 1 (was
+0.1): on the 16 states of bench_service the evaluated rows and calls fall by ~11 % (mean
+modelled evaluation time 15.4 -> 13.7 ms, the heaviest state 27.3 -> 23.6 ms), the drag
+options' costs move by at most 3e-8 of their standard errors."""
 
 _ALL_STEPS_ROWS = 36
 """:func:`_minimise_dense_np` evaluates all step sizes of the line search at once while the
@@ -631,9 +634,10 @@ def _minimise_dense_np(derivs: FusedDerivatives, curvature: Curvature, z0: np.nd
         gs = np.where(go[:, None], gf, 0.0)
         step, pd = _newton_step_np(gs, Hs, free, settings)
         # where the Hessian is positive definite, the quadratic model's decrease along the
-        # step bounds what any of the step sizes can gain to its third-order error: a problem
-        # whose model gains less than a tenth of ftol has converged by the ftol test (no step
-        # size would decrease the cost by more than ftol), and is not evaluated again
+        # step bounds what any of the step sizes can gain to its third-order error (a shorter
+        # step α gains (2α − α²) times the full step's): a problem whose model gains less than
+        # ftol has converged by the ftol test (no step size would decrease the cost by more
+        # than ftol), and is not evaluated again
         gain = -((gs * step).sum(axis=1) + 0.5 * np.einsum("ri,rij,rj->r", step, Hs, step))
         flat = go & pd & (gain < _MODEL_GAIN_FTOL * settings.ftol)
         pending = go & ~flat

@@ -320,7 +320,7 @@ def test_numpy_loop_stops_where_no_step_can_pass_the_ftol_test():
 
     Q = 1e-2 * np.eye(3)
     z_min = np.full((2, 3), 0.5)
-    # problem 0: gradient 2e-7 (above gtol) but the model gains 2e-12 (below ftol / 10);
+    # problem 0: gradient 2e-7 (above gtol) but the model gains 2e-12 (below ftol);
     # problem 1: a real step to take
     z0 = z_min + np.array([[2e-5, 0.0, 0.0], [0.2, -0.1, 0.05]])
     settings = ControlSettings()
