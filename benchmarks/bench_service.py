@@ -1,11 +1,15 @@
 """Benchmark of the model service: the full-stroke decision, in process and over real HTTP.
 
 The decision the excavator asks for at the start of a drag: ``/v1/decide-transition`` with
-``remaining_stroke`` 0.36 m (12 drag options of 0.03 m), the default samples (no ``samples``
-field) and target fill 0.65, on a bundle set trained by ``bucketfill train`` at its defaults
-(fill n = 250, soil n = 1000 per component) from 400 simulator trials (``bucketfill sim
-collect``). The soil states cycle through ``STATES`` rows of the fill model's training data
-(with their arm state), the same ones in process and over HTTP.
+``remaining_stroke`` 0.36 m (12 drag options of 0.03 m) and the default samples (no ``samples``
+field), on a bundle set trained by ``bucketfill train`` at its defaults (fill n = 250, soil
+n = 1000 per component) from 400 simulator trials (``bucketfill sim collect``). The requests
+cycle through ``STATES`` states, the same ones in process and over HTTP: by default
+(``--states recorded``) the first request of closed-loop episodes on the simulated rig, as the
+dig loop sends it right after the penetration (nothing dragged, the whole stroke ahead) at the
+targets 0.40 / 0.65 / 0.95; ``--states training``: rows of the fill model's training data with
+their arm state (dragged up to the stroke, a combination with the full stroke ahead that the dig
+loop never sends) at target 0.65, the earlier benchmark's states.
 
 For every decision path the service can be set to (``BUCKETFILL_DECISION_SAMPLER``,
 ``_HESSIAN``, ``_WARM_START`` and ``_STARTS``, i.e. ``ControlSettings.sampler``, ``.hessian``,
@@ -18,7 +22,7 @@ benchmark, in the same run:
 - starts ``bucketfill serve`` (real uvicorn, the way users start it) on a free loopback port
   with that path and its default settings otherwise (one torch thread per request beside
   other model work; a request whose work runs alone takes ``--solo-threads``, default the
-  service's: the CPUs), and times the same requests from a
+  service's: 1, the rule off), and times the same requests from a
   separate load process at concurrency 1, 4 and 8 (threads, one keep-alive connection each;
   a client refused with 503 waits its ``Retry-After``): p50 / p95 / p99 latency of the
   decisions (200 answers), decisions per second, errors (any other answer, by code; ``n``
@@ -35,6 +39,7 @@ frame); at concurrency 8 >= 30 decisions/s, p99 <= 300 ms, no errors.
 
     python benchmarks/bench_service.py [--model-dir DIR] [--requests N] [--max-seconds S]
                                        [--paths importance:fd:option:training,...]
+                                       [--states recorded|training]
 
 Without ``--model-dir`` the bundle set is built once (collect + train, a few minutes on 2
 cores) and cached under ``$BUCKETFILL_BENCH_CACHE`` (default ``~/.cache/bucketfill-bench``);
@@ -130,6 +135,27 @@ def decision_bodies(bundle: Any, n: int = STATES, stroke: float = FULL_STROKE_M
         if bundle.needs_proprio:
             body["penetration_depth"] = float(X[r, n_s])
             body["dragged_length"] = float(X[r, n_s + 1])
+        bodies.append(body)
+    return bodies
+
+
+def recorded_bodies(bundle: Any, n: int = STATES) -> list[dict[str, Any]]:
+    """``n`` full-stroke request bodies as the dig loop sends them: the first decide-transition
+    request of closed-loop episodes on the simulated rig (after the penetration: nothing
+    dragged yet, the whole stroke ahead), at the targets 0.40, 0.65 and 0.95 in turn, recorded
+    with the bundle's own controller (``bench_decision.record_requests``)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_decision import record_requests
+
+    episodes = -(-n // 3)
+    first = [r for r in record_requests(bundle, episodes) if r.dragged == 0.0]
+    bodies = []
+    for r in first[:n]:
+        body: dict[str, Any] = {"soil_state": r.soil_state, "target_fill": r.target,
+                                "remaining_stroke": r.remaining_stroke}
+        if r.depth is not None and bundle.needs_proprio:
+            body["penetration_depth"] = r.depth
+            body["dragged_length"] = r.dragged
         bodies.append(body)
     return bodies
 
@@ -448,10 +474,17 @@ def main(argv: list[str] | None = None) -> int:
                              "importance:fd:option:training, the defaults and each other "
                              "sampler, warm start and starts one at a time); the first is the "
                              "reference of the ratios")
-    parser.add_argument("--solo-threads", type=int, default=0,
+    parser.add_argument("--solo-threads", type=int, default=1,
                         help="the server's BUCKETFILL_SOLO_TORCH_THREADS: torch threads of a "
-                             "request whose model work runs alone (0, the service default: "
-                             "the CPUs per worker; 1: one thread, as a concurrent request)")
+                             "request whose model work runs alone (1, the service default: "
+                             "one thread, as a concurrent request; 0: the CPUs per worker)")
+    parser.add_argument("--states", choices=("recorded", "training"), default="recorded",
+                        help="the requests' states: 'recorded', the first decision of "
+                             "closed-loop episodes (nothing dragged, the full stroke ahead, "
+                             "targets 0.40 / 0.65 / 0.95: what the dig loop sends); 'training', "
+                             "rows of the fill model's training data with their arm state "
+                             "(dragged up to the stroke) and the full stroke ahead, target 0.65 "
+                             "(the earlier benchmark's states)")
     args = parser.parse_args(argv)
     if args.solo_threads < 0:
         parser.error(f"--solo-threads must be >= 0, got {args.solo_threads}")
@@ -474,9 +507,13 @@ def main(argv: list[str] | None = None) -> int:
 
     rows: list[tuple[str, str, int, dict[str, Any]]] = []
     decisions: dict[str, list[str]] = {}
+    states = load_first_bundle(model_dir)
+    bodies = (recorded_bodies(states) if args.states == "recorded" else decision_bodies(states))
+    strokes = sorted({round(b["remaining_stroke"], 3) for b in bodies})
+    print(f"{len(bodies)} request states ({args.states}), remaining stroke {strokes} m, targets "
+          f"{sorted({b['target_fill'] for b in bodies})}")
     for path in paths:
         bundle = load_first_bundle(model_dir, path.control())
-        bodies = decision_bodies(bundle)
         if path == ref_path:
             print(f"model {bundle.name}/{bundle.version}: fill n={len(bundle.fill_model.train_X)}"
                   f", soil n={[len(m.train_X) for m in bundle.soil_models]}, "

@@ -36,13 +36,16 @@ class ServiceSettings(BaseSettings):
         1, ge=1, le=256, description="torch intra-op threads per worker (torch.set_num_threads)."
     )
     solo_torch_threads: int = Field(
-        0,
+        1,
         ge=0,
         le=256,
         description="torch intra-op threads of model work that starts while no other model "
         "work runs in this worker process, so that a lone request (a dig loop's decision) "
-        "uses the cores that concurrent ones share; 0: the CPUs this process may use divided "
-        "by workers, at least torch_threads; equal to torch_threads turns the rule off.",
+        "can use the cores that concurrent ones share; at least torch_threads (the default, 1: "
+        "the rule off); 0: the CPUs this process may use divided by workers. Off by default "
+        "because a lone request on two threads gained nothing measurable over HTTP on a quiet "
+        "2-core machine and, with another process busy on the second core, took 1.3-2.6 s "
+        "instead of 44 ms (each parallel operation waits for its descheduled thread).",
     )
     thread_pool_size: int = Field(
         8, ge=1, le=1024, description="Threads that run model work (endpoints) concurrently."
@@ -229,7 +232,7 @@ class ServiceSettings(BaseSettings):
     def solo_threads(self) -> int:
         """The torch threads of model work that runs alone (``solo_torch_threads`` resolved)."""
         if self.solo_torch_threads:
-            return self.solo_torch_threads
+            return max(self.torch_threads, self.solo_torch_threads)
         try:
             cpus = len(os.sched_getaffinity(0))
         except (AttributeError, OSError):  # pragma: no cover - not Linux

@@ -17,13 +17,17 @@ from bucketfill.service.app import create_app
 from bucketfill.service.settings import ServiceSettings, load_settings
 
 
-def test_solo_threads_default_to_the_cpus_per_worker_and_at_least_torch_threads(tmp_path: Path):
+def test_solo_threads_are_off_by_default_and_0_means_the_cpus_per_worker(tmp_path: Path):
     cpus = len(os.sched_getaffinity(0))
-    assert load_settings(model_dir=tmp_path).solo_threads() == max(1, cpus)
-    assert load_settings(model_dir=tmp_path, workers=2 * cpus).solo_threads() == 1
-    assert load_settings(model_dir=tmp_path, workers=2 * cpus,
-                         torch_threads=3).solo_threads() == 3
+    assert load_settings(model_dir=tmp_path).solo_threads() == 1  # torch_threads: rule off
+    assert load_settings(model_dir=tmp_path, torch_threads=3).solo_threads() == 3
+    auto = {"model_dir": tmp_path, "solo_torch_threads": 0}
+    assert load_settings(**auto).solo_threads() == max(1, cpus)
+    assert load_settings(**auto, workers=2 * cpus).solo_threads() == 1
+    assert load_settings(**auto, workers=2 * cpus, torch_threads=3).solo_threads() == 3
     assert load_settings(model_dir=tmp_path, solo_torch_threads=5).solo_threads() == 5
+    assert load_settings(model_dir=tmp_path, solo_torch_threads=2,
+                         torch_threads=4).solo_threads() == 4  # at least torch_threads
 
 
 def test_solo_threads_are_read_from_the_environment_and_checked(
