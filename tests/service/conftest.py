@@ -61,6 +61,16 @@ def client(bundle_root: Path) -> Iterator[TestClient]:
         yield test_client
 
 
+@pytest.fixture()
+def app_client(bundle_root: Path, request: pytest.FixtureRequest) -> Iterator[TestClient]:
+    """A client of an app serving the session's bundle root with the settings overrides of the
+    test's ``indirect`` parameter (a dict of ServiceSettings fields; none: the defaults)."""
+    overrides = getattr(request, "param", {})
+    settings = ServiceSettings(model_dir=bundle_root, load_in_background=False, **overrides)
+    with TestClient(create_app(settings)) as test_client:
+        yield test_client
+
+
 @pytest.fixture(scope="module")
 def seed_client(seed_bundle_root: Path) -> Iterator[TestClient]:
     """A client of an app serving the ``"seed"`` bundle root (auth off)."""

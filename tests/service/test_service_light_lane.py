@@ -7,7 +7,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +22,7 @@ from bucketfill.service import routes
 from bucketfill.service.admission import HEAVY, LIGHT, Admission, LaneBounds
 from bucketfill.service.app import create_app
 from bucketfill.service.errors import ApiError
-from bucketfill.service.settings import ServiceSettings, load_settings
+from bucketfill.service.settings import load_settings
 
 GIVE_UP_S = 60.0
 """How long a test waits for a state it needs before failing (never a measured threshold)."""
@@ -52,14 +52,6 @@ def _wait_until(condition: Callable[[], bool], what: str) -> None:
         if time.monotonic() > give_up:
             pytest.fail(f"never reached: {what}")
         time.sleep(0.01)
-
-
-@pytest.fixture()
-def app_client(bundle_root: Path, request: pytest.FixtureRequest) -> Iterator[TestClient]:
-    overrides = getattr(request, "param", {})
-    settings = ServiceSettings(model_dir=bundle_root, load_in_background=False, **overrides)
-    with TestClient(create_app(settings)) as client:
-        yield client
 
 
 # --------------------------------------------------------------------------- Admission

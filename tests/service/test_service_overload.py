@@ -42,14 +42,6 @@ def _scoop(bundle: ControllerBundle) -> dict[str, Any]:
     return {"soil_state": _soil(bundle), **arm_state(bundle), "target_fill": 0.65}
 
 
-@pytest.fixture()
-def app_client(bundle_root: Path, request: pytest.FixtureRequest) -> Iterator[TestClient]:
-    overrides = getattr(request, "param", {})
-    settings = ServiceSettings(model_dir=bundle_root, load_in_background=False, **overrides)
-    with TestClient(create_app(settings)) as client:
-        yield client
-
-
 # --------------------------------------------------------------------------- Admission
 def test_admission_runs_queues_then_refuses_with_retry_after():
     async def scenario() -> tuple[list[str], ApiError, tuple[int, int]]:
@@ -283,8 +275,33 @@ def test_decision_without_deadline_pressure_is_unchanged(
 
 
 # --------------------------------------------------------------------------- no 500
+def _nan_jet(jet: Any) -> Any:
+    return jet._replace(**{k: v * math.nan for k, v in jet._asdict().items() if v is not None})
+
+
+class _NaNBound:
+    """A bound fused jet whose every value and derivative is NaN."""
+
+    def __init__(self, inner: Any) -> None:
+        self._inner = inner
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def evaluate(self, rows: Any, values: Any) -> Any:
+        jet, state = self._inner.evaluate(rows, values)
+        return _nan_jet(jet), state
+
+    def curvature(self, *args: Any, **kwargs: Any) -> Any:
+        return tuple(t * math.nan for t in self._inner.curvature(*args, **kwargs))
+
+    def at(self, *args: Any, **kwargs: Any) -> Any:
+        return _nan_jet(self._inner.at(*args, **kwargs))
+
+
 class _NaNModel:
-    """A fitted model whose every prediction is NaN (a model far outside its data)."""
+    """A fitted model whose every prediction is NaN (a model far outside its data), by the
+    torch latent and by the fused jet of the analytic path alike."""
 
     def __init__(self, inner: Any) -> None:
         self._inner = inner
@@ -295,6 +312,9 @@ class _NaNModel:
     def latent(self, X: Any) -> Any:
         lat = self._inner.latent(X)
         return type(lat)(*(t * math.nan for t in lat))
+
+    def bind_fused_jet(self, X: Any, cols: Any) -> Any:
+        return _NaNBound(self._inner.bind_fused_jet(X, cols))
 
 
 @pytest.fixture()
