@@ -64,7 +64,7 @@ def test_the_table_holds_each_anchors_best_optimum(fill):
     assert np.array_equal(anchors, anchor_states(fill.train_X, 2, 500))
     U = table.actions(13, solve=None)  # solved: the solver is not asked again
     trained = optimise_scoop(fill, anchors, 0.65, BOUNDS, settings=TRAINING)
-    c_table = _cost(fill, anchors, U, 0.65)
+    c_table = _cost(fill, anchors, np.array(U), 0.65)  # a writable copy for torch
     c_training = np.array([r.cost for r in trained])
     # polished from its own solution: not above the method's multi-start, and below it where
     # a neighbour's optimum is better (up to round-off: the table's and this solve's summation
