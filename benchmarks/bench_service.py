@@ -29,6 +29,11 @@ benchmark, in the same run:
   counts both);
 - counts on the ``STATES`` soil states how often the path decides as the reference does.
 
+Each fresh server first gets one untimed pass over the states (as the in-process path is warmed
+before it is timed), whose slowest and median request are printed: with amortised starts the
+first request at each target solves that target's start table once (a few tenths of a second),
+which the timed steady state does not include.
+
 Ratios are against the reference measured in the same run. The OpenAPI example request
 (remaining stroke 0.06 m, samples 16) is an extra row at concurrency 1 on the last server, and
 so are the light endpoints (a one-item predict, optimise-scoop) in process and over HTTP, with
@@ -531,6 +536,16 @@ def main(argv: list[str] | None = None) -> int:
                                              "BUCKETFILL_SOLO_TORCH_THREADS":
                                              str(args.solo_threads)})
         try:
+            # one untimed pass over the states first, as in process: the fresh server's first
+            # request at each target solves that target's start table (amortised starts); its
+            # one-time cost is printed, the timed rows are the steady state
+            first = []
+            for b in bodies:
+                t0 = time.perf_counter()
+                request(url, "POST", "/v1/decide-transition", json.dumps(b).encode())
+                first.append(1e3 * (time.perf_counter() - t0))
+            print(f"  {path.label}: first pass over the {len(bodies)} states on the fresh "
+                  f"server, ms: max {max(first):.0f}, median {np.median(first):.0f}", flush=True)
             for c in CONCURRENCY:
                 http_row = measure_http(url, "/v1/decide-transition", bodies, args.requests, c,
                                         args.max_seconds)

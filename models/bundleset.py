@@ -262,6 +262,13 @@ class ControllerBundle:
             should_stop=should_stop,
         )
 
+    def prepare_starts(self, targets: Any, bounds: Any | None = None) -> list[float]:
+        """Solve the scoop optimiser's amortised starts for ``targets`` now
+        (:func:`bucketfill.models.control.prepare_starts`); the grid targets solved."""
+        n_x = np.asarray(self.fill_model.train_X).shape[1] - 3  # the state columns
+        return control.prepare_starts(self.fill_model, n_x, list(targets),
+                                      self.check_bounds(bounds), self.settings)
+
     def decide_transition(
         self,
         s: Any,

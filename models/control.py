@@ -728,13 +728,10 @@ def _check_start_settings(settings: ControlSettings) -> None:
                          field="amortised_target_step")
 
 
-def _default_starts(model: FillModel, S: np.ndarray, y_d: float, bounds: np.ndarray,
-                    settings: ControlSettings, should_stop: StopCheck | None) -> np.ndarray:
-    """Starts (b, m, 3) of problems whose caller gives none (``settings.starts``)."""
-    _check_start_settings(settings)
-    if settings.starts == "training":
-        return _starts(model, S, y_d, bounds, settings)
-    n_x = S.shape[1]
+def _start_table(model: FillModel, n_x: int, bounds: np.ndarray, settings: ControlSettings,
+                 should_stop: StopCheck | None) -> tuple[StartTable, Callable[..., np.ndarray]]:
+    """The amortised starts' table of ``model`` for states of ``n_x`` columns in ``bounds``,
+    and the solver that fills it (``InputError`` for a model that cannot hold one)."""
     training = replace(settings, starts="training")
 
     def solve(A: np.ndarray, target: float, U0: np.ndarray | None) -> np.ndarray:
@@ -742,14 +739,45 @@ def _default_starts(model: FillModel, S: np.ndarray, y_d: float, bounds: np.ndar
                              should_stop=should_stop)
         return np.stack([r.action for r in res])
 
+    # the key: what the table's solves depend on (the screening of its candidates not)
+    key = (bounds.tobytes(), n_x, replace(training, amortised_starts=1, amortised_candidates=1))
+    table = start_table(
+        model, key,
+        lambda: StartTable(anchor_states(model.train_X, n_x, settings.amortised_anchors),
+                           settings.amortised_target_step, settings.amortised_polish))
+    return table, solve
+
+
+def prepare_starts(model: FillModel, n_x: int, targets: Sequence[float], bounds: Any,
+                   settings: ControlSettings | None = None) -> list[float]:
+    """Solve the amortised starts' table of ``model`` now for the grid targets nearest
+    ``targets`` (as the first problem at each would; a service does it at load, so that no
+    request waits for it). Returns the grid targets solved; nothing for ``starts="training"``
+    or a model that cannot hold a table."""
+    settings = settings or ControlSettings()
+    _check_start_settings(settings)
+    bounds = check_bounds(bounds)
+    goals = [check_target(t) for t in targets]
+    if settings.starts != "amortised" or not goals:
+        return []
     try:
-        # the key: what the table's solves depend on (the screening of its candidates not)
-        key = (bounds.tobytes(), n_x,
-               replace(training, amortised_starts=1, amortised_candidates=1))
-        table = start_table(
-            model, key,
-            lambda: StartTable(anchor_states(model.train_X, n_x, settings.amortised_anchors),
-                               settings.amortised_target_step, settings.amortised_polish))
+        table, solve = _start_table(model, int(n_x), bounds, settings, None)
+    except InputError:
+        return []
+    index = sorted({table.grid_index(t) for t in goals})
+    for i in index:
+        table.actions(i, solve)
+    return [i * table.target_step for i in index]
+
+
+def _default_starts(model: FillModel, S: np.ndarray, y_d: float, bounds: np.ndarray,
+                    settings: ControlSettings, should_stop: StopCheck | None) -> np.ndarray:
+    """Starts (b, m, 3) of problems whose caller gives none (``settings.starts``)."""
+    _check_start_settings(settings)
+    if settings.starts == "training":
+        return _starts(model, S, y_d, bounds, settings)
+    try:
+        table, solve = _start_table(model, S.shape[1], bounds, settings, should_stop)
     except InputError:  # a model that cannot hold a table starts from the training samples
         return _starts(model, S, y_d, bounds, settings)
     m = max(settings.amortised_candidates, settings.amortised_starts)

@@ -81,11 +81,16 @@ def control_settings(settings: ServiceSettings) -> ControlSettings:
 
 
 def bundle_loader(settings: ServiceSettings) -> Callable[[Path], ControllerBundle]:
-    """The registry's loader: :meth:`ControllerBundle.load` with :func:`control_settings`."""
+    """The registry's loader: :meth:`ControllerBundle.load` with :func:`control_settings`, then
+    the amortised starts of ``settings.prepare_targets`` solved (before the bundle serves)."""
     control = control_settings(settings)
+    targets = list(settings.prepare_targets)
 
     def load(path: Path) -> ControllerBundle:
-        return ControllerBundle.load(path, settings=control)
+        bundle = ControllerBundle.load(path, settings=control)
+        if targets:  # solved before the bundle serves (settings.prepare_targets)
+            bundle.prepare_starts(targets)
+        return bundle
 
     return load
 

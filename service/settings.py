@@ -16,6 +16,7 @@ from pydantic import Field, ValidationError, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from bucketfill.core.errors import InputError
+from bucketfill.core.limits import check_target
 
 
 class ServiceSettings(BaseSettings):
@@ -173,6 +174,14 @@ class ServiceSettings(BaseSettings):
         "new target solves that target's table, a few tenths of a second at the default "
         "sizes), or 'training', the method's multi-start from training samples.",
     )
+    prepare_targets: Annotated[list[float], NoDecode] = Field(
+        default_factory=list,
+        description="Target fills (fractions, comma-separated) whose amortised-start tables "
+        "(decision_starts 'amortised') are solved when a bundle loads, before it serves, so "
+        "that the first decision at those targets does not solve them (a few tenths of a "
+        "second each at the default sizes); empty: each target's table is solved by its first "
+        "request.",
+    )
     max_connections: int = Field(
         512,
         ge=1,
@@ -203,6 +212,18 @@ class ServiceSettings(BaseSettings):
                 f"model_concurrency ({heavy}) + light_concurrency ({value}) must not exceed "
                 f"thread_pool_size ({pool}): a predict would wait for a thread behind heavy work")
         return value
+
+    @field_validator("prepare_targets", mode="before")
+    @classmethod
+    def _split_targets(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [t.strip() for t in value.split(",") if t.strip()]
+        return value
+
+    @field_validator("prepare_targets")
+    @classmethod
+    def _targets_in_range(cls, value: list[float]) -> list[float]:
+        return [check_target(v, field="prepare_targets") for v in value]
 
     @field_validator("auth_tokens", mode="before")
     @classmethod

@@ -14,6 +14,7 @@ from bucketfill.models.control import (
     ControlSettings,
     decide_transition,
     optimise_scoop,
+    prepare_starts,
     scoop_cost,
 )
 from bucketfill.models.starts import anchor_states, tables_of
@@ -191,3 +192,15 @@ def test_bad_start_settings_are_refused(fill, field, settings):
     with pytest.raises(InputError) as err:
         optimise_scoop(fill, np.array([[0.8, 0.0]]), 0.65, BOUNDS, settings=settings)
     assert err.value.field == field
+
+
+def test_prepare_starts_solves_the_nearest_grid_targets_now():
+    model = _fit(12, 60)
+    assert prepare_starts(model, 2, [0.42, 0.38, 0.9], BOUNDS) == pytest.approx([0.40, 0.90])
+    (table,) = tables_of(model)
+    assert table.solved_targets == pytest.approx([0.40, 0.90])
+    optimise_scoop(model, np.array([[0.8, 0.1]]), 0.41, BOUNDS)  # uses the prepared table
+    assert table.solved_targets == pytest.approx([0.40, 0.90])
+    assert prepare_starts(model, 2, [0.5], BOUNDS, TRAINING) == []
+    with pytest.raises(InputError):
+        prepare_starts(model, 2, [0.0], BOUNDS)

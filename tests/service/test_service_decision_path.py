@@ -141,3 +141,32 @@ def test_fd_hessian_service_decides_as_the_fd_controller(
     assert got["scoop_cost"] == pytest.approx(reference.scoop_cost, rel=1e-9)
     assert [o["cost"] for o in got["drag_options"]] == pytest.approx(
         [o.cost for o in reference.drag_options], rel=1e-9)
+
+
+def test_prepare_targets_are_parsed_and_checked(tmp_path: Path):
+    assert load_settings(model_dir=tmp_path).prepare_targets == []
+    assert load_settings(model_dir=tmp_path, prepare_targets="0.4, 0.65").prepare_targets == [
+        0.4, 0.65]
+    for bad in ("x", "0", "2.0"):
+        with pytest.raises(InputError) as err:
+            load_settings(model_dir=tmp_path, prepare_targets=bad)
+        assert str(err.value.field).startswith("prepare_targets")
+
+
+def test_a_loaded_bundle_has_its_prepared_targets_solved(bundle_root: Path):
+    from bucketfill.models.starts import tables_of
+
+    settings = ServiceSettings(model_dir=bundle_root, load_in_background=False,
+                               prepare_targets=[0.41, 0.65])
+    with TestClient(create_app(settings)) as client:
+        served = client.app.state.registry.get(NAME).bundle  # type: ignore[attr-defined]
+        (table,) = tables_of(served.fill_model)
+        assert table.solved_targets == pytest.approx([0.40, 0.65])
+        body = _body(served)
+        response = client.post("/v1/decide-transition", json={**body, "target_fill": 0.65})
+        assert response.status_code == 200
+        assert table.solved_targets == pytest.approx([0.40, 0.65])  # nothing solved again
+    plain = ServiceSettings(model_dir=bundle_root, load_in_background=False)
+    with TestClient(create_app(plain)) as client:
+        served = client.app.state.registry.get(NAME).bundle  # type: ignore[attr-defined]
+        assert tables_of(served.fill_model) == []  # solved by the first request instead
