@@ -78,12 +78,15 @@ class ControlSettings:
 
     starts: Literal["amortised", "training"] = "amortised"
     """Where :func:`optimise_scoop` starts a problem when its caller gives no starts:
-    "amortised" (the default), from the solutions of the ``amortised_starts`` nearest anchor
-    states at the nearest grid target (a :class:`~bucketfill.models.starts.StartTable`, solved
-    once per grid target by the "training" multi-start and polished); "training", the method's
-    multi-start from ``n_starts`` training samples (see ``n_starts``). Measured on 235 recorded
-    requests at the default sizes: the same decisions, the scoop cost never higher (lower,
-    by a better local optimum, at 3) and a full-stroke decision about a quarter faster (README)."""
+    "amortised" (the default), from the best (by its cost at the problem's state) of the
+    ``amortised_candidates`` nearest anchor states' solutions at the nearest grid target (a
+    :class:`~bucketfill.models.starts.StartTable`, solved once per grid target by the
+    "training" multi-start and polished; ``amortised_starts`` of them); "training", the
+    method's multi-start from ``n_starts`` training samples. Measured on 235 recorded requests
+    at the default sizes: the same decisions, no drag option's cost above the training starts'
+    by more than 3 SE (2 below: better optima), a full-stroke decision 37.5 -> 28.3 ms (README).
+    The first problem at a new grid target solves its table (~0.3 s at the default sizes; see
+    :func:`prepare_starts`)."""
     amortised_starts: int = 1
     """Starts per problem from the table: of the ``amortised_candidates`` nearest anchors'
     solutions, the ones of lowest cost at the problem's own state."""
