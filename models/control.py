@@ -731,15 +731,25 @@ def _check_start_settings(settings: ControlSettings) -> None:
                          field="amortised_target_step")
 
 
+_TABLE_DISTANCES = 1 << 22
+"""A start table's solve takes at most this many anchor × training-point distances at once
+(the training starts' search; 32 MB), so a large data set (a sparse model's) solves its anchors
+in chunks."""
+
+
 def _start_table(model: FillModel, n_x: int, bounds: np.ndarray, settings: ControlSettings,
                  should_stop: StopCheck | None) -> tuple[StartTable, Callable[..., np.ndarray]]:
     """The amortised starts' table of ``model`` for states of ``n_x`` columns in ``bounds``,
     and the solver that fills it (``InputError`` for a model that cannot hold one)."""
     training = replace(settings, starts="training")
+    # anchors per call: the training starts' distances are (anchors, n_train), kept <= 4M
+    chunk = max(1, _TABLE_DISTANCES // max(1, len(np.asarray(model.train_y))))
 
     def solve(A: np.ndarray, target: float, U0: np.ndarray | None) -> np.ndarray:
-        res = optimise_scoop(model, A, target, bounds, settings=training, starts=U0,
-                             should_stop=should_stop)
+        res = [r for i in range(0, A.shape[0], chunk)
+               for r in optimise_scoop(model, A[i:i + chunk], target, bounds, settings=training,
+                                       starts=None if U0 is None else U0[i:i + chunk],
+                                       should_stop=should_stop)]
         return np.stack([r.action for r in res])
 
     # the key: what the table's solves depend on (the screening of its candidates not)

@@ -204,3 +204,29 @@ def test_prepare_starts_solves_the_nearest_grid_targets_now():
     assert prepare_starts(model, 2, [0.5], BOUNDS, TRAINING) == []
     with pytest.raises(InputError):
         prepare_starts(model, 2, [0.0], BOUNDS)
+
+
+def test_a_large_data_set_solves_its_table_in_chunks(monkeypatch: pytest.MonkeyPatch):
+    from bucketfill.models import control
+    from bucketfill.models.starts import drop_tables
+
+    model = _fit(13, 60)
+    whole = prepare_starts(model, 2, [0.65], BOUNDS)
+    table = tables_of(model)[0]
+    anchors, U = table.anchors, np.array(table.actions(13, solve=None))
+    calls: list[int] = []
+    real = control.optimise_scoop
+
+    def counting(m, S, *a, **k):
+        calls.append(len(S))
+        return real(m, S, *a, **k)
+
+    drop_tables(model)
+    monkeypatch.setattr(control, "_TABLE_DISTANCES", 60 * 7)  # 7 anchors per call
+    monkeypatch.setattr(control, "optimise_scoop", counting)
+    assert prepare_starts(model, 2, [0.65], BOUNDS) == whole
+    assert calls and max(calls) <= 7 and sum(calls) == 2 * len(U)  # two passes, in chunks
+    U_chunked = np.array(tables_of(model)[0].actions(13, solve=None))
+    # the same optima (a batch's size changes only the round-off of the Newton iterates)
+    np.testing.assert_allclose(_cost(model, anchors, U_chunked, 0.65),
+                               _cost(model, anchors, U, 0.65), rtol=1e-6, atol=1e-9)
