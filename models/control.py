@@ -33,7 +33,7 @@ from bucketfill.core.decision import ScoopResult, Status
 from bucketfill.core.errors import InputError, WorkCancelled
 from bucketfill.core.limits import check_bounds, check_target, drag_options
 from bucketfill.models.jet import JetArrays
-from bucketfill.models.starts import StartTable, anchor_states, start_table
+from bucketfill.models.starts import StartTable, anchor_states, nearest, start_table
 
 StopCheck = Callable[[], bool]
 """``should_stop()``: asked once per iteration of the batched loops; True stops the work with
@@ -693,14 +693,7 @@ def _starts(
     scale = S_tr.std(axis=0)
     scale[scale <= 0] = 1.0
     d2 = (((S[:, None, :] - S_tr[None, :, :]) / scale) ** 2).sum(-1)  # (b, n)
-    k = min(settings.neighbours, X.shape[0])
-    near = (
-        np.argpartition(d2, k - 1, axis=1)[:, :k]
-        if k < X.shape[0]
-        else np.tile(np.arange(X.shape[0]), (S.shape[0], 1))
-    )
-    order = np.take_along_axis(d2, near, axis=1).argsort(axis=1)
-    near = np.take_along_axis(near, order, axis=1)
+    near = nearest(d2, settings.neighbours)
     m_near = max(settings.n_starts - 1, 1)
     chosen = [near[:, :m_near]]
     if settings.n_starts > 1:

@@ -88,15 +88,20 @@ class StartTable:
         """Starts (b, m, 3) of the states ``S`` (b, n_x) for target ``y_d``: the solutions of
         their ``m`` nearest anchors (normalised distance) at the nearest grid target."""
         U = self.actions(self.grid_index(y_d), solve)
-        m = max(1, min(int(m), self.anchors.shape[0]))
         d2 = ((((S[:, None, :] - self.anchors[None, :, :]) / self.scale)) ** 2).sum(-1)
-        if m < self.anchors.shape[0]:
-            near = np.argpartition(d2, m - 1, axis=1)[:, :m]
-            order = np.take_along_axis(d2, near, axis=1).argsort(axis=1, kind="stable")
-            near = np.take_along_axis(near, order, axis=1)
-        else:
-            near = d2.argsort(axis=1, kind="stable")
-        return U[near]
+        return U[nearest(d2, m)]
+
+
+def nearest(d2: np.ndarray, k: int) -> np.ndarray:
+    """The indices (b, k) of each row's ``k`` smallest entries of ``d2`` (b, n), nearest first
+    (``k`` clipped to [1, n])."""
+    n = d2.shape[1]
+    k = max(1, min(int(k), n))
+    if k == n:
+        return d2.argsort(axis=1, kind="stable")
+    near = np.argpartition(d2, k - 1, axis=1)[:, :k]
+    order = np.take_along_axis(d2, near, axis=1).argsort(axis=1, kind="stable")
+    return np.take_along_axis(near, order, axis=1)
 
 
 def anchor_states(train_X: Any, n_x: int, limit: int) -> np.ndarray:

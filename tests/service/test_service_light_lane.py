@@ -7,7 +7,8 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -184,21 +185,29 @@ def test_predict_is_answered_while_decisions_fill_the_heavy_lane_and_its_queue(
     assert admission.work_seconds(NAME, LIGHT) is not None
 
 
+@contextmanager
+def _light_slot_held(app_client: TestClient) -> Iterator[None]:
+    """One slot of the model's light lane held (in the app's event loop) while the block runs."""
+    admission: Admission = app_client.app.state.admission  # type: ignore[attr-defined]
+    portal = app_client.portal
+    assert portal is not None
+    portal.call(lambda: admission.acquire(NAME, kind=LIGHT))
+    try:
+        yield
+    finally:
+        portal.call(admission.release, NAME, LIGHT)
+
+
 @pytest.mark.parametrize("app_client", [{"light_concurrency": 1, "light_queue": 0,
                                          "retry_after_s": 3}], indirect=True)
 def test_predict_beyond_the_light_lane_is_refused_at_once(
     app_client: TestClient, bundle: ControllerBundle
 ):
     admission: Admission = app_client.app.state.admission  # type: ignore[attr-defined]
-    portal = app_client.portal
-    assert portal is not None
-    portal.call(lambda: admission.acquire(NAME, kind=LIGHT))
-    try:
+    with _light_slot_held(app_client):
         response = app_client.post("/v1/predict", json=_predict_body(bundle))
         heavy = app_client.post("/v1/optimise-scoop", json=_scoop(bundle))
         held = admission.load(NAME, LIGHT)
-    finally:
-        portal.call(admission.release, NAME, LIGHT)
     assert response.status_code == 503
     assert response.headers["Retry-After"] == "3"
     error = response.json()["error"]
@@ -217,13 +226,8 @@ def test_predict_waiting_past_the_wait_bound_in_the_light_lane_gets_503_overload
     app_client: TestClient, bundle: ControllerBundle
 ):
     admission: Admission = app_client.app.state.admission  # type: ignore[attr-defined]
-    portal = app_client.portal
-    assert portal is not None
-    portal.call(lambda: admission.acquire(NAME, kind=LIGHT))
-    try:
+    with _light_slot_held(app_client):
         response = app_client.post("/v1/predict", json=_predict_body(bundle))
-    finally:
-        portal.call(admission.release, NAME, LIGHT)
     assert response.status_code == 503
     assert response.json()["error"]["code"] == "overloaded"
     assert response.headers["Retry-After"] == "1"
