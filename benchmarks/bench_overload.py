@@ -489,10 +489,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     model_dir = args.model_dir or bs.default_bundle_root(args.fresh)
     bundle = bs.load_first_bundle(model_dir)
-    env = {"BUCKETFILL_TORCH_THREADS": "1"}
-    for item in args.env:
-        name, _, value = item.partition("=")
-        env[f"BUCKETFILL_{name.upper()}"] = value
+    env = {"BUCKETFILL_TORCH_THREADS": "1", **bs.server_env(args.env)}
     print(f"cores={os.cpu_count()}; server settings: defaults"
           + "".join(f", {k}={v}" for k, v in env.items()))
     ok = True

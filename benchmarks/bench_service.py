@@ -237,6 +237,11 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+READY_IN_A_ROW = 20
+""":func:`start_server` with several workers: /readyz answers 200 this many times per worker in a
+row before the server counts as ready."""
+
+
 def start_server(model_dir: Path, env: dict[str, str] | None = None,
                  timeout_s: float = 180.0) -> tuple[subprocess.Popen[bytes], str]:
     """Start ``bucketfill serve`` on a free loopback port (its settings from ``env``, the
@@ -248,18 +253,37 @@ def start_server(model_dir: Path, env: dict[str, str] | None = None,
         env={**os.environ, **(env or {})},
     )
     url = f"http://127.0.0.1:{port}"
+    merged = {**os.environ, **(env or {})}
+    # with several workers one /readyz answer is one worker's: every connection is accepted
+    # by whichever worker takes it first, so ready means this many 200s in a row, each on a
+    # new connection (a worker still loading answers 503 not_ready)
+    workers = int(merged.get("BUCKETFILL_WORKERS") or 1)
+    needed = READY_IN_A_ROW * workers if workers > 1 else 1
+    in_a_row = 0
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"bucketfill serve exited with {proc.returncode}")
         try:
-            if request(url, "GET", "/readyz", timeout=2)[0] == 200:
-                return proc, url
+            in_a_row = in_a_row + 1 if request(url, "GET", "/readyz", timeout=2)[0] == 200 else 0
         except OSError:
-            pass
-        time.sleep(0.2)
+            in_a_row = 0
+        if in_a_row >= needed:
+            return proc, url
+        time.sleep(0.2 if in_a_row == 0 else 0.01)
     proc.kill()
     raise RuntimeError(f"bucketfill serve was not ready within {timeout_s:g} s")
+
+
+def server_env(items: list[str]) -> dict[str, str]:
+    """``BUCKETFILL_*`` variables from ``--env NAME=VALUE`` items (NAME a service setting)."""
+    env = {}
+    for item in items:
+        name, eq, value = item.partition("=")
+        if not eq or not name.strip():
+            raise SystemExit(f"--env wants NAME=VALUE (a service setting), got {item!r}")
+        env[f"BUCKETFILL_{name.strip().upper()}"] = value
+    return env
 
 
 def stop_server(proc: subprocess.Popen[bytes]) -> None:
@@ -490,7 +514,11 @@ def main(argv: list[str] | None = None) -> int:
                              "rows of the fill model's training data with their arm state "
                              "(dragged up to the stroke) and the full stroke ahead, target 0.65 "
                              "(the earlier benchmark's states)")
+    parser.add_argument("--env", action="append", default=[],
+                        help="extra server setting NAME=VALUE (BUCKETFILL_NAME), repeatable, "
+                             "e.g. --env workers=2 --env model_concurrency=1")
     args = parser.parse_args(argv)
+    extra_env = server_env(args.env)
     if args.solo_threads < 0:
         parser.error(f"--solo-threads must be >= 0, got {args.solo_threads}")
 
@@ -507,7 +535,8 @@ def main(argv: list[str] | None = None) -> int:
                            solo_torch_threads=args.solo_threads).solo_threads()
     print(f"cores={os.cpu_count()}, torch threads 1 in process; in the server 1 per request "
           f"beside other model work, {solo} for a request whose model work runs alone "
-          f"(BUCKETFILL_SOLO_TORCH_THREADS={args.solo_threads}); load average "
+          f"(BUCKETFILL_SOLO_TORCH_THREADS={args.solo_threads})"
+          + "".join(f", {k}={v}" for k, v in extra_env.items()) + f"; load average "
           f"{load_average()}")
 
     rows: list[tuple[str, str, int, dict[str, Any]]] = []
@@ -534,7 +563,7 @@ def main(argv: list[str] | None = None) -> int:
                      measure_inprocess(call, args.requests, args.max_seconds)))
         proc, url = start_server(model_dir, {**path.env(), "BUCKETFILL_TORCH_THREADS": "1",
                                              "BUCKETFILL_SOLO_TORCH_THREADS":
-                                             str(args.solo_threads)})
+                                             str(args.solo_threads), **extra_env})
         try:
             # one untimed pass over the states first, as in process: the fresh server's first
             # request at each target solves that target's start table (amortised starts); its

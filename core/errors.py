@@ -16,6 +16,17 @@ class BucketfillError(Exception):
         self.message = message
         self.field = field
 
+    def __reduce__(self) -> tuple[object, ...]:
+        # pickled with its field (the service's decision processes send errors back); a
+        # subclass with more state pickles its ``__dict__`` too
+        return (_rebuild, (type(self), self.message, self.field), self.__dict__)
+
+
+def _rebuild(cls: type[BucketfillError], message: str, field: str | None) -> BucketfillError:
+    err = cls.__new__(cls)
+    BucketfillError.__init__(err, message, field=field)
+    return err
+
 
 class InputError(BucketfillError, ValueError):
     """Malformed or out-of-range input (NaN, wrong shape, out of bounds, ...)."""

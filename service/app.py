@@ -33,6 +33,7 @@ from bucketfill.service.middleware import (
     ShieldMiddleware,
     TimeoutMiddleware,
 )
+from bucketfill.service.offload import DecisionProcesses
 from bucketfill.service.openapi import add_model_schemas
 from bucketfill.service.registry import ModelRegistry
 from bucketfill.service.routes import router
@@ -101,7 +102,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     metrics = ServiceMetrics()
     registry = ModelRegistry(
         settings.model_dir,
-        on_activate=metrics.set_active,
+        on_activate=lambda name, old, new: _activated(name, old, new),
         on_load=lambda name, ok: metrics.reloads.labels(
             name=name, outcome="ok" if ok else "failed"
         ).inc(),
@@ -111,6 +112,10 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         torch.set_num_threads(settings.torch_threads)
+        if settings.model_processes:
+            app.state.offload = DecisionProcesses(
+                settings.model_processes, settings.torch_threads, control_settings(settings),
+                settings.prepare_targets)
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.thread_pool_size
         previous = _install_sighup(registry)
         loader: threading.Thread | None = None
@@ -128,6 +133,9 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
                 signal.signal(signal.SIGHUP, previous)
             if loader is not None:
                 loader.join(timeout=60)
+            if app.state.offload is not None:
+                app.state.offload.close()
+                app.state.offload = None
 
     app = FastAPI(
         title="bucketfill model service",
@@ -138,6 +146,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.registry = registry
+    app.state.offload = None  # DecisionProcesses while serving, with model_processes > 0
     app.state.admission = Admission(
         settings.model_concurrency, settings.model_queue, settings.retry_after_s,
         max_wait_s=settings.model_queue_wait_s,
@@ -166,6 +175,12 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     def invalidate_openapi() -> None:
         with lock:
             cache.clear()
+
+    def _activated(name: str, old_version: str | None, new_version: str) -> None:
+        metrics.set_active(name, old_version, new_version)
+        offload = app.state.offload
+        if offload is not None:  # the children load a new version before they decide with it
+            offload.warm([registry.root / name / new_version])
 
     def _load_then_refresh() -> None:
         registry.load_all()

@@ -19,11 +19,12 @@ from fastapi import APIRouter, Depends, Request, Response
 from bucketfill.core.errors import InputError, ModelFitError
 from bucketfill.core.geometry import scoop_trajectory
 from bucketfill.core.trials import PLAUSIBLE_HEIGHT_M
-from bucketfill.models.control import drag_options
+from bucketfill.models.control import TransitionDecision, drag_options
 from bucketfill.service.admission import Admission, admit, admit_light, stop_check
 from bucketfill.service.auth import require_token
 from bucketfill.service.errors import ApiError
 from bucketfill.service.metrics import CONTENT_TYPE, ServiceMetrics
+from bucketfill.service.offload import DecisionProcesses
 from bucketfill.service.registry import LoadedModel, ModelRegistry
 from bucketfill.service.schemas import (
     ArmInput,
@@ -579,6 +580,23 @@ def optimise_scoop(
 
 
 # --------------------------------------------------------------------------- decide
+
+
+def _decide(request: Request, model: LoadedModel, kwargs: dict[str, Any]) -> TransitionDecision:
+    """``model.bundle.decide_transition(**kwargs)``: in a child process (``model_processes``)
+    when other model work of this worker runs beside it and a child is free, else here."""
+    offload: DecisionProcesses | None = request.app.state.offload
+    admission: Admission = request.app.state.admission
+    if offload is not None and admission.running_total() > 1 and offload.ready(model.path):
+        with offload.child() as taken:
+            if taken:
+                d = offload.decide(model.path, kwargs,
+                                   getattr(request.state, "deadline", math.inf))
+                if d is not None:
+                    return d
+    return model.bundle.decide_transition(should_stop=stop_check(request), **kwargs)  # type: ignore[no-any-return]
+
+
 @v1.post(
     "/decide-transition",
     response_model=DecideTransitionResponse,
@@ -606,11 +624,9 @@ def decide_transition(
         )
     S = _soil_rows(model, [body], "")
     arm = {k: float(v[0]) for k, v in _arm_rows(model, [body], "", indexed=False).items()}
-    d = model.bundle.decide_transition(
-        S[0], body.target_fill, body.remaining_stroke, k=body.samples,
-        bounds=_bounds_in_box(model, body.bounds),
-        should_stop=stop_check(request), **arm
-    )
+    d = _decide(request, model, {"s": S[0], "y_d": body.target_fill,
+                                 "remaining_stroke": body.remaining_stroke, "k": body.samples,
+                                 "bounds": _bounds_in_box(model, body.bounds), **arm})
     _count_optimiser(request, model, "decide-transition", d.scoop.status)
     _metrics(request).decisions.labels(model=model.name, outcome=d.decision).inc()
     return DecideTransitionResponse(
