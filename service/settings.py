@@ -106,15 +106,16 @@ class ServiceSettings(BaseSettings):
         "timeout if its deadline, request_timeout_s, comes first).",
     )
     model_processes: int = Field(
-        0,
+        1,
         ge=0,
         le=64,
         description="Child processes per worker that run decide-transition when it would run "
         "beside other model work of the worker (a lone decision stays in its thread): two "
         "decisions on two threads of one process share its interpreter lock, in two processes "
-        "they do not. Each child loads the bundle sets it decides with (~200 MB each beside "
-        "the shared code); admission and the deadline stay the worker's. 0: off, every "
-        "decision in the worker's threads.",
+        "they do not. Each child loads the bundle sets it decides with (~0.25 GB RSS more at "
+        "the default sizes); admission and the deadline stay the worker's. 0: off, every "
+        "decision in the worker's threads (a one-rig service that never decides two at once "
+        "loses nothing).",
     )
     light_concurrency: int = Field(
         2,

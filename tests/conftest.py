@@ -25,6 +25,12 @@ from pathlib import Path
 
 import pytest
 
+# The service's decision processes (``model_processes``, default 1) would start a fork server
+# and a child, which loads the bundle set, for every app and server the suite starts, though
+# its requests come one at a time; the tests of that feature ask for it
+# (tests/service/test_service_offload.py), everything else runs without.
+os.environ.setdefault("BUCKETFILL_MODEL_PROCESSES", "0")
+
 FIRST = ("tests/deploy/test_compose_stack.py", "tests/contract/test_contract_openapi.py")
 """Modules run first (by path from the repository root), longest first: the compose stack
 (~9 min, its image builds), then the three schemathesis runs against one served bundle (~4
