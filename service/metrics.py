@@ -46,6 +46,14 @@ class ServiceMetrics:
             ["model", "outcome"],
             registry=self.registry,
         )
+        self.decision_runs = Counter(
+            "bucketfill_decision_runs",
+            "Transition decisions computed, by model and where: 'thread' (the worker's thread), "
+            "'child' (a decision process, model_processes), 'thread_after_child' (in the "
+            "thread after its child died).",
+            ["model", "where"],
+            registry=self.registry,
+        )
         self.optimiser_results = Counter(
             "bucketfill_optimiser_results",
             "Scoop optimisations run, by model, endpoint and status.",

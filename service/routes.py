@@ -587,14 +587,19 @@ def _decide(request: Request, model: LoadedModel, kwargs: dict[str, Any]) -> Tra
     when other model work of this worker runs beside it and a child is free, else here."""
     offload: DecisionProcesses | None = request.app.state.offload
     admission: Admission = request.app.state.admission
+    where = "thread"
     if offload is not None and admission.running_total() > 1 and offload.ready(model.path):
         with offload.child() as taken:
             if taken:
                 d = offload.decide(model.path, kwargs,
                                    getattr(request.state, "deadline", math.inf))
                 if d is not None:
+                    _metrics(request).decision_runs.labels(model=model.name, where="child").inc()
                     return d
-    return model.bundle.decide_transition(should_stop=stop_check(request), **kwargs)  # type: ignore[no-any-return]
+                where = "thread_after_child"
+    d = model.bundle.decide_transition(should_stop=stop_check(request), **kwargs)
+    _metrics(request).decision_runs.labels(model=model.name, where=where).inc()
+    return d  # type: ignore[no-any-return]
 
 
 @v1.post(

@@ -170,32 +170,48 @@ def _counting(offload: DecisionProcesses) -> list[Any]:
     return calls
 
 
-def test_the_service_hands_over_only_decisions_beside_other_model_work(
-    offload_client: TestClient, served_bundle: ControllerBundle
-):
-    app = offload_client.app
+def _wait_ready(client: TestClient) -> DecisionProcesses:
+    """The app's decision processes once they have loaded the active version."""
+    app = client.app
     offload: DecisionProcesses = app.state.offload  # type: ignore[attr-defined]
-    admission: Admission = app.state.admission  # type: ignore[attr-defined]
     path = app.state.registry.get(NAME).path  # type: ignore[attr-defined]
     deadline = time.monotonic() + GIVE_UP_S
     while not offload.ready(path):  # the child loads the bundle set after the worker has
         assert time.monotonic() < deadline, "the child did not load the bundle set"
         time.sleep(0.05)
-    calls = _counting(offload)
+    return offload
+
+
+def _beside_other_work(client: TestClient, body: dict[str, Any]) -> Any:
+    """POST a decision while a slot of the model's heavy lane is held (other model work)."""
+    admission: Admission = client.app.state.admission  # type: ignore[attr-defined]
+    portal = client.portal
+    assert portal is not None
+    portal.call(lambda: admission.acquire(NAME, kind=HEAVY))
+    try:
+        return client.post("/v1/decide-transition", json=body)
+    finally:
+        portal.call(admission.release, NAME, HEAVY)
+
+
+def _runs(client: TestClient, where: str) -> float:
+    for line in client.get("/metrics").text.splitlines():
+        if line.startswith("bucketfill_decision_runs_total{") and f'where="{where}"' in line:
+            return float(line.rsplit(" ", 1)[1])
+    return 0.0
+
+
+def test_the_service_hands_over_only_decisions_beside_other_model_work(
+    offload_client: TestClient, served_bundle: ControllerBundle
+):
+    calls = _counting(_wait_ready(offload_client))
     body = _body(served_bundle)
     reference = served_bundle.decide_transition(**_kwargs(served_bundle))
 
     alone = offload_client.post("/v1/decide-transition", json=body)
     assert alone.status_code == 200
     assert calls == []  # a lone decision stays in the worker's thread
-
-    portal = offload_client.portal
-    assert portal is not None
-    portal.call(lambda: admission.acquire(NAME, kind=HEAVY))  # other model work running
-    try:
-        beside = offload_client.post("/v1/decide-transition", json=body)
-    finally:
-        portal.call(admission.release, NAME, HEAVY)
+    beside = _beside_other_work(offload_client, body)
     assert beside.status_code == 200
     assert len(calls) == 1 and calls[0] is not None
     for got in (alone.json(), beside.json()):
@@ -203,6 +219,29 @@ def test_the_service_hands_over_only_decisions_beside_other_model_work(
         assert got["scoop_cost"] == pytest.approx(reference.scoop_cost, rel=1e-9)
         assert [o["cost"] for o in got["drag_options"]] == pytest.approx(
             [o.cost for o in reference.drag_options], rel=1e-9)
+    assert (_runs(offload_client, "thread"), _runs(offload_client, "child")) == (1.0, 1.0)
+
+
+def test_a_reloaded_version_is_handed_over_once_the_child_has_loaded_it(
+    model_dir: Path, served_bundle: ControllerBundle
+):
+    from service_fixtures import add_version
+
+    settings = ServiceSettings(model_dir=model_dir, load_in_background=False,
+                               model_processes=1)
+    with TestClient(create_app(settings)) as client:
+        _wait_ready(client)
+        newer = VERSION + "-b"
+        add_version(model_dir, NAME, VERSION, newer)
+        assert client.post(f"/v1/models/{NAME}/reload").status_code == 200
+        offload = _wait_ready(client)
+        assert offload.ready(model_dir / NAME / newer)
+        calls = _counting(offload)
+        response = _beside_other_work(client, _body(served_bundle))
+        assert response.status_code == 200
+        assert response.headers["X-Model-Version"] == newer
+        assert response.json()["model"]["version"] == newer
+        assert len(calls) == 1 and calls[0] is not None
 
 
 def test_the_service_without_model_processes_starts_none(client: TestClient):
