@@ -7,9 +7,12 @@ n = 1000 per component) from 400 simulator trials (``bucketfill sim collect``). 
 cycle through ``STATES`` states, the same ones in process and over HTTP: by default
 (``--states recorded``) the first request of closed-loop episodes on the simulated rig, as the
 dig loop sends it right after the penetration (nothing dragged, the whole stroke ahead) at the
-targets 0.40 / 0.65 / 0.95; ``--states training``: rows of the fill model's training data with
-their arm state (dragged up to the stroke, a combination with the full stroke ahead that the dig
-loop never sends) at target 0.65, the earlier benchmark's states.
+targets 0.40 / 0.65 / 0.95; ``--states loop``: every decision of closed-loop episodes (two per
+target) as the dig loop sends them, the first of each drag and all that follow with the stroke
+left (not only full strokes: what the loop waits for over a dig); ``--states training``: rows of
+the fill model's training data with their arm state (dragged up to the stroke, a combination
+with the full stroke ahead that the dig loop never sends) at target 0.65, the earlier
+benchmark's states.
 
 For every decision path the service can be set to (``BUCKETFILL_DECISION_SAMPLER``,
 ``_HESSIAN``, ``_WARM_START`` and ``_STARTS``, i.e. ``ControlSettings.sampler``, ``.hessian``,
@@ -144,18 +147,26 @@ def decision_bodies(bundle: Any, n: int = STATES, stroke: float = FULL_STROKE_M
     return bodies
 
 
-def recorded_bodies(bundle: Any, n: int = STATES) -> list[dict[str, Any]]:
+LOOP_EPISODES = 2
+"""``--states loop``: closed-loop episodes per target whose every decision is a request."""
+
+
+def recorded_bodies(bundle: Any, n: int = STATES, every: bool = False
+                    ) -> list[dict[str, Any]]:
     """``n`` full-stroke request bodies as the dig loop sends them: the first decide-transition
     request of closed-loop episodes on the simulated rig (after the penetration: nothing
     dragged yet, the whole stroke ahead), at the targets 0.40, 0.65 and 0.95 in turn, recorded
-    with the bundle's own controller (``bench_decision.record_requests``)."""
+    with the bundle's own controller (``bench_decision.record_requests``); ``every``: all the
+    requests of ``LOOP_EPISODES`` episodes per target instead (``n`` unused)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_decision import record_requests
 
-    episodes = -(-n // 3)
-    first = [r for r in record_requests(bundle, episodes) if r.dragged == 0.0]
+    if every:
+        chosen = record_requests(bundle, LOOP_EPISODES)
+    else:
+        chosen = [r for r in record_requests(bundle, -(-n // 3)) if r.dragged == 0.0][:n]
     bodies = []
-    for r in first[:n]:
+    for r in chosen:
         body: dict[str, Any] = {"soil_state": r.soil_state, "target_fill": r.target,
                                 "remaining_stroke": r.remaining_stroke}
         if r.depth is not None and bundle.needs_proprio:
@@ -507,10 +518,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="the server's BUCKETFILL_SOLO_TORCH_THREADS: torch threads of a "
                              "request whose model work runs alone (1, the service default: "
                              "one thread, as a concurrent request; 0: the CPUs per worker)")
-    parser.add_argument("--states", choices=("recorded", "training"), default="recorded",
+    parser.add_argument("--states", choices=("recorded", "loop", "training"),
+                        default="recorded",
                         help="the requests' states: 'recorded', the first decision of "
                              "closed-loop episodes (nothing dragged, the full stroke ahead, "
-                             "targets 0.40 / 0.65 / 0.95: what the dig loop sends); 'training', "
+                             "targets 0.40 / 0.65 / 0.95: what the dig loop sends); 'loop', "
+                             "every decision of two episodes per target (the stroke left as "
+                             "sent); 'training', "
                              "rows of the fill model's training data with their arm state "
                              "(dragged up to the stroke) and the full stroke ahead, target 0.65 "
                              "(the earlier benchmark's states)")
@@ -542,7 +556,8 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[tuple[str, str, int, dict[str, Any]]] = []
     decisions: dict[str, list[str]] = {}
     states = load_first_bundle(model_dir)
-    bodies = (recorded_bodies(states) if args.states == "recorded" else decision_bodies(states))
+    bodies = (recorded_bodies(states, every=args.states == "loop")
+              if args.states in ("recorded", "loop") else decision_bodies(states))
     strokes = sorted({round(b["remaining_stroke"], 3) for b in bodies})
     print(f"{len(bodies)} request states ({args.states}), remaining stroke {strokes} m, targets "
           f"{sorted({b['target_fill'] for b in bodies})}")
@@ -594,7 +609,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {path.label}: measured; load average {load_average()}", flush=True)
 
     ref = {(where, c): r for label, where, c, r in rows if label == ref_path.label}
-    print(f"\nfull-stroke decide-transition ({FULL_STROKE_M} m, default samples), {STATES} soil "
+    what = ("decide-transition as the dig loop sends it (the stroke left" if args.states == "loop"
+            else f"full-stroke decide-transition ({FULL_STROKE_M} m")
+    print(f"\n{what}, default samples), {len(bodies)} soil "
           f"states; path = sampler, Hessian; ratio = {ref_path.label}'s p50 / this p50 in the "
           "same place and concurrency")
     print(f"{'path':<36} {'where':<10} {'conc':>4} {'n':>4} {'p50 ms':>8} {'p95 ms':>8} "
@@ -609,19 +626,22 @@ def main(argv: list[str] | None = None) -> int:
     for name in LIGHT:
         over = by_row[(name, "HTTP")]["p50"] - by_row[(name, "in process")]["p50"]
         print(f"HTTP overhead at the median, {name}: {over:.1f} ms")
-    print(f"\nsame decision as {ref_path.label} on the {STATES} soil states:")
+    print(f"\nsame decision as {ref_path.label} on the {len(bodies)} soil states:")
     for path in paths:
         same = sum(a == b for a, b in zip(decisions[path.label], decisions[ref_path.label],
                                           strict=True))
-        print(f"  {path.label:<24} {same}/{STATES}")
+        print(f"  {path.label:<24} {same}/{len(bodies)}")
 
     def goal(label: str, value: float, target: float, lower_is_better: bool = True) -> None:
         met = value <= target if lower_is_better else value >= target
         sign = "<=" if lower_is_better else ">="
         print(f"  {label:<56} {value:8.1f}  goal {sign} {target:g}  {'met' if met else 'MISSED'}")
 
-    print("\ngoals (over HTTP):")
-    for path in paths:
+    # the issue's goals are on full-stroke decisions; the loop's requests (most with less of
+    # the stroke left) are measured beside them, not held to them
+    print("\ngoals (over HTTP):" if args.states != "loop" else
+          "\nthe issue's goals are on full-stroke decisions (--states recorded): not judged here")
+    for path in paths if args.states != "loop" else []:
         by = {(where, c): r for label, where, c, r in rows if label == path.label}
         goal(f"{path.label}: p99 ms at concurrency 1", by[("HTTP", 1)]["p99"], GOAL_C1_P99_MS)
         c8 = by[("HTTP", 8)]
