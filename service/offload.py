@@ -15,8 +15,10 @@ alone stays in the worker's thread (no hand-over on the dig loop's one-at-a-time
 
 The deadline travels with the work: the child stops its loops at it (``time.monotonic`` is one
 clock for every process of the machine) and the worker answers the ``timeout`` as for its own
-threads. A child that dies (killed, out of memory) breaks the pool: it is replaced and the
-decision runs in the worker's thread instead, so the request is still answered.
+threads; a child still at it ``OVERRUN_S`` past the deadline is taken to be stuck and stopped
+with its pool, which is replaced. A child that dies (killed, out of memory) breaks the pool: it
+is replaced and the decision runs in the worker's thread instead, so the request is still
+answered.
 """
 
 from __future__ import annotations
@@ -29,19 +31,26 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+from bucketfill.core.errors import WorkCancelled
 from bucketfill.models.control import ControlSettings, TransitionDecision
+
+T = TypeVar("T")
 
 logger = logging.getLogger("bucketfill.service")
 
 WATCH_S = 1.0
 """How often a child checks that its worker process is still there (s)."""
+
+OVERRUN_S = 5.0
+"""A child still working this long after its request's deadline is taken to be stuck."""
 
 CHILD_BUNDLES = 4
 """Bundle sets a child keeps loaded (the most recently used; a reload's new version replaces
@@ -157,22 +166,40 @@ class DecisionProcesses:
         """The decision of the bundle set at ``path`` (``ControllerBundle.decide_transition``'s
         arguments ``kwargs``) in a child, stopped at ``deadline`` (``time.monotonic``); None when
         the pool broke (a child died): it is replaced, and the caller decides itself."""
+        return self.run(_child_decide, str(path), kwargs, deadline, deadline=deadline)
+
+    def run(self, fn: Callable[..., T], *args: Any, deadline: float = math.inf) -> T | None:
+        """``fn(*args)`` in a child (``fn`` importable by name there). A child still at it
+        ``OVERRUN_S`` after ``deadline`` (its loops stop at the deadline; one that does not is
+        stuck) is stopped with its pool, which is replaced, and ``WorkCancelled`` raised; None
+        when the pool broke (a child died): it is replaced too."""
         pool = self._pool
         try:
-            future: Future[TransitionDecision] = pool.submit(_child_decide, str(path), kwargs,
-                                                             deadline)
-            return future.result()
+            future = pool.submit(fn, *args)
+            wait = None if not math.isfinite(deadline) else \
+                max(deadline - time.monotonic(), 0.0) + OVERRUN_S
+            return future.result(timeout=wait)
         except BrokenProcessPool:
             logger.warning("a decision process died; starting a new pool")
-            with self._lock:
-                if self._pool is pool:
-                    self._pool = self._new_pool()
-                    warm, self._loaded = list(self._loaded), {}
-                else:
-                    warm = []
-            _stop(pool)
-            self.warm([Path(p) for p in warm])
+            self._replace(pool)
             return None
+        except FutureTimeout:
+            logger.warning("a decision process ran %.0f s past its deadline; starting a new pool",
+                           OVERRUN_S)
+            self._replace(pool)
+            raise WorkCancelled("the decision's work ran past its deadline") from None
+
+    def _replace(self, pool: ProcessPoolExecutor) -> None:
+        """Replace a broken or stuck ``pool`` (once, whoever notices first) and warm the new
+        one with what the old had loaded."""
+        with self._lock:
+            if self._pool is pool:
+                self._pool = self._new_pool()
+                warm, self._loaded = list(self._loaded), {}
+            else:
+                warm = []
+        _stop(pool)
+        self.warm([Path(p) for p in warm])
 
     def warm(self, paths: Sequence[Path]) -> None:
         """Ask every child to load ``paths`` now; :meth:`ready` once each has. The pool gives

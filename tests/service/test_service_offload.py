@@ -129,6 +129,40 @@ def test_a_dead_child_costs_no_answer_and_the_pool_is_replaced(
         assert outcome is not None
         _same(outcome, served_bundle.decide_transition(**_kwargs(served_bundle)))
         assert pool.pids() and pid not in pool.pids()
+        assert _gone(pid)
+    finally:
+        pool.close()
+
+
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has exited (and been reaped by the fork server) within
+    GIVE_UP_S."""
+    deadline = time.monotonic() + GIVE_UP_S
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_child_stuck_past_its_deadline_is_stopped_and_replaced(
+    bundle_root: Path, monkeypatch: pytest.MonkeyPatch
+):
+    from bucketfill.service import offload
+
+    monkeypatch.setattr(offload, "OVERRUN_S", 0.5)
+    pool = DecisionProcesses(1, 1, control_settings(ServiceSettings(model_dir=bundle_root)))
+    try:
+        first = pool.run(os.getpid)
+        assert isinstance(first, int) and first != os.getpid()
+        # work that ignores its deadline (a decision's loops stop at it; this does not)
+        with pytest.raises(WorkCancelled, match="past its deadline"):
+            pool.run(time.sleep, 60.0, deadline=time.monotonic() + 0.2)
+        assert _gone(first)  # the stuck child was stopped
+        second = pool.run(os.getpid)
+        assert isinstance(second, int) and second != first
     finally:
         pool.close()
 
