@@ -176,6 +176,13 @@ class DecisionProcesses:
         pool = self._pool
         try:
             future = pool.submit(fn, *args)
+        except BrokenProcessPool:  # broken since the last call (a subclass of RuntimeError)
+            logger.warning("a decision process died; starting a new pool")
+            self._replace(pool)
+            return None
+        except RuntimeError:  # the pool was shut down (the app is stopping): decide here
+            return None
+        try:
             wait = None if not math.isfinite(deadline) else \
                 max(deadline - time.monotonic(), 0.0) + OVERRUN_S
             return future.result(timeout=wait)
@@ -213,8 +220,12 @@ class DecisionProcesses:
                     continue
                 self._loaded.setdefault(key, 0)
             for _ in range(self.processes):
-                pool.submit(_child_load, key).add_done_callback(
-                    functools.partial(self._on_loaded, key=key, pool=pool))
+                try:
+                    future = pool.submit(_child_load, key)
+                except RuntimeError as exc:  # broken (replaced, warmed anew) or shut down
+                    logger.warning("decision processes not warmed with %s: %s", key, exc)
+                    return
+                future.add_done_callback(functools.partial(self._on_loaded, key=key, pool=pool))
 
     def _on_loaded(self, future: Future[int], *, key: str, pool: ProcessPoolExecutor) -> None:
         if future.cancelled() or future.exception() is not None:

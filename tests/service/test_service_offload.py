@@ -167,6 +167,17 @@ def test_a_child_stuck_past_its_deadline_is_stopped_and_replaced(
         pool.close()
 
 
+def test_a_closed_pool_hands_nothing_over_and_warms_nothing(
+    bundle_root: Path, served_bundle: ControllerBundle
+):
+    pool = DecisionProcesses(1, 1, control_settings(ServiceSettings(model_dir=bundle_root)))
+    pool.close()
+    path = bundle_root / NAME / VERSION
+    pool.warm([path])  # no error: the registry's activation hook calls it
+    assert not pool.ready(path)
+    assert pool.decide(path, _kwargs(served_bundle)) is None  # the caller decides itself
+
+
 def test_model_processes_is_a_checked_setting(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     with pytest.raises(InputError) as err:
         load_settings(model_dir=tmp_path, model_processes=-1)
