@@ -277,6 +277,59 @@ def test_the_service_decides_a_full_stroke_transition_through_the_published_port
                       timeout=30).status_code == 401
 
 
+def test_the_service_container_decides_concurrent_requests_in_its_decision_process(
+        stack: Stack) -> None:
+    """The compose default MODEL_PROCESSES=1: concurrent decisions are handed to a child
+    process inside the container (fork server, shared memory, the non-root user), and the
+    answers are the same decision."""
+    import concurrent.futures
+
+    models = ModelsResponse.model_validate(
+        httpx.get(f"{stack.url}/v1/models", headers=_auth(stack.token), timeout=10).json())
+    info = models.models[0]
+    request: dict[str, Any] = {"soil_state": [0.0] * len(info.soil_names), "target_fill": 0.65,
+                               "remaining_stroke": FULL_STROKE}
+    if info.fill_inputs == "proprio":
+        request.update(penetration_depth=0.03, dragged_length=0.0)
+
+    def runs() -> dict[str, float]:
+        text = httpx.get(f"{stack.url}/metrics", timeout=10).text
+        out: dict[str, float] = {}
+        for line in text.splitlines():
+            if line.startswith("bucketfill_decision_runs_total{"):
+                where = line.split('where="', 1)[1].split('"', 1)[0]
+                out[where] = out.get(where, 0.0) + float(line.rsplit(" ", 1)[1])
+        return out
+
+    def decide(_: int) -> dict[str, Any]:
+        r = httpx.post(f"{stack.url}/v1/decide-transition", json=request,
+                       headers=_auth(stack.token), timeout=120)
+        assert r.status_code == 200, r.text
+        return r.json()  # type: ignore[no-any-return]
+
+    deadline = time.monotonic() + 180
+    answers: list[dict[str, Any]] = []
+    # the child loads the bundle set after the service is ready; until then decisions stay in
+    # the worker's thread, so send rounds of four until one was handed over
+    while runs().get("child", 0.0) < 1:
+        assert time.monotonic() < deadline, f"no decision reached the child: {runs()}"
+        with concurrent.futures.ThreadPoolExecutor(4) as pool:
+            answers += list(pool.map(decide, range(4)))
+    # every answer the same costs to round-off (thread or child), so the same decision unless
+    # scooping and the best drag tie to round-off
+    seen = [(a["decision"], a["scoop_cost"], min((o["cost"] for o in a["drag_options"]
+                                                   if o["cost"] is not None), default=None))
+            for a in answers]
+    first = answers[0]
+    for a in answers:
+        assert a["scoop_cost"] == pytest.approx(first["scoop_cost"], rel=1e-9), seen
+        assert [o["cost"] for o in a["drag_options"]] == pytest.approx(
+            [o["cost"] for o in first["drag_options"]], rel=1e-9), seen
+    _, scoop, drag = seen[0]
+    if drag is None or abs(scoop - drag) > 1e-9 * abs(scoop):
+        assert len({a["decision"] for a in answers}) == 1, seen
+
+
 def test_the_service_container_runs_as_its_non_root_user(stack: Stack) -> None:
     service = stack.container("service")
     assert service["Config"]["User"] == f"{SERVICE_USER}:{SERVICE_USER}"
