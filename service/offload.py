@@ -236,6 +236,12 @@ class DecisionProcesses:
         with self._lock:
             if pool is self._pool and key in self._loaded:
                 self._loaded[key] += 1
+                ready = self._loaded[key] == self.processes
+            else:
+                ready = False
+        if ready:
+            logger.info("decision processes: %d loaded %s; decisions beside other work go to "
+                        "them", self.processes, Path(key).name)
 
     def pids(self) -> list[int]:
         """The children's process ids (started so far)."""
