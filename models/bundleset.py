@@ -26,6 +26,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeAlias
@@ -381,6 +382,16 @@ class ControllerBundle:
             soil_models=soil,
             settings=settings,
         )
+
+
+def load_prepared(path: str | os.PathLike[str], settings: ControlSettings | None = None,
+                  prepare_targets: Sequence[float] = ()) -> ControllerBundle:
+    """:meth:`ControllerBundle.load`, then the amortised starts of ``prepare_targets`` solved:
+    the bundle set as a service serves it (its registry and its decision processes alike)."""
+    bundle = ControllerBundle.load(path, settings=settings)
+    if prepare_targets:
+        bundle.prepare_starts(list(prepare_targets))
+    return bundle
 
 
 ENCODER_KIND = "pca_encoder"

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol
@@ -38,6 +39,14 @@ from bucketfill.models.starts import StartTable, anchor_states, nearest, start_t
 StopCheck = Callable[[], bool]
 """``should_stop()``: asked once per iteration of the batched loops; True stops the work with
 :class:`~bucketfill.core.errors.WorkCancelled` (e.g. the caller's deadline has passed)."""
+
+
+def stop_at(deadline: float | None) -> StopCheck | None:
+    """The ``should_stop`` of work due by ``deadline`` (``time.monotonic``, one clock for every
+    process of the machine); None without a deadline (None or not finite)."""
+    if deadline is None or not math.isfinite(deadline):
+        return None
+    return lambda: time.monotonic() >= deadline
 
 
 def _check_stop(should_stop: StopCheck | None) -> None:

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 from fastapi import Request
 
+from bucketfill.models.control import stop_at
 from bucketfill.service.errors import ApiError
 
 HEAVY = "heavy"
@@ -246,7 +247,4 @@ async def admit_light(request: Request) -> AsyncIterator[None]:
 def stop_check(request: Request) -> Callable[[], bool] | None:
     """The ``should_stop`` hook of a request's model work: True once its deadline has passed
     (None when the request has no deadline)."""
-    deadline = getattr(request.state, "deadline", None)
-    if deadline is None or not math.isfinite(deadline):
-        return None
-    return lambda: time.monotonic() >= deadline
+    return stop_at(getattr(request.state, "deadline", None))

@@ -20,7 +20,7 @@ import torch
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from bucketfill.models.bundleset import ControllerBundle
+from bucketfill.models.bundleset import ControllerBundle, load_prepared
 from bucketfill.models.control import ControlSettings
 from bucketfill.service.admission import Admission, LaneBounds
 from bucketfill.service.errors import install_error_handlers
@@ -88,10 +88,7 @@ def bundle_loader(settings: ServiceSettings) -> Callable[[Path], ControllerBundl
     targets = list(settings.prepare_targets)
 
     def load(path: Path) -> ControllerBundle:
-        bundle = ControllerBundle.load(path, settings=control)
-        if targets:  # solved before the bundle serves (settings.prepare_targets)
-            bundle.prepare_starts(targets)
-        return bundle
+        return load_prepared(path, control, targets)
 
     return load
 
@@ -100,9 +97,16 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the service app; ``settings`` default to the ``BUCKETFILL_*`` environment."""
     settings = settings if settings is not None else load_settings()
     metrics = ServiceMetrics()
+
+    def _activated(name: str, old_version: str | None, new_version: str) -> None:
+        metrics.set_active(name, old_version, new_version)
+        offload = app.state.offload
+        if offload is not None:  # the children load a new version before they decide with it
+            offload.warm([registry.root / name / new_version])
+
     registry = ModelRegistry(
         settings.model_dir,
-        on_activate=lambda name, old, new: _activated(name, old, new),
+        on_activate=_activated,
         on_load=lambda name, ok: metrics.reloads.labels(
             name=name, outcome="ok" if ok else "failed"
         ).inc(),
@@ -175,12 +179,6 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     def invalidate_openapi() -> None:
         with lock:
             cache.clear()
-
-    def _activated(name: str, old_version: str | None, new_version: str) -> None:
-        metrics.set_active(name, old_version, new_version)
-        offload = app.state.offload
-        if offload is not None:  # the children load a new version before they decide with it
-            offload.warm([registry.root / name / new_version])
 
     def _load_then_refresh() -> None:
         registry.load_all()

@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from bucketfill.core.errors import WorkCancelled
-from bucketfill.models.control import ControlSettings, TransitionDecision
+from bucketfill.models.control import ControlSettings, TransitionDecision, stop_at
 
 T = TypeVar("T")
 
@@ -88,13 +88,11 @@ def _watch(worker: int) -> None:
 
 
 def _bundle(path: str) -> Any:
-    from bucketfill.models.bundleset import ControllerBundle
+    from bucketfill.models.bundleset import load_prepared
 
     bundle = _bundles.pop(path, None)
-    if bundle is None:
-        bundle = ControllerBundle.load(Path(path), settings=_control)
-        if _targets:
-            bundle.prepare_starts(list(_targets))
+    if bundle is None:  # as the worker's registry loads it
+        bundle = load_prepared(path, _control, _targets)
     _bundles[path] = bundle
     while len(_bundles) > CHILD_BUNDLES:
         _bundles.popitem(last=False)
@@ -108,11 +106,8 @@ def _child_load(path: str) -> int:
 
 
 def _child_decide(path: str, kwargs: dict[str, Any], deadline: float) -> TransitionDecision:
-    should_stop = None
-    if math.isfinite(deadline):
-        def should_stop() -> bool:
-            return time.monotonic() >= deadline
-    return _bundle(path).decide_transition(should_stop=should_stop, **kwargs)  # type: ignore[no-any-return]
+    return _bundle(path).decide_transition(  # type: ignore[no-any-return]
+        should_stop=stop_at(deadline), **kwargs)
 
 
 # ------------------------------------------------------------------------------------------
