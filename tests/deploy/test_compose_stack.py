@@ -310,8 +310,10 @@ def test_the_service_container_decides_concurrent_requests_in_its_decision_proce
     deadline = time.monotonic() + 180
     answers: list[dict[str, Any]] = []
     # the child loads the bundle set after the service is ready; until then decisions stay in
-    # the worker's thread, so send rounds of four until one was handed over
-    while runs().get("child", 0.0) < 1:
+    # the worker's thread, so send rounds of four until one of ours was handed over (the edge
+    # container's decisions may have reached the child before: count from now)
+    before = runs().get("child", 0.0)
+    while not answers or runs().get("child", 0.0) <= before:
         assert time.monotonic() < deadline, f"no decision reached the child: {runs()}"
         with concurrent.futures.ThreadPoolExecutor(4) as pool:
             answers += list(pool.map(decide, range(4)))
