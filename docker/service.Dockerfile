@@ -53,6 +53,11 @@ RUN groupadd --system --gid 10001 bucketfill \
 COPY --from=bundle --chown=bucketfill:bucketfill /opt/bucketfill/seed-models \
      /opt/bucketfill/seed-models
 COPY docker/service-entrypoint.sh /usr/local/bin/bucketfill-service-entrypoint.sh
+# the scoop optimiser's compiled Newton loop (numba), compiled once here into a cache the
+# service user reads (and may add to): a fresh container loads it in well under a second
+ENV NUMBA_CACHE_DIR=/opt/bucketfill/numba-cache
+RUN python -c "from bucketfill.models import compiled; assert compiled.warm()" \
+    && chown -R bucketfill:bucketfill /opt/bucketfill/numba-cache
 WORKDIR /home/bucketfill
 USER 10001:10001
 ENV BUCKETFILL_SEED_MODELS=/opt/bucketfill/seed-models \

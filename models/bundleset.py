@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from bucketfill.core.errors import BundleError, InputError
-from bucketfill.models import control
+from bucketfill.models import compiled, control
 from bucketfill.models.bundle import check_seal, read_bundle, seal_manifest, write_bundle
 from bucketfill.models.bundlecheck import (
     READABLE_VERSIONS,
@@ -389,6 +389,8 @@ def load_prepared(path: str | os.PathLike[str], settings: ControlSettings | None
     """:meth:`ControllerBundle.load`, then the amortised starts of ``prepare_targets`` solved:
     the bundle set as a service serves it (its registry and its decision processes alike)."""
     bundle = ControllerBundle.load(path, settings=settings)
+    if bundle.settings.engine == "compiled":
+        compiled.warm()  # compiled (or loaded from numba's cache) before the first request
     if prepare_targets:
         bundle.prepare_starts(list(prepare_targets))
     return bundle

@@ -33,6 +33,7 @@ import torch
 from bucketfill.core.decision import ScoopResult, Status
 from bucketfill.core.errors import InputError, WorkCancelled
 from bucketfill.core.limits import check_bounds, check_target, drag_options
+from bucketfill.models import compiled
 from bucketfill.models.jet import JetArrays
 from bucketfill.models.starts import StartTable, anchor_states, nearest, start_table
 
@@ -157,6 +158,11 @@ class ControlSettings:
     per problem (or take its option's, for a look-ahead sample) and reuse it while it is below
     this fraction of the Hessian's norm (a relative error of that order in the step's Hessian
     only: the values, gradients and stopping tests stay exact); 0 computes it at every step."""
+    engine: Literal["compiled", "numpy"] = "compiled"
+    """What runs the analytic Newton loop on the fill model's fused jet: "compiled", the same
+    iteration as compiled code (:mod:`bucketfill.models.compiled`, numba; its optima equal the
+    numpy loop's to round-off, a full-stroke decision about twice as fast, see the README), or
+    "numpy", the loop of numpy operations (what "compiled" falls back to without numba)."""
     sampler: Literal["importance", "quadrature"] = "quadrature"
     """How ``C_d`` integrates over the soil state after a drag when the caller gives no sample
     count: a deterministic Gauss–Hermite product rule of ``quadrature_nodes``² nodes on the
@@ -889,7 +895,13 @@ def _fused_scoop(
         return (qc2 + 0.5 * e * qs2) * w2
 
     z0 = (U0.reshape(-1, 3) - lo) / span
-    res = _minimise_dense_np(derivs, curvature, z0, settings, should_stop)
+    if settings.engine == "compiled" and compiled.AVAILABLE:
+        z, fz, aux, iters, conv, failed = compiled.minimise(
+            bound, lo, width, y_d, z0, settings, _MODEL_GAIN_FTOL, _ALL_STEPS_ROWS, kept, reuse,
+            lambda: _check_stop(should_stop))
+        res = _BoxArrays(z=z, f=fz, aux=aux, iterations=iters, converged=conv, failed=failed)
+    else:
+        res = _minimise_dense_np(derivs, curvature, z0, settings, should_stop)
     _check_stop(should_stop)
     f = res.f.reshape(b, m)
     return res, f.min(axis=1)

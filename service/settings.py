@@ -186,6 +186,12 @@ class ServiceSettings(BaseSettings):
         "new target solves that target's table, a few tenths of a second at the default "
         "sizes), or 'training', the method's multi-start from training samples.",
     )
+    decision_engine: str = Field(
+        "compiled",
+        description="What runs the scoop optimiser's analytic Newton loop "
+        "(ControlSettings.engine): 'compiled', the same iteration compiled by numba (the fast "
+        "path; the same optima to round-off), or 'numpy', the loop of numpy operations.",
+    )
     prepare_targets: Annotated[list[float], NoDecode] = Field(
         default_factory=list,
         description="Target fills (fractions, comma-separated) whose amortised-start tables "

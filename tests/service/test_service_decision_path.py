@@ -111,6 +111,12 @@ def test_decision_settings_reach_the_controller_settings(tmp_path: Path):
     with pytest.raises(InputError) as err:
         load_settings(model_dir=tmp_path, decision_starts="nearest")
     assert err.value.field == "decision_starts" and "amortised" in str(err.value)
+    assert control.engine == "compiled"
+    loop = control_settings(load_settings(model_dir=tmp_path, decision_engine="numpy"))
+    assert loop.engine == "numpy"
+    with pytest.raises(InputError) as err:
+        load_settings(model_dir=tmp_path, decision_engine="jit")
+    assert err.value.field == "decision_engine" and "compiled" in str(err.value)
     assert control.samples == ControlSettings().samples  # the rest at their defaults
 
 
