@@ -48,6 +48,34 @@ def _njit(fn: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------
+# row copies (explicit loops: numba's array-slice assignment compiles slowly)
+
+
+@_njit
+def _row(dst, i, src, j):  # pragma: no cover - compiled
+    for c in range(src.shape[1]):
+        dst[i, c] = src[j, c]
+
+
+@_njit
+def _row_b(dst, i, src, j):  # pragma: no cover - compiled
+    for c in range(src.shape[1]):
+        dst[i, c] = src[j, c]
+
+
+@_njit
+def _accept(k, c, z, g, H, aux, state, cand, gc, Hc, ac, sc):  # pragma: no cover - compiled
+    """Problem k moves to candidate c: its point, gradient, Hessian, aux and state."""
+    _row(z, k, cand, c)
+    _row(g, k, gc, c)
+    _row(aux, k, ac, c)
+    _row(state, k, sc, c)
+    for d in range(H.shape[1]):
+        for e in range(H.shape[2]):
+            H[k, d, e] = Hc[c, d, e]
+
+
+# ---------------------------------------------------------------------------------------------
 # the fused evaluation and the curvature terms
 
 
@@ -177,7 +205,7 @@ def _curvature(t, state, free, VT, A, g2, prior, n_t, n, out):  # pragma: no cov
         return
     off = p + t * n
     KV = np.empty((n_sel, n))
-    which = np.full((r, p), -1, dtype=np.int64)
+    which = np.zeros((r, p), dtype=np.int64)
     s = 0
     for i in range(r):
         for d in range(p):
@@ -227,7 +255,7 @@ def _add_curvature(idx, free, H, state, aux, kept, reuse, width, rtol, VT, A, g2
     p = free.shape[1]
     st = np.empty((r, state.shape[1]))
     for i in range(r):
-        st[i] = state[idx[i]]
+        _row(st, i, state, idx[i])
     qc2 = np.empty((r, p, p))
     _curvature(0, st, free, VT, A, g2, prior, n_t, n, qc2)
     if n_t == 1:
@@ -251,16 +279,23 @@ def _add_curvature(idx, free, H, state, aux, kept, reuse, width, rtol, VT, A, g2
                 for e in range(p):
                     M[d, e] = 0.5 * ee * kept[k, d, e] * width[d] * width[e]
             ru[i] = _frob(M) <= rtol * base[i]
-    n_fresh = r - int(ru.sum())
+    n_fresh = 0
+    for i in range(r):
+        if not ru[i]:
+            n_fresh += 1
     fresh = np.zeros((n_fresh, p, p))
     if n_fresh:
         pick = np.empty(n_fresh, dtype=np.int64)
+        st_f = np.empty((n_fresh, state.shape[1]))
+        free_f = np.empty((n_fresh, p), dtype=np.bool_)
         s = 0
         for i in range(r):
             if not ru[i]:
                 pick[s] = i
+                _row(st_f, s, st, i)
+                _row_b(free_f, s, free, i)
                 s += 1
-        _curvature(1, st[pick], free[pick], VT, A, g2, prior, n_t, n, fresh)
+        _curvature(1, st_f, free_f, VT, A, g2, prior, n_t, n, fresh)
         for s in range(n_fresh):
             i = pick[s]
             k = idx[i]
@@ -335,6 +370,22 @@ def _jacobi(M, evals, evecs):  # pragma: no cover - compiled
 
 
 @_njit
+def _where(mask):  # pragma: no cover - compiled
+    """The indices of the True entries of a 1-d bool array (np.nonzero's first array)."""
+    m = 0
+    for i in range(mask.size):
+        if mask[i]:
+            m += 1
+    out = np.empty(m, dtype=np.int64)
+    s = 0
+    for i in range(mask.size):
+        if mask[i]:
+            out[s] = i
+            s += 1
+    return out
+
+
+@_njit
 def _iteration(z, f, g, H, aux, state, exact, iters, done, failed, kept, reuse, lo, width,
                xm, xs, log_c, inv_l2, VT1, A_wphi, phi, g1, g2, diag_d2, prior, y_mean,
                mu_const, y_d, VT, A, gtol, ftol, gain_ftol, max_step, alphas, all_steps_rows,
@@ -345,10 +396,18 @@ def _iteration(z, f, g, H, aux, state, exact, iters, done, failed, kept, reuse, 
     n_t = VT1.shape[0]
     n = VT1.shape[2]
     n_a = alphas.size
-    idx = np.nonzero(~done)[0]
-    r = idx.size
+    r = 0
+    for k in range(done.size):
+        if not done[k]:
+            r += 1
     if r == 0:
         return 0
+    idx = np.empty(r, dtype=np.int64)
+    s = 0
+    for k in range(done.size):
+        if not done[k]:
+            idx[s] = k
+            s += 1
     free = np.empty((r, p), dtype=np.bool_)
     gf = np.empty((r, p))
     conv = np.empty(r, dtype=np.bool_)
@@ -375,7 +434,7 @@ def _iteration(z, f, g, H, aux, state, exact, iters, done, failed, kept, reuse, 
         for i in range(r):
             if not conv[i] and not exact[idx[i]]:
                 redo[s] = idx[i]
-                fr[s] = free[i]
+                _row_b(fr, s, free, i)
                 s += 1
         _add_curvature(redo, fr, H, state, aux, kept, reuse, width, rtol, VT, A, g2, prior,
                        n_t, n)
@@ -443,12 +502,15 @@ def _iteration(z, f, g, H, aux, state, exact, iters, done, failed, kept, reuse, 
         gain = -(lin + 0.5 * quad)
         flat[i] = pd and gain < gain_ftol * ftol
         pending[i] = not flat[i]
-    n_go = int(go.sum())
+    n_go = 0
+    for i in range(r):
+        if go[i]:
+            n_go += 1
     if n_go == 0:
         for i in range(r):
             done[idx[i]] = True
         return r
-    sub = np.nonzero(pending)[0]
+    sub = _where(pending)
     W = state.shape[1]
     if sub.size and sub.size * n_a <= all_steps_rows:
         m = sub.size * n_a
@@ -475,18 +537,14 @@ def _iteration(z, f, g, H, aux, state, exact, iters, done, failed, kept, reuse, 
                 c = s * n_a + a
                 fv = fc[c] if np.isfinite(fc[c]) else np.inf
                 if fv < f[k] - ftol:
-                    z[k] = cand[c]
                     f[k] = fv
-                    g[k] = gc[c]
-                    H[k] = Hc[c]
-                    aux[k] = ac[c]
-                    state[k] = sc[c]
+                    _accept(k, c, z, g, H, aux, state, cand, gc, Hc, ac, sc)
                     exact[k] = False
                     pending[i] = False
                     break
     elif sub.size:
         for a in range(n_a):
-            sub = np.nonzero(pending)[0]
+            sub = _where(pending)
             m = sub.size
             if m == 0:
                 break
@@ -510,12 +568,8 @@ def _iteration(z, f, g, H, aux, state, exact, iters, done, failed, kept, reuse, 
                 k = idx[i]
                 fv = fc[s] if np.isfinite(fc[s]) else np.inf
                 if fv < f[k] - ftol:
-                    z[k] = cand[s]
                     f[k] = fv
-                    g[k] = gc[s]
-                    H[k] = Hc[s]
-                    aux[k] = ac[s]
-                    state[k] = sc[s]
+                    _accept(k, s, z, g, H, aux, state, cand, gc, Hc, ac, sc)
                     exact[k] = False
                     pending[i] = False
     for i in range(r):

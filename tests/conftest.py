@@ -71,6 +71,19 @@ def shared_build(
     return build
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Compile the controller's numba loop once, in the controlling process, before any worker
+    starts: a fresh checkout has no numba cache, and every worker, served process and decision
+    process would otherwise compile it at once (~20 s each on two busy cores)."""
+    if hasattr(config, "workerinput"):  # an xdist worker: the controller has done it
+        return
+    try:
+        from bucketfill.models import compiled
+    except ImportError:  # the edge install (no models): nothing to compile
+        return
+    compiled.warm()
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Move the modules of ``FIRST`` to the front, whole and in their own order (a module's
     tests stay together, so its module-scoped fixtures are made once)."""

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 from fastapi.testclient import TestClient
 from service_fixtures import NAME, VERSION, arm_state, bundle_arm
 
@@ -38,9 +39,21 @@ def _kwargs(bundle: ControllerBundle, target: float = 0.65) -> dict[str, Any]:
             **bundle_arm(arm_state(bundle))}
 
 
+def _reference(bundle: ControllerBundle, **kwargs: Any) -> Any:
+    """The bundle's decision in this process on one torch thread, as the service's lone
+    decisions and its children run: the same computation, product for product (on the CPUs'
+    threads a product's sums run in another order, and a round-off difference can tip an
+    optimiser's ftol test: costs that differ by ~ftol, 1e-10)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return bundle.decide_transition(**kwargs)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _same(a: Any, b: Any) -> None:
-    # the same computation; only the order of a product's sums may differ with the number of
-    # torch threads (the child runs on one, this process on the CPUs): equal to round-off
+    # the same computation on one torch thread each (see _reference): equal to round-off
     assert a.decision == b.decision
     assert a.scoop_cost == pytest.approx(b.scoop_cost, rel=1e-9)
     # the optimiser stops within its tolerance (gtol 1e-7 on the unit box) of the optimum
@@ -76,12 +89,12 @@ def test_a_child_decides_exactly_as_the_bundle_in_the_worker(
         kwargs = _kwargs(served_bundle, target)
         got = processes.decide(bundle_root / NAME / VERSION, kwargs)
         assert got is not None
-        _same(got, served_bundle.decide_transition(**kwargs))
+        _same(got, _reference(served_bundle, **kwargs))
     # importance sampling with a sample count: the same draws, so the same estimates
     kwargs = {**_kwargs(served_bundle), "k": 8}
     got = processes.decide(bundle_root / NAME / VERSION, kwargs)
     assert got is not None and [o.n_samples for o in got.drag_options] == [8, 8, 8]
-    _same(got, served_bundle.decide_transition(**kwargs))
+    _same(got, _reference(served_bundle, **kwargs))
 
 
 def test_a_childs_error_comes_back_with_its_type_and_field(
@@ -127,7 +140,7 @@ def test_a_dead_child_costs_no_answer_and_the_pool_is_replaced(
         while outcome is None and time.monotonic() < deadline:
             outcome = pool.decide(path, _kwargs(served_bundle))
         assert outcome is not None
-        _same(outcome, served_bundle.decide_transition(**_kwargs(served_bundle)))
+        _same(outcome, _reference(served_bundle, **_kwargs(served_bundle)))
         assert pool.pids() and pid not in pool.pids()
         assert _gone(pid)
     finally:
@@ -251,7 +264,7 @@ def test_the_service_hands_over_only_decisions_beside_other_model_work(
 ):
     calls = _counting(_wait_ready(offload_client))
     body = _body(served_bundle)
-    reference = served_bundle.decide_transition(**_kwargs(served_bundle))
+    reference = _reference(served_bundle, **_kwargs(served_bundle))
 
     alone = offload_client.post("/v1/decide-transition", json=body)
     assert alone.status_code == 200
@@ -339,7 +352,7 @@ def test_a_served_worker_decides_beside_its_child_and_leaves_no_process(
             time.sleep(0.1)
         with concurrent.futures.ThreadPoolExecutor(4) as pool:
             answers = list(pool.map(decide, range(8)))
-        reference = served_bundle.decide_transition(**_kwargs(served_bundle))
+        reference = _reference(served_bundle, **_kwargs(served_bundle))
         for got in answers:
             assert got["decision"] == reference.decision
             assert got["scoop_cost"] == pytest.approx(reference.scoop_cost, rel=1e-9)

@@ -298,6 +298,11 @@ class _NaNBound:
     def at(self, *args: Any, **kwargs: Any) -> Any:
         return _nan_jet(self._inner.at(*args, **kwargs))
 
+    @property
+    def _log_c(self) -> list[Any]:
+        # what the compiled loop reads (models.compiled): NaN kernel rows, NaN everything
+        return [c * math.nan for c in self._inner._log_c]
+
 
 class _NaNModel:
     """A fitted model whose every prediction is NaN (a model far outside its data), by the
