@@ -18,7 +18,8 @@ decided by every path in ``PATHS`` and compared with the reference path:
 The reference is the method's estimator as shipped before the fast path (importance sampling,
 k = 64 per option, forward-difference Hessians, samples warm-started at their option's optimum);
 the fast paths add closed-form derivatives (``hessian="analytic"``: the fill model's fused jet
-and the numpy Newton loop, the noise variance's curvature term reused while below
+and its Newton loop, compiled (``engine="compiled"``, the default; "defaults, numpy loop" is the
+same iteration as numpy operations), the noise variance's curvature term reused while below
 ``curvature_reuse_rtol``), first-order predicted warm starts (``warm_start="predicted"``) and
 the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``), and the defaults
 add the amortised starts of the scoop optimiser (``starts="amortised"``: each problem starts
@@ -68,6 +69,7 @@ PATHS: dict[str, ControlSettings] = {
                                                        warm_start="predicted",
                                                        starts="training"),
     "quadrature, analytic, predicted": ControlSettings(starts="training"),
+    "defaults, numpy loop": ControlSettings(engine="numpy"),
     "defaults (quadrature, amortised starts)": ControlSettings(),
 }
 DEFAULT = "defaults (quadrature, amortised starts)"

@@ -35,10 +35,24 @@ MIN_GENERATED = 1000
 MODEL_OPERATIONS = ("POST /v1/predict", "POST /v1/optimise-scoop", "POST /v1/decide-transition")
 
 
+SERVER_LOG: list[Path] = []
+
+
 @pytest.fixture(scope="module")
-def service_url(contract_bundle_root: Path) -> Iterator[str]:
-    with served(contract_bundle_root, env=LIMITS) as (url, _proc):
+def service_url(contract_bundle_root: Path, tmp_path_factory: pytest.TempPathFactory
+                ) -> Iterator[str]:
+    log = tmp_path_factory.mktemp("contract-server") / "serve.log"
+    SERVER_LOG[:] = [log]
+    with served(contract_bundle_root, env=LIMITS, log_path=log) as (url, _proc):
         yield url
+
+
+def _server_log_tail(lines: int = 40) -> str:
+    """The served process's last log lines (a failure's other side)."""
+    if not SERVER_LOG or not SERVER_LOG[0].is_file():
+        return ""
+    tail = SERVER_LOG[0].read_text(errors="replace").splitlines()[-lines:]
+    return "\n--- server log ---\n" + "\n".join(line[:300] for line in tail)
 
 
 def _run(url: str, seed: int | None, out: Path) -> tuple[dict[str, Any], str]:
@@ -63,9 +77,13 @@ def _findings(console: str) -> str:
     lines = console.splitlines()
     for line in lines:
         text = line.strip()
-        if (text.startswith(("___", "- ST", "[", "Seed:")) or text.startswith("`{")
+        if (text.startswith(("___", "- ", "[", "Seed:")) or text.startswith("`{")
                 or "Test Case ID" in text):
             keep.append(text[:400])
+    if len(keep) <= 2:  # a failure this filter does not know: its whole report
+        start = next((i for i, line in enumerate(lines)
+                      if "FAILURES" in line or "ERRORS" in line), 0)
+        keep = [line[:400] for line in lines[start:start + 80]]
     return "\n".join(keep)
 
 
@@ -74,7 +92,7 @@ def test_schemathesis_with_every_check_finds_nothing(service_url: str, tmp_path:
                                                      seed: int | None) -> None:
     report, console = _run(service_url, seed, tmp_path / "report.json")
     found = _findings(console)
-    assert report["exit_code"] == 0, found or console[-3000:]
+    assert report["exit_code"] == 0, (found or console[-3000:]) + _server_log_tail()
     assert report["failures"] == [], found
     assert report["errors"] == [], console[-3000:]
     assert report["complete"] and report["stop_reason"] == "completed"

@@ -86,13 +86,15 @@ def free_port() -> int:
 
 @contextlib.contextmanager
 def served(
-    model_dir: Path, env: dict[str, str] | None = None, timeout_s: float = 120.0
+    model_dir: Path, env: dict[str, str] | None = None, timeout_s: float = 120.0,
+    log_path: Path | None = None,
 ) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
     """Run ``bucketfill serve`` on a free loopback port until ready; yield (base URL, process).
 
-    The demo's launcher, the way users start the service (a real uvicorn subprocess).
+    The demo's launcher, the way users start the service (a real uvicorn subprocess);
+    ``log_path``: where its output goes (else a temporary file).
     """
-    with demo.serve(model_dir, env=env, timeout_s=timeout_s) as (url, proc):
+    with demo.serve(model_dir, env=env, timeout_s=timeout_s, log_path=log_path) as (url, proc):
         yield url, proc
 
 
