@@ -665,7 +665,9 @@ def minimise(bound: BoundFusedJet, lo: np.ndarray, width: np.ndarray, y_d: float
     _single_thread_blas()
     pk = packed(bound.plan)
     log_c = np.ascontiguousarray(np.stack(bound._log_c))
-    z = np.clip(np.array(z0, dtype=np.float64), 0.0, 1.0)
+    # a C-ordered copy whatever z0's layout: numba compiles one specialisation per layout, and
+    # a new one at run time (seconds, holding the interpreter lock) would stall the service
+    z = np.clip(np.array(z0, dtype=np.float64, order="C"), 0.0, 1.0)
     b, p = z.shape
     f = np.empty(b)
     g = np.empty((b, p))
@@ -684,6 +686,10 @@ def minimise(bound: BoundFusedJet, lo: np.ndarray, width: np.ndarray, y_d: float
     done = np.zeros(b, dtype=bool)
     failed = np.zeros(b, dtype=bool)
     alphas = np.asarray(settings.line_search, dtype=np.float64)
+    if not (kept.flags.c_contiguous and kept.dtype == np.float64 and reuse.dtype == np.bool_
+            and reuse.flags.c_contiguous):
+        raise TypeError("kept must be C-contiguous float64 and reuse C-contiguous bool: the "
+                        "loop updates them in place")
     for _ in range(settings.max_iter):
         if done.all():
             break

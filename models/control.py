@@ -870,7 +870,8 @@ def _fused_scoop(
         return cost, grad * width, hess * w2, np.stack([jet.a, jet.c2 + e, e], axis=1), state
 
     rtol = settings.curvature_reuse_rtol
-    kept = np.zeros((b * m, 3, 3)) if kept_qs2 is None else np.array(kept_qs2, dtype=np.float64)
+    kept = (np.zeros((b * m, 3, 3)) if kept_qs2 is None
+            else np.array(kept_qs2, dtype=np.float64, order="C"))
     reuse = np.zeros(b * m, dtype=bool) if kept_qs2 is None else np.ones(b * m, dtype=bool)
 
     def curvature(idx: np.ndarray, state: np.ndarray, aux: np.ndarray, free: np.ndarray,

@@ -171,3 +171,51 @@ def test_jacobi_eigendecomposition_reconstructs_symmetric_matrices():
 
 def test_warm_compiles_and_runs_the_loop():
     assert compiled.warm() is True
+
+
+_NO_NEW_SPECIALISATIONS = """
+import numpy as np
+from bucketfill.models import VHGPR, compiled
+from bucketfill.models.control import ControlSettings, decide_transition, optimise_scoop
+
+def signatures():
+    return {name: list(fn.signatures) for name, fn in vars(compiled).items()
+            if hasattr(fn, "signatures") and hasattr(fn, "py_func")}
+
+rng = np.random.default_rng(5)
+bounds = np.array([[0.0, 0.04], [0.0, 0.12], [0.0, 0.08]])
+S = rng.uniform(0, 1.5, size=(60, 2))
+U = rng.uniform(bounds[:, 0], bounds[:, 1], size=(60, 3))
+fill = VHGPR(seed=0).fit(np.hstack([S, U]), S[:, 0] * (0.5 + 2.5 * U[:, 1]) + 1.5 * U[:, 0]
+                         + 0.05 * rng.normal(size=60))
+X = np.column_stack([S, rng.uniform(0, 0.3, 60)])
+soil = [VHGPR(seed=0).fit(X, X[:, c] + 0.8 * X[:, 2] + 0.03 * rng.normal(size=60))
+        for c in (0, 1)]
+assert compiled.warm()
+before = signatures()
+for sampler in ("quadrature", "importance"):
+    decide_transition(fill, soil, np.array([0.8, 0.5]), 0.65, 0.2, 0.025, bounds,
+                      settings=ControlSettings(sampler=sampler))
+# starts of every layout: Fortran-ordered, strided, float32
+starts = np.asfortranarray(rng.uniform(bounds[:, 0], bounds[:, 1], size=(2, 3, 3)))
+optimise_scoop(fill, np.array([[0.4, 0.7], [1.0, 0.2]]), 0.65, bounds, starts=starts)
+optimise_scoop(fill, np.array([[0.4, 0.7]]), 0.65, bounds,
+               starts=starts[:1, ::2].astype(np.float32))
+after = signatures()
+print({k: (len(before[k]), len(after[k])) for k in before})
+assert after == before, {k: [str(s) for s in after[k] if s not in before[k]]
+                         for k in after if after[k] != before[k]}
+"""
+
+
+def test_warm_compiles_every_specialisation_the_decisions_use():
+    """After :func:`compiled.warm` no decision compiles anything: a new specialisation (numba
+    compiles one per argument type and layout, at the first call) takes seconds holding the
+    interpreter lock, which would stall a service's event loop at its first decision. In a
+    fresh process: this one's earlier tests may have compiled them already."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", _NO_NEW_SPECIALISATIONS], capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
