@@ -112,7 +112,9 @@ def test_decisions_and_costs_equal_the_numpy_loops(model, soil_models, sampler):
         np.testing.assert_allclose(b.scoop.action, a.scoop.action, atol=1e-11)
         for x, y in zip(a.drag_options, b.drag_options, strict=True):
             assert y.cost == pytest.approx(x.cost, rel=1e-9)
-            assert y.stderr == pytest.approx(x.stderr, rel=1e-6, abs=1e-15)
+            # the quadrature's error is the difference of two rules over these costs: its
+            # round-off is the costs' (rel 1e-9 of the cost), whatever its own size
+            assert y.stderr == pytest.approx(x.stderr, rel=1e-6, abs=1e-9 * abs(x.cost))
 
 
 def test_the_engine_setting_chooses_the_loop(model, monkeypatch):
