@@ -21,7 +21,9 @@ the fast paths add closed-form derivatives (``hessian="analytic"``: the fill mod
 and its Newton loop, compiled (``engine="compiled"``, the default; "defaults, numpy loop" is the
 same iteration as numpy operations), the noise variance's curvature term reused while below
 ``curvature_reuse_rtol``), first-order predicted warm starts (``warm_start="predicted"``) and
-the Gauss–Hermite quadrature of the look-ahead (``sampler="quadrature"``), and the defaults
+the quadrature of the look-ahead (``sampler="quadrature"``: the 12-node degree-7 rule,
+``quadrature_rule="degree7"``, the default; "defaults, 5 x 5 product rule" the Gauss–Hermite
+product rule), and the defaults
 add the amortised starts of the scoop optimiser (``starts="amortised"``: each problem starts
 from the optimum of its nearest training state solved once per grid target, see
 :mod:`bucketfill.models.starts`; the other paths start from training samples, the method's
@@ -70,6 +72,7 @@ PATHS: dict[str, ControlSettings] = {
                                                        starts="training"),
     "quadrature, analytic, predicted": ControlSettings(starts="training"),
     "defaults, numpy loop": ControlSettings(engine="numpy"),
+    "defaults, 5 x 5 product rule": ControlSettings(quadrature_rule="product"),
     "defaults (quadrature, amortised starts)": ControlSettings(),
 }
 DEFAULT = "defaults (quadrature, amortised starts)"

@@ -213,8 +213,8 @@ REFERENCE = DecisionPath.of(sampler="importance", hessian="fd", warm_start="opti
 """The path the issue timed: importance sampling, forward-difference Hessians, the samples
 started at their option's optimum, every scoop problem multi-started from training samples."""
 
-FIELDS = ("sampler", "hessian", "warm_start", "starts", "engine")
-"""The fields of ``--paths`` SAMPLER:HESSIAN[:WARM_START[:STARTS[:ENGINE]]]."""
+FIELDS = ("sampler", "hessian", "warm_start", "starts", "engine", "quadrature_rule")
+"""The fields of ``--paths`` SAMPLER:HESSIAN[:WARM_START[:STARTS[:ENGINE[:RULE]]]]."""
 
 
 def decision_paths() -> list[DecisionPath]:
@@ -509,7 +509,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-seconds", type=float, default=30.0,
                         help="seconds per row at most (the row then has fewer requests)")
     parser.add_argument("--paths", default=None,
-                        help="decision paths SAMPLER:HESSIAN[:WARM_START[:STARTS[:ENGINE]]], "
+                        help="decision paths "
+                             "SAMPLER:HESSIAN[:WARM_START[:STARTS[:ENGINE[:RULE]]]], "
                              "comma-separated (default: the reference "
                              "importance:fd:option:training, the defaults and each other "
                              "sampler, warm start and starts one at a time); the first is the "

@@ -165,15 +165,24 @@ class ControlSettings:
     "numpy", the loop of numpy operations (what "compiled" falls back to without numba)."""
     sampler: Literal["importance", "quadrature"] = "quadrature"
     """How ``C_d`` integrates over the soil state after a drag when the caller gives no sample
-    count: a deterministic Gauss–Hermite product rule of ``quadrature_nodes``² nodes on the
+    count: a deterministic quadrature rule (``quadrature_rule``) on the
     moment-matched Gaussian, weighted by the soil models' density ratio (the default: the
     same decisions as the method's 64 importance samples on all but one near-tie of 230–231
     recorded requests, in about three quarters of the time, see the README), or ``samples``
     importance samples from the widened proposal (the method's estimator). A caller that
     asks for ``k`` samples (:func:`decide_transition`'s ``k``) gets importance sampling with
     ``k`` draws whatever this says."""
+    quadrature_rule: Literal["degree7", "product"] = "degree7"
+    """The quadrature's rule over the soil state: "degree7" (the default), for two soil
+    components a fully symmetric 12-node rule exact for every polynomial of total degree <= 7
+    under the standard bivariate normal (positive weights; see :func:`_degree7_rule`), the
+    product rule for any other number of components; or "product", the Gauss–Hermite product
+    rule of ``quadrature_nodes`` nodes per component (25 at the default 5). On 235 recorded
+    requests both decided as the 9 × 9 product rule on all, the 12-node rule's option costs
+    nearer to it (median 0.011 against 0.025 importance-sampling standard errors), with half
+    the look-ahead samples (see the README)."""
     quadrature_nodes: int = 5
-    """Nodes per soil component of the quadrature rule: odd, >= 3 (the inner three carry the
+    """Nodes per soil component of the product rule: odd, >= 3 (the inner three carry the
     embedded rule of the error estimate)."""
 
 
@@ -185,7 +194,8 @@ class DragOption:
     cost: float
     stderr: float
     """Monte Carlo standard error of ``cost`` (self-normalised importance sampling); for the
-    quadrature sampler, its error estimate (the difference to the embedded 3-point rule)."""
+    quadrature sampler, its error estimate (the difference to the rule's embedded
+    lower-degree rule)."""
     n_samples: int
     ess: float
     """Effective sample size of the importance (or quadrature) weights."""
@@ -1028,24 +1038,73 @@ def _product_grid(n: int, n_s: int) -> torch.Tensor:
     return torch.cartesian_prod(*([torch.arange(n)] * n_s)).reshape(-1, n_s)
 
 
+@functools.lru_cache(maxsize=1)
+def _degree7_rule() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A 12-node rule for the standard bivariate normal exact for every polynomial of total
+    degree <= 7: nodes ``eps`` (12, 2) and log weights, and the log weights of the rule
+    embedded in 8 of its nodes, exact to degree 3 (``-inf`` on the other four).
+
+    Fully symmetric, with positive weights: four nodes (±r, 0), (0, ±r) with r² = 6 and weight
+    1/36 each, and two orbits (±s, ±s) whose s² and weights are the two-node Gauss rule of
+    the moments left (of s²: 8/9, 2/3, 1, 3 for the powers 0–3); the even moments up to
+    degree 6 (1, x², x⁴, x²y², x⁶, x⁴y²) fix them, the odd ones vanish by the symmetry. The
+    embedded rule takes the four axis nodes and the inner orbit (s² ≈ 0.573) with the
+    weights that make it exact for 1 and x² (and so to degree 3). Read only (cached)."""
+    m = np.array([8.0 / 9.0, 2.0 / 3.0, 1.0, 3.0])
+    # the monic quadratic orthogonal to 1 and a under those moments: its roots are the s²
+    c1, c0 = np.linalg.solve(np.array([[m[1], m[0]], [m[2], m[1]]]), -m[2:])
+    a = np.sort(np.roots([1.0, c1, c0]).real)  # (inner, outer)
+    w = np.linalg.solve(np.vstack([np.ones(2), a]), m[:2])  # each orbit's total weight
+    r = math.sqrt(6.0)
+    nodes = [(r, 0.0), (-r, 0.0), (0.0, r), (0.0, -r)]
+    weights = [1.0 / 36.0] * 4
+    for s2, wk in zip(a, w, strict=True):
+        s = math.sqrt(s2)
+        nodes += [(s, s), (s, -s), (-s, s), (-s, -s)]
+        weights += [wk / 4.0] * 4
+    v = (1.0 - a[0]) / (12.0 - 4.0 * a[0])  # embedded: 4 v + 4 u = 1, 12 v + 4 u a0 = 1
+    w3 = [v] * 4 + [(1.0 - 4.0 * v) / 4.0] * 4 + [0.0] * 4
+    with np.errstate(divide="ignore"):
+        return (torch.tensor(nodes, dtype=torch.float64),
+                torch.log(torch.tensor(weights, dtype=torch.float64)),
+                torch.log(torch.tensor(w3, dtype=torch.float64)))
+
+
+def _standard_rule(settings: ControlSettings, n_s: int
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The quadrature's nodes (m, n_s) for the standard normal of ``n_s`` dimensions, their log
+    weights and the embedded rule's (m,): ``settings.quadrature_rule``'s."""
+    if settings.quadrature_rule == "degree7" and n_s == 2:
+        return _degree7_rule()
+    t, lw, lw3 = _quadrature_rule(settings.quadrature_nodes)
+    grid = _product_grid(settings.quadrature_nodes, n_s)  # (m, n_s)
+    return t[grid], lw[grid].sum(-1), lw3[grid].sum(-1)
+
+
+def quadrature_size(settings: ControlSettings, n_s: int) -> int:
+    """The look-ahead samples per drag option of the quadrature sampler (``n_samples`` of each
+    option) for ``n_s`` soil components."""
+    if settings.quadrature_rule == "degree7" and n_s == 2:
+        return 12
+    return int(settings.quadrature_nodes) ** n_s
+
+
 def _quadrature_nodes(
     soil_models: Sequence[SoilModel], lats: Sequence[Any], mean: torch.Tensor,
-    var: torch.Tensor, n: int,
+    var: torch.Tensor, settings: ControlSettings,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Product-rule nodes (n_v, n^{n_s}, n_s) on each option's moment-matched Gaussian, with the
-    log weights of the rule and of its embedded rule (n_v, n^{n_s}), each times the density
-    ratio ``P(s*|ξ) / N(s*; mean, var)`` (the soil models' predictive is not exactly Gaussian)."""
+    """The rule's nodes (n_v, m, n_s) on each option's moment-matched Gaussian, with the log
+    weights of the rule and of its embedded rule (n_v, m), each times the density ratio
+    ``P(s*|ξ) / N(s*; mean, var)`` (the soil models' predictive is not exactly Gaussian)."""
     n_v, n_s = mean.shape
-    t, lw, lw3 = _quadrature_rule(n)
-    grid = _product_grid(n, n_s)  # (m, n_s)
-    eps = t[grid]
+    eps, lw, lw3 = _standard_rule(settings, n_s)
     m = eps.shape[0]
     sd = var.sqrt()
     nodes = mean[:, None, :] + sd[:, None, :] * eps[None, :, :]
     log_n = _gaussian_log_density(eps, sd)
     log_p = _soil_log_density(soil_models, lats, nodes.reshape(-1, n_s), m).reshape(n_v, m)
     ratio = log_p - log_n
-    return nodes, lw[grid].sum(-1)[None] + ratio, lw3[grid].sum(-1)[None] + ratio
+    return nodes, lw[None] + ratio, lw3[None] + ratio
 
 
 def _gaussian_log_density(eps: torch.Tensor, sd: torch.Tensor) -> torch.Tensor:
@@ -1148,10 +1207,13 @@ def _check_decision_inputs(proprio: Any, k: int | None, n_s: int, settings: Cont
             f"samples must be in [1, {settings.max_samples}], got {k}", field="samples"
         )
     if quadrature:
+        if settings.quadrature_rule not in ("degree7", "product"):
+            raise InputError(f"quadrature_rule must be 'degree7' or 'product', got "
+                             f"{settings.quadrature_rule!r}", field="quadrature_rule")
         if settings.quadrature_nodes not in (5, 7, 9):
             raise InputError(f"quadrature_nodes must be 5, 7 or 9, got "
                              f"{settings.quadrature_nodes}", field="quadrature_nodes")
-        k = settings.quadrature_nodes**n_s
+        k = quadrature_size(settings, n_s)
     return p_now, k, quadrature
 
 
@@ -1172,9 +1234,7 @@ def _lookahead(
         mean = torch.stack([lat.a for lat in lats], dim=-1)  # (n_v, n_s)
         var = torch.stack([lat.variance for lat in lats], -1)
         if quadrature:
-            nodes, log_w, log_w3 = _quadrature_nodes(
-                soil_models, lats, mean, var, settings.quadrature_nodes
-            )
+            nodes, log_w, log_w3 = _quadrature_nodes(soil_models, lats, mean, var, settings)
             return nodes.reshape(-1, n_s).numpy(), mean, log_w, log_w3
         sd_q = settings.proposal_widening * var.sqrt()
         gen = torch.Generator().manual_seed(settings.seed)

@@ -300,7 +300,7 @@ class DecideTransitionRequest(SoilInput, ArmInput):
     samples: count(1) | None = Field(  # type: ignore[valid-type]
         None, description="Importance samples per drag option k; given, the decision is "
         "importance sampling with k draws per option; omitted, the service's decision "
-        "sampler (default the Gauss–Hermite quadrature, n_samples nodes per option)."
+        "sampler (default a deterministic quadrature rule, n_samples nodes per option)."
     )
     bounds: BoundsRows | None = Field(
         None, description="Tighter action box [[min, max]] × 3 (m), inside the model's."

@@ -160,7 +160,8 @@ class ServiceSettings(BaseSettings):
         "quadrature",
         description="How /v1/decide-transition integrates over the soil state after a drag "
         "when the request gives no samples (ControlSettings.sampler): 'quadrature', the "
-        "Gauss–Hermite product rule (a fixed node count, the fast path), or 'importance', the "
+        "quadrature rule of decision_quadrature_rule (a fixed node count, the fast path), or "
+        "'importance', the "
         "method's importance sampling with the controller's default sample count. A request "
         "that gives samples is decided by importance sampling with that many per drag option.",
     )
@@ -191,6 +192,14 @@ class ServiceSettings(BaseSettings):
         description="What runs the scoop optimiser's analytic Newton loop "
         "(ControlSettings.engine): 'compiled', the same iteration compiled by numba (the fast "
         "path; the same optima to round-off), or 'numpy', the loop of numpy operations.",
+    )
+    decision_quadrature_rule: str = Field(
+        "degree7",
+        description="The quadrature rule of the 'quadrature' sampler over the soil state "
+        "(ControlSettings.quadrature_rule): 'degree7', for two soil components a 12-node rule "
+        "exact to total degree 7 under the bivariate normal (the fast path; the product rule "
+        "for other component counts), or 'product', the 5-per-component Gauss–Hermite product "
+        "rule (25 nodes for two components).",
     )
     prepare_targets: Annotated[list[float], NoDecode] = Field(
         default_factory=list,

@@ -335,6 +335,8 @@ def test_proprio_must_be_one_pair_of_non_negative_lengths(models):
 # the quadrature sampler (ControlSettings.sampler = "quadrature")
 
 QUAD = ControlSettings(sampler="quadrature")
+RULES = [ControlSettings(sampler="quadrature", quadrature_rule=rule)
+         for rule in ("degree7", "product")]
 
 
 @pytest.mark.parametrize("n", [5, 7, 9])
@@ -350,17 +352,50 @@ def test_quadrature_rule_and_its_embedded_rule_integrate_standard_normal_moments
         assert float((w3 * t**deg).sum()) == pytest.approx(moment, abs=1e-12)
 
 
-def test_quadrature_drag_cost_agrees_with_importance_sampling_within_its_error(models):
+def test_degree7_rule_integrates_every_bivariate_normal_moment_to_degree_7():
+    from bucketfill.models.control import _degree7_rule, _standard_rule, quadrature_size
+
+    eps, log_w, log_w3 = _degree7_rule()
+    w, w3 = torch.exp(log_w), torch.exp(log_w3)
+    assert eps.shape == (12, 2) and bool((w > 0).all())
+    assert int((w3 > 0).sum()) == 8 and bool((w3 >= 0).all())
+
+    def moment(i: int, j: int) -> float:  # E x^i y^j under N(0, I): (i-1)!! (j-1)!!, or 0
+        def one(k: int) -> float:
+            return 0.0 if k % 2 else float(np.prod(np.arange(k - 1, 0, -2)))
+        return one(i) * one(j)
+
+    x, y = eps[:, 0], eps[:, 1]
+    for i in range(8):
+        for j in range(8 - i):
+            assert float((w * x**i * y**j).sum()) == pytest.approx(moment(i, j), abs=1e-12)
+            if i + j <= 3:
+                assert float((w3 * x**i * y**j).sum()) == pytest.approx(moment(i, j),
+                                                                         abs=1e-12)
+    # degree 8 is beyond it (x^8: 105)
+    assert abs(float((w * x**8).sum()) - 105.0) > 1.0
+    # two components take it; any other count the product rule
+    assert quadrature_size(QUAD, 2) == 12 and quadrature_size(QUAD, 3) == 125
+    product = ControlSettings(sampler="quadrature", quadrature_rule="product")
+    assert quadrature_size(product, 2) == 25
+    e3, lw3_, _ = _standard_rule(QUAD, 3)
+    assert e3.shape == (125, 3) and float(torch.exp(lw3_).sum()) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("settings", RULES, ids=["degree7", "product"])
+def test_quadrature_drag_cost_agrees_with_importance_sampling_within_its_error(models,
+                                                                              settings):
     fill, soil = models
     s = np.array([0.3, 0.0])
     args = (fill, soil, s, 0.65, 4 * DRAG_STEP, DRAG_STEP, BOUNDS)
     ref = decide_transition(*args, k=512, settings=ControlSettings(max_samples=4096))
-    quad = decide_transition(*args, settings=QUAD)
+    quad = decide_transition(*args, settings=settings)
     assert [o.length for o in quad.drag_options] == [o.length for o in ref.drag_options]
     assert quad.decision == ref.decision
     assert quad.scoop_cost == ref.scoop_cost  # the current state is solved the same way
+    nodes = 12 if settings.quadrature_rule == "degree7" else 25
     for q, r in zip(quad.drag_options, ref.drag_options, strict=True):
-        assert q.n_samples == 25 and r.n_samples == 512
+        assert q.n_samples == nodes and r.n_samples == 512
         assert 0 <= q.stderr < r.stderr  # the rule's error estimate is far below the MC error
         assert abs(q.cost - r.cost) <= 3 * r.stderr, (q, r)
 
@@ -383,7 +418,7 @@ def test_quadrature_is_the_default_deterministic_and_ignores_the_seed(models):
     b = decide_transition(*args, settings=ControlSettings(seed=5))
     assert [(o.cost, o.stderr, o.ess) for o in a.drag_options] == \
         [(o.cost, o.stderr, o.ess) for o in b.drag_options]
-    assert [o.n_samples for o in b.drag_options] == [25, 25, 25]
+    assert [o.n_samples for o in b.drag_options] == [12, 12, 12]  # the degree-7 rule
 
 
 def test_a_sample_count_asked_for_is_importance_sampling_whatever_the_sampler(models):
@@ -399,11 +434,13 @@ def test_a_sample_count_asked_for_is_importance_sampling_whatever_the_sampler(mo
     assert [o.n_samples for o in plain.drag_options] == [64, 64, 64]
 
 
-def test_finer_quadrature_moves_the_cost_less_than_its_error_estimate(models):
+@pytest.mark.parametrize("settings", RULES, ids=["degree7", "product"])
+def test_finer_quadrature_moves_the_cost_less_than_its_error_estimate(models, settings):
     fill, soil = models
     args = (fill, soil, np.array([0.3, 0.0]), 0.65, 3 * DRAG_STEP, DRAG_STEP, BOUNDS)
-    a = decide_transition(*args, settings=QUAD)
+    a = decide_transition(*args, settings=settings)
     b = decide_transition(*args, settings=ControlSettings(sampler="quadrature",
+                                                          quadrature_rule="product",
                                                           quadrature_nodes=9))
     for o5, o9 in zip(a.drag_options, b.drag_options, strict=True):
         assert o9.n_samples == 81
@@ -434,6 +471,8 @@ def test_quadrature_look_ahead_advances_the_arm_state_too(models):
 
 @pytest.mark.parametrize("settings", [ControlSettings(sampler="quadrature", quadrature_nodes=3),
                                       ControlSettings(sampler="quadrature", quadrature_nodes=6),
+                                      ControlSettings(sampler="quadrature",
+                                                      quadrature_rule="sparse"),  # type: ignore[arg-type]
                                       ControlSettings(sampler="nope")])  # type: ignore[arg-type]
 def test_bad_sampler_settings_are_refused(models, settings):
     fill, soil = models

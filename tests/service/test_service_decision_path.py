@@ -11,7 +11,7 @@ from service_fixtures import NAME, VERSION, arm_state, bundle_arm
 
 from bucketfill.core.errors import InputError
 from bucketfill.models.bundleset import ControllerBundle
-from bucketfill.models.control import ControlSettings
+from bucketfill.models.control import ControlSettings, quadrature_size
 from bucketfill.service.app import control_settings, create_app
 from bucketfill.service.settings import ServiceSettings, decision_samplers, load_settings
 
@@ -70,7 +70,7 @@ def test_default_service_decides_as_the_quadrature_controller(
         bundle_root / NAME / VERSION, settings=ControlSettings(sampler="quadrature")
     ).decide_transition([body["soil_state"]], 0.65, body["remaining_stroke"],
                         **bundle_arm(arm_state(bundle)))
-    nodes = ControlSettings().quadrature_nodes ** bundle.n_soil
+    nodes = quadrature_size(ControlSettings(), bundle.n_soil)
     assert [o["n_samples"] for o in got["drag_options"]] == [nodes] * 3
     assert got["decision"] == reference.decision
     assert [o["cost"] for o in got["drag_options"]] == pytest.approx(
@@ -117,6 +117,13 @@ def test_decision_settings_reach_the_controller_settings(tmp_path: Path):
     with pytest.raises(InputError) as err:
         load_settings(model_dir=tmp_path, decision_engine="jit")
     assert err.value.field == "decision_engine" and "compiled" in str(err.value)
+    assert control.quadrature_rule == "degree7"
+    product = control_settings(load_settings(model_dir=tmp_path,
+                                             decision_quadrature_rule="product"))
+    assert product.quadrature_rule == "product"
+    with pytest.raises(InputError) as err:
+        load_settings(model_dir=tmp_path, decision_quadrature_rule="sparse")
+    assert err.value.field == "decision_quadrature_rule" and "degree7" in str(err.value)
     assert control.samples == ControlSettings().samples  # the rest at their defaults
 
 
