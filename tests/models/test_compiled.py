@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from toy_fill import BOUNDS, toy_fill_model
 
 from bucketfill.core.errors import WorkCancelled
 from bucketfill.models import VHGPR, HomoscedasticGP, compiled, control
@@ -13,20 +14,13 @@ from bucketfill.models.control import ControlSettings, decide_transition, optimi
 
 pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed")
 
-BOUNDS = np.array([[0.0, 0.04], [0.0, 0.12], [0.0, 0.08]])
 NUMPY = ControlSettings(engine="numpy")
 COMPILED = ControlSettings(engine="compiled")
 
 
 @pytest.fixture(scope="module", params=[VHGPR, HomoscedasticGP], ids=["vhgpr", "homo"])
 def model(request):
-    rng = np.random.default_rng(5)
-    n = 90
-    S = rng.uniform(0, 1.5, size=(n, 2))
-    U = rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], size=(n, 3))
-    y = S[:, 0] * (0.5 + 2.5 * U[:, 1]) + 1.5 * U[:, 0]
-    y = y + (0.02 + 0.05 * S[:, 0]) * rng.normal(size=n)
-    return request.param(seed=0).fit(np.hstack([S, U]), y)
+    return toy_fill_model(request.param)
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ gradients and central differences of them; and the optimiser driven by it."""
 import numpy as np
 import pytest
 import torch
+from toy_fill import BOUNDS, toy_fill_model
 
 from bucketfill.core.errors import InputError
 from bucketfill.models import VHGPR, HomoscedasticGP
@@ -14,19 +15,12 @@ from bucketfill.models.control import (
     scoop_cost_jet,
 )
 
-BOUNDS = np.array([[0.0, 0.04], [0.0, 0.12], [0.0, 0.08]])
 FIELDS = ("a", "c2", "mu", "s2")
 
 
 @pytest.fixture(scope="module", params=[VHGPR, HomoscedasticGP], ids=["vhgpr", "homo"])
 def model(request):
-    rng = np.random.default_rng(5)
-    n = 90
-    S = rng.uniform(0, 1.5, size=(n, 2))
-    U = rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], size=(n, 3))
-    y = S[:, 0] * (0.5 + 2.5 * U[:, 1]) + 1.5 * U[:, 0]
-    y = y + (0.02 + 0.05 * S[:, 0]) * rng.normal(size=n)
-    return request.param(seed=0).fit(np.hstack([S, U]), y)
+    return toy_fill_model(request.param)
 
 
 def _test_inputs(model, m=7, seed=1):
