@@ -192,8 +192,11 @@ def timing(bundle: ControllerBundle, r: Request, repeats: int) -> dict[str, dict
     times: dict[str, list[float]] = {name: [] for name in PATHS}
     cpu: dict[str, list[float]] = {name: [] for name in PATHS}
     first: dict[str, float] = {}
-    for name, st in PATHS.items():  # warm-up (the jet's cached inverses, the start tables)
-        drop_tables(bundle.fill_model)  # the first decision solves its target's table
+    # warm-up (the jet's cached inverses, the start tables): each amortised path's first
+    # decision solves its own table (a table is per optimiser settings); dropped once, so no
+    # path's table is dropped after its warm-up and solved again inside the timed rows
+    drop_tables(bundle.fill_model)
+    for name, st in PATHS.items():
         t = time.perf_counter()
         _decide(bundle, st, r, FULL_STROKE)
         first[name] = time.perf_counter() - t
