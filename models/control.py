@@ -184,6 +184,13 @@ class ControlSettings:
     quadrature_nodes: int = 5
     """Nodes per soil component of the product rule: odd, >= 3 (the inner three carry the
     embedded rule of the error estimate)."""
+    lookahead_precision: Literal["float32", "float64"] = "float32"
+    """The precision of the soil models' triangular solves in the drag look-ahead (their
+    predictive variances after each option; ``latent_lookahead`` where a model has it, else
+    ``latent``): "float32" (the default: half the time of those solves, which are memory-bound
+    on the n × n factors; on 235 recorded requests the same decisions as "float64" and option
+    costs within 0.0085 of the importance sampler's standard errors, see the README) or
+    "float64". The means, the fill model and every other part of the decision stay float64."""
 
 
 @dataclass(frozen=True)
@@ -1206,6 +1213,9 @@ def _check_decision_inputs(proprio: Any, k: int | None, n_s: int, settings: Cont
         raise InputError(
             f"samples must be in [1, {settings.max_samples}], got {k}", field="samples"
         )
+    if settings.lookahead_precision not in ("float32", "float64"):
+        raise InputError(f"lookahead_precision must be 'float32' or 'float64', got "
+                         f"{settings.lookahead_precision!r}", field="lookahead_precision")
     if quadrature:
         if settings.quadrature_rule not in ("degree7", "product"):
             raise InputError(f"quadrature_rule must be 'degree7' or 'product', got "
@@ -1215,6 +1225,15 @@ def _check_decision_inputs(proprio: Any, k: int | None, n_s: int, settings: Cont
                              f"{settings.quadrature_nodes}", field="quadrature_nodes")
         k = quadrature_size(settings, n_s)
     return p_now, k, quadrature
+
+
+def _lookahead_latent(model: SoilModel, settings: ControlSettings) -> Callable[..., Any]:
+    """What gives a soil model's latent moments in the look-ahead: ``latent_lookahead`` (float32
+    solves) for ``lookahead_precision="float32"`` where the model has it, else ``latent``."""
+    low = getattr(model, "latent_lookahead", None)
+    if settings.lookahead_precision == "float32" and callable(low):
+        return low  # type: ignore[no-any-return]
+    return model.latent
 
 
 def _lookahead(
@@ -1230,7 +1249,8 @@ def _lookahead(
                 torch.empty(0, dtype=torch.float64), torch.empty(0, dtype=torch.float64))
     Xi = torch.as_tensor(np.column_stack([np.repeat(s_now, n_v, axis=0), lengths]))
     with torch.no_grad():
-        lats = [mdl.latent(Xi) for mdl in soil_models]  # one evaluation per option
+        lats = [_lookahead_latent(mdl, settings)(Xi)
+                for mdl in soil_models]  # one evaluation per option
         mean = torch.stack([lat.a for lat in lats], dim=-1)  # (n_v, n_s)
         var = torch.stack([lat.variance for lat in lats], -1)
         if quadrature:

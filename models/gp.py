@@ -379,8 +379,23 @@ class _GPModel:
     def _build_cache(self) -> None:
         raise NotImplementedError
 
-    def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
+    def _latent_normalised(self, xn: torch.Tensor, float32: bool = False) -> LatentMoments:
         raise NotImplementedError
+
+    def _solve_lower(self, name: str, rhs: torch.Tensor, float32: bool) -> torch.Tensor:
+        """``L⁻¹ rhs`` for the lower Cholesky factor held in ``self.<name>``; ``float32``: by
+        its float32 copy (made once per factor object, so a refit's new factor gets its own),
+        the result back in float64."""
+        chol = getattr(self, name)
+        if not float32:
+            return torch.linalg.solve_triangular(chol, rhs, upper=False)
+        held = getattr(self, "_float32_factors", {})
+        copy = held.get(name)
+        if copy is None or copy[0] is not chol:
+            copy = (chol, chol.detach().to(torch.float32))
+            self._float32_factors = {**held, name: copy}
+        return torch.linalg.solve_triangular(copy[1], rhs.detach().to(torch.float32),
+                                             upper=False).to(torch.float64)
 
     def hyperparameters(self) -> dict[str, Any]:
         """Human-readable hyperparameters (normalised units), JSON-ready."""
@@ -462,10 +477,23 @@ class _GPModel:
         Returns :class:`LatentMoments` (a, c2, mu, s2), each torch (m,), raw output units,
         differentiable in X.
         """
+        return self._latent(X, float32=False)
+
+    def latent_lookahead(self, X: torch.Tensor) -> LatentMoments:
+        """:meth:`latent` with the variances' triangular solves in float32 (on float32 copies
+        of the factors, cached per fit): the drag look-ahead's soil predictions, where the
+        solves with the n × n factors are most of their time and half of it in float32. The
+        means are :meth:`latent`'s exactly; ``c2`` and ``s2`` differ by float32 round-off of
+        ``|L⁻¹k|²`` (of the order of 1e-7 of the prior variance, relatively more where the
+        posterior variance is small). Not differentiable in the solves' precision; a model
+        without float64 factors (the sparse one) gives :meth:`latent`."""
+        return self._latent(X, float32=True)
+
+    def _latent(self, X: torch.Tensor, float32: bool) -> LatentMoments:
         self._require_fitted()
         x = _check_tensor(X, "X", self.n_inputs, 2)
         xn = (x - self._x_mean_t) / self._x_std_t
-        lat = self._latent_normalised(xn)
+        lat = self._latent_normalised(xn, float32) if float32 else self._latent_normalised(xn)
         return LatentMoments(
             a=lat.a * self._y_std + self._y_mean,
             c2=lat.c2 * self._y_std**2,
@@ -852,10 +880,10 @@ class HomoscedasticGP(_GPModel):
                       self._signal_var, self._alpha, self._jet_inv)
         return [f], self._log_noise
 
-    def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
+    def _latent_normalised(self, xn: torch.Tensor, float32: bool = False) -> LatentMoments:
         k_star = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)
         a = k_star @ self._alpha
-        v = torch.linalg.solve_triangular(self._chol, k_star.T, upper=False).T
+        v = self._solve_lower("_chol", k_star.T, float32).T
         c2 = (self._signal_var - v.pow(2).sum(dim=1)).clamp_min(0.0)
         mu = self._log_noise.expand_as(a)
         return LatentMoments(a=a, c2=c2, mu=mu, s2=torch.zeros_like(a))
@@ -1112,16 +1140,15 @@ class VHGPR(_GPModel):
                       self._noise_signal_var, self._beta, self._jet_inv_g)
         return [f, g], self._mu0
 
-    def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
+    def _latent_normalised(self, xn: torch.Tensor, float32: bool = False) -> LatentMoments:
         k_f = dense_kernel(self.gp.covar_module, xn, self._xn)  # (m, N)
         k_g = dense_kernel(self.likelihood.noise_kernel, xn, self._xn)
         a = k_f @ self._alpha
         # left solves on k*ᵀ: at m = 10⁴ a right-sided solve on k* was twice as slow
-        v = torch.linalg.solve_triangular(self._chol_f, k_f.T, upper=False).T
+        v = self._solve_lower("_chol_f", k_f.T, float32).T
         c2 = (self._signal_var - v.pow(2).sum(dim=1)).clamp_min(0.0)
         mu = k_g @ self._beta + self._mu0
-        w = torch.linalg.solve_triangular(self._chol_b, (k_g * self._sqrt_lam).T,
-                                          upper=False).T
+        w = self._solve_lower("_chol_b", (k_g * self._sqrt_lam).T, float32).T
         s2 = (self._noise_signal_var - w.pow(2).sum(dim=1)).clamp_min(0.0)
         return LatentMoments(a=a, c2=c2, mu=mu, s2=s2)
 

@@ -606,11 +606,11 @@ class SparseVHGPR(_GPModel):
                                wa=torch.stack(was).contiguous(), prior=torch.stack(priors),
                                m=int(self._cache[0]["z"].shape[0]))
 
-    def _latent_normalised(self, xn: torch.Tensor) -> LatentMoments:
+    def _latent_normalised(self, xn: torch.Tensor, float32: bool = False) -> LatentMoments:
         """Both latent functions' moments at normalised xn (r, d): a small product per function
         and one ``exp`` for both kernels, one batched product with ``[W | α]``
         (:meth:`_build_fast`); differentiable in xn (in-place passes only when no gradient is
-        asked for)."""
+        asked for). ``float32`` is unused: there is no n × n solve to shorten."""
         fast = self._fast
         m = fast.m
         grad = torch.is_grad_enabled() and xn.requires_grad

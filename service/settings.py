@@ -201,6 +201,13 @@ class ServiceSettings(BaseSettings):
         "for other component counts), or 'product', the 5-per-component Gauss–Hermite product "
         "rule (25 nodes for two components).",
     )
+    decision_lookahead_precision: str = Field(
+        "float32",
+        description="The precision of the soil models' triangular solves in the drag "
+        "look-ahead of /v1/decide-transition (ControlSettings.lookahead_precision): 'float32' "
+        "(the fast path: half the time of those solves; the same decisions as 'float64' on the "
+        "recorded requests, option costs within 0.01 of a standard error) or 'float64'.",
+    )
     prepare_targets: Annotated[list[float], NoDecode] = Field(
         default_factory=list,
         description="Target fills (fractions, comma-separated) whose amortised-start tables "

@@ -1,6 +1,7 @@
 """Control (METHOD §3) on fitted models: optimiser, gradients, importance sampling, decision."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -447,6 +448,34 @@ def test_finer_quadrature_moves_the_cost_less_than_its_error_estimate(models, se
         assert abs(o5.cost - o9.cost) <= o5.stderr + 1e-12, (o5, o9)
 
 
+@pytest.mark.parametrize("sampler", ["quadrature", "importance"])
+def test_float32_lookahead_decides_as_float64_to_a_small_fraction_of_the_error(models, sampler):
+    """The look-ahead's soil variances by float32 solves (the default) against float64: the
+    same decisions, the scoop now unchanged, drag costs within 1 % of the method's own error
+    (the importance sampler's standard error at k = 64; on the recorded requests of
+    bench_decision the largest change was 0.85 % of it)."""
+    fill, soil = models
+    calls = []
+    for mdl in soil:  # the float32 path is the one taken
+        real = mdl.latent_lookahead
+        mdl.latent_lookahead = lambda X, real=real: calls.append(1) or real(X)
+    try:
+        for s0, y_d in ((0.3, 0.65), (0.05, 0.4), (1.0, 0.95)):
+            args = (fill, soil, np.array([s0, 0.0]), y_d, 4 * DRAG_STEP, DRAG_STEP, BOUNDS)
+            low = decide_transition(*args, settings=ControlSettings(sampler=sampler))
+            double = ControlSettings(lookahead_precision="float64")
+            full = decide_transition(*args, settings=replace(double, sampler=sampler))
+            mc = decide_transition(*args, settings=replace(double, sampler="importance"))
+            assert low.decision == full.decision and low.scoop_cost == full.scoop_cost
+            for a, b, m in zip(low.drag_options, full.drag_options, mc.drag_options,
+                               strict=True):
+                assert abs(a.cost - b.cost) <= 0.01 * m.stderr, (a, b, m.stderr)
+    finally:
+        for mdl in soil:
+            del mdl.latent_lookahead
+    assert len(calls) == 3 * len(soil)
+
+
 def test_quadrature_decides_as_the_method_on_the_clear_cases(models, ideal_state_fill):
     fill, soil = models
     # the ideal state's decision needs the fill model that resolves it (see ideal_state_fill)
@@ -473,6 +502,7 @@ def test_quadrature_look_ahead_advances_the_arm_state_too(models):
                                       ControlSettings(sampler="quadrature", quadrature_nodes=6),
                                       ControlSettings(sampler="quadrature",
                                                       quadrature_rule="sparse"),  # type: ignore[arg-type]
+                                      ControlSettings(lookahead_precision="half"),  # type: ignore[arg-type]
                                       ControlSettings(sampler="nope")])  # type: ignore[arg-type]
 def test_bad_sampler_settings_are_refused(models, settings):
     fill, soil = models

@@ -217,3 +217,35 @@ def test_fit_report_names_hyperparameters_on_their_bounds() -> None:
     names = {b["name"]: b["bound"] for b in m.fit_report["at_bounds"]}
     assert names.get("f.lengthscale[1]") == "high"
     assert m.fit_report["stages"]["mll"]["status"] in ("converged", "plateau")
+
+
+def test_lookahead_latent_has_the_same_means_and_float32_close_variances(fitted) -> None:
+    """``latent_lookahead`` (the drag look-ahead's float32 solves): the means are ``latent``'s
+    exactly, the variances within float32 round-off of the prior variance, at training inputs
+    (small posterior variance) and away from them."""
+    x, _ = _synthetic(300, 0)
+    grid = torch.linspace(-2.5, 2.5, 40, dtype=torch.float64)[:, None]
+    queries = [torch.as_tensor(x[:13]), grid]
+    for model in fitted:
+        prior_c2 = float(model.hyperparameters()["f"]["outputscale"]) * model._y_std**2
+        for X in queries:
+            with torch.no_grad():
+                full, low = model.latent(X), model.latent_lookahead(X)
+            assert torch.equal(full.a, low.a) and torch.equal(full.mu, low.mu)
+            assert (low.c2 - full.c2).abs().max() <= 1e-5 * prior_c2
+            assert (low.c2 - full.c2).abs().max() > 0  # it does take another path
+            assert (low.s2 - full.s2).abs().max() <= 1e-5 * max(1.0, float(full.s2.max()))
+            assert bool((low.c2 >= 0).all()) and bool((low.s2 >= 0).all())
+
+
+def test_lookahead_latent_follows_a_refit() -> None:
+    """The float32 copy of a factor belongs to its fit: a refit's look-ahead uses the new one."""
+    x, y = _synthetic(120, 3)
+    model = VHGPR(seed=0).fit(x, y)
+    X = torch.as_tensor(x[:5])
+    with torch.no_grad():
+        model.latent_lookahead(X)
+    model.fit(x, y + 0.5 * np.sin(3 * x[:, 0]))
+    with torch.no_grad():
+        full, low = model.latent(X), model.latent_lookahead(X)
+    assert (low.c2 - full.c2).abs().max() <= 1e-5 * float(full.c2.max() + 1.0)

@@ -124,6 +124,13 @@ def test_decision_settings_reach_the_controller_settings(tmp_path: Path):
     with pytest.raises(InputError) as err:
         load_settings(model_dir=tmp_path, decision_quadrature_rule="sparse")
     assert err.value.field == "decision_quadrature_rule" and "degree7" in str(err.value)
+    assert control.lookahead_precision == "float32"
+    double = control_settings(load_settings(model_dir=tmp_path,
+                                            decision_lookahead_precision="float64"))
+    assert double.lookahead_precision == "float64"
+    with pytest.raises(InputError) as err:
+        load_settings(model_dir=tmp_path, decision_lookahead_precision="float16")
+    assert err.value.field == "decision_lookahead_precision" and "float32" in str(err.value)
     assert control.samples == ControlSettings().samples  # the rest at their defaults
 
 
