@@ -106,31 +106,18 @@ def test_decision_settings_reach_the_controller_settings(tmp_path: Path):
     assert (control.sampler, control.hessian) == ("quadrature", "fd")
     fast = control_settings(load_settings(model_dir=tmp_path, decision_warm_start="predicted"))
     assert fast.warm_start == "predicted"
-    method = control_settings(load_settings(model_dir=tmp_path, decision_starts="training"))
-    assert method.starts == "training"
-    with pytest.raises(InputError) as err:
-        load_settings(model_dir=tmp_path, decision_starts="nearest")
-    assert err.value.field == "decision_starts" and "amortised" in str(err.value)
-    assert control.engine == "compiled"
-    loop = control_settings(load_settings(model_dir=tmp_path, decision_engine="numpy"))
-    assert loop.engine == "numpy"
-    with pytest.raises(InputError) as err:
-        load_settings(model_dir=tmp_path, decision_engine="jit")
-    assert err.value.field == "decision_engine" and "compiled" in str(err.value)
-    assert control.quadrature_rule == "degree7"
-    product = control_settings(load_settings(model_dir=tmp_path,
-                                             decision_quadrature_rule="product"))
-    assert product.quadrature_rule == "product"
-    with pytest.raises(InputError) as err:
-        load_settings(model_dir=tmp_path, decision_quadrature_rule="sparse")
-    assert err.value.field == "decision_quadrature_rule" and "degree7" in str(err.value)
-    assert control.lookahead_precision == "float32"
-    double = control_settings(load_settings(model_dir=tmp_path,
-                                            decision_lookahead_precision="float64"))
-    assert double.lookahead_precision == "float64"
-    with pytest.raises(InputError) as err:
-        load_settings(model_dir=tmp_path, decision_lookahead_precision="float16")
-    assert err.value.field == "decision_lookahead_precision" and "float32" in str(err.value)
+    # (field, its default, another value, a refused value): each reaches ControlSettings
+    for field, default, other, bad in (("starts", "amortised", "training", "nearest"),
+                                       ("engine", "compiled", "numpy", "jit"),
+                                       ("quadrature_rule", "degree7", "product", "sparse"),
+                                       ("lookahead_precision", "float32", "float64", "float16")):
+        assert getattr(control, field) == default
+        chosen = control_settings(load_settings(model_dir=tmp_path,
+                                                **{f"decision_{field}": other}))
+        assert getattr(chosen, field) == other
+        with pytest.raises(InputError) as err:
+            load_settings(model_dir=tmp_path, **{f"decision_{field}": bad})
+        assert err.value.field == f"decision_{field}" and default in str(err.value)
     assert control.samples == ControlSettings().samples  # the rest at their defaults
 
 
