@@ -1090,10 +1090,8 @@ def _standard_rule(settings: ControlSettings, n_s: int
 
 def quadrature_size(settings: ControlSettings, n_s: int) -> int:
     """The look-ahead samples per drag option of the quadrature sampler (``n_samples`` of each
-    option) for ``n_s`` soil components."""
-    if settings.quadrature_rule == "degree7" and n_s == 2:
-        return 12
-    return int(settings.quadrature_nodes) ** n_s
+    option) for ``n_s`` soil components: the size of :func:`_standard_rule`."""
+    return int(_standard_rule(settings, n_s)[0].shape[0])
 
 
 def _quadrature_nodes(

@@ -493,7 +493,7 @@ class _GPModel:
         self._require_fitted()
         x = _check_tensor(X, "X", self.n_inputs, 2)
         xn = (x - self._x_mean_t) / self._x_std_t
-        lat = self._latent_normalised(xn, float32) if float32 else self._latent_normalised(xn)
+        lat = self._latent_normalised(xn, float32)
         return LatentMoments(
             a=lat.a * self._y_std + self._y_mean,
             c2=lat.c2 * self._y_std**2,
