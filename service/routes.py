@@ -8,6 +8,7 @@ batch and sample limits) raise :class:`InputError` naming the field; the handler
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -287,10 +288,16 @@ def max_remaining_stroke(model: LoadedModel, settings: ServiceSettings) -> float
     """The least stroke (m) for which a decision would weigh more than ``max_drag_options``
     drag options of the model's drag step (``control.drag_options``, which counts with its own
     rounding slack): ``remaining_stroke`` must be below it, the OpenAPI document's
-    ``exclusiveMaximum``. Found exactly, by bisection over the doubles (the count only grows
-    with the stroke)."""
-    step = float(model.bundle.drag_step)
-    limit = settings.max_drag_options
+    ``exclusiveMaximum``."""
+    return _stroke_limit(float(model.bundle.drag_step), int(settings.max_drag_options))
+
+
+@functools.lru_cache(maxsize=64)
+def _stroke_limit(step: float, limit: int) -> float:
+    """:func:`max_remaining_stroke` of a drag step and an option limit, found exactly by
+    bisection over the doubles (the count only grows with the stroke); cached, as every
+    decision asks it (the 64 bisection steps cost ~0.3 ms, a tenth of a decision's HTTP
+    overhead)."""
 
     def bits(x: float) -> int:
         return int(np.float64(x).view(np.int64))
