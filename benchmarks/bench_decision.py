@@ -64,7 +64,8 @@ CACHE = Path.home() / ".cache" / "bucketfill" / "bench"
 
 PATHS: dict[str, ControlSettings] = {
     "reference (importance, fd)": ControlSettings(sampler="importance", hessian="fd",
-                                                  warm_start="option", starts="training"),
+                                                  warm_start="option", starts="training",
+                                                  sample_gtol=None),
     "importance, analytic": ControlSettings(sampler="importance", hessian="analytic",
                                             warm_start="option", starts="training"),
     "importance, analytic, predicted": ControlSettings(sampler="importance", hessian="analytic",
@@ -73,6 +74,7 @@ PATHS: dict[str, ControlSettings] = {
     "quadrature, analytic, predicted": ControlSettings(starts="training"),
     "defaults, numpy loop": ControlSettings(engine="numpy"),
     "defaults, 5 x 5 product rule": ControlSettings(quadrature_rule="product"),
+    "defaults, samples at the scoop's gtol": ControlSettings(sample_gtol=None),
     "defaults (quadrature, amortised starts)": ControlSettings(),
 }
 DEFAULT = "defaults (quadrature, amortised starts)"

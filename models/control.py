@@ -142,6 +142,12 @@ class ControlSettings:
     """k, importance samples per drag option."""
     sample_max_iter: int = 4
     """Newton iterations for the samples, warm-started from their option's optimum."""
+    sample_gtol: float | None = 1e-5
+    """``gtol`` of the look-ahead samples (None: ``gtol``). A sample's cost is one term of
+    its option's expected cost, whose own error (the quadrature's estimate, or the importance
+    standard error) is far above the scoop's tolerance: on 235 recorded full-stroke requests
+    1e-5 moved option costs by <= 0.2 of that error and took ~10 % off the heaviest states'
+    decisions (the scoop-now optimum, the one executed, keeps ``gtol``)."""
     max_samples: int = 2048
     sample_chunk: int = 1024
     """Look-ahead samples optimised per batched call (bounds the memory of one decision)."""
@@ -1283,7 +1289,9 @@ def _sample_costs(
     warm = np.repeat(np.stack([h.action for h in heads]), k, axis=0)
     if predicted:
         warm = _predicted_starts(fill_model, x_opt, heads, samples, k, y_d, bounds, n_s, jet)
-    sample_settings = replace(settings, max_iter=settings.sample_max_iter)
+    sample_settings = replace(settings, max_iter=settings.sample_max_iter,
+                              gtol=settings.gtol if settings.sample_gtol is None
+                              else settings.sample_gtol)
     # in chunks: the problems are independent, and a chunk bounds the memory of one
     # batched evaluation (the largest request the limits allow has 64 × 256 samples)
     chunk = settings.sample_chunk
