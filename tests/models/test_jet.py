@@ -135,8 +135,10 @@ def test_predicted_warm_starts_give_the_same_decision_and_costs(model, soil_mode
 
     for s0, y_d in ((0.3, 0.65), (0.8, 0.95), (1.2, 0.4)):
         s = np.array([s0, 0.5])
+        # the samples at the scoop's tolerance, where both starts reach the same optima (the
+        # samples' own looser stop is test_sample_tolerance's)
         runs = {w: decide_transition(model, soil_models, s, y_d, 0.2, 0.025, BOUNDS,
-                                     settings=ControlSettings(warm_start=w))
+                                     settings=ControlSettings(warm_start=w, sample_gtol=None))
                 for w in ("option", "predicted")}
         a, b = runs["option"], runs["predicted"]
         assert a.decision == b.decision
@@ -260,7 +262,7 @@ def test_reusing_the_noise_curvature_keeps_the_optima(model):
             np.testing.assert_allclose(b.action, a.action, atol=2e-5 * BOUNDS[:, 1].max())
 
 
-REFERENCE = ControlSettings(hessian="fd", warm_start="option")
+REFERENCE = ControlSettings(hessian="fd", warm_start="option", sample_gtol=None)
 
 
 @pytest.mark.parametrize("sampler", ["importance", "quadrature"])
@@ -277,8 +279,10 @@ def test_fast_path_decides_and_costs_as_the_reference_path(model, soil_models, s
         s = np.array([s0, 0.5])
         ref = decide_transition(model, soil_models, s, y_d, 0.2, 0.025, BOUNDS,
                                 settings=replace_sampler(REFERENCE, sampler))
+        # both with the samples at the scoop's tolerance (test_sample_tolerance checks the
+        # samples' own looser stop against it)
         fast = decide_transition(model, soil_models, s, y_d, 0.2, 0.025, BOUNDS,
-                                 settings=ControlSettings(sampler=sampler))
+                                 settings=ControlSettings(sampler=sampler, sample_gtol=None))
         assert fast.decision == ref.decision
         assert fast.scoop_cost == pytest.approx(ref.scoop_cost, rel=1e-8)
         for a, b in zip(fast.drag_options, ref.drag_options, strict=True):
