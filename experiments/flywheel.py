@@ -19,6 +19,7 @@ the exported trials, the merged data set and the bundle set.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -35,6 +36,7 @@ from bucketfill.core.trials import TrialDataset, TrialRecord, TrialWriter
 from bucketfill.experiments.closed_loop import prediction_scores
 from bucketfill.experiments.report import Report, fmt, new_figure
 from bucketfill.experiments.settings import TARGETS, target_key
+from bucketfill.experiments.stats import paired_difference
 from bucketfill.models.bundleset import ControllerBundle
 
 Echo = Callable[[str], None]
@@ -140,6 +142,27 @@ def target_scores(episodes: list[dict[str, Any]], targets: Sequence[float]
             "rmse": float(np.sqrt(np.mean((y - 100 * t) ** 2))) if y.size else None,
             **prediction_scores(eps),
         }
+    return out
+
+
+def paired_scores(a: list[dict[str, Any]], b: list[dict[str, Any]], targets: Sequence[float]
+                  ) -> dict[str, dict[str, Any] | None]:
+    """Per target key: RMSE(a) − RMSE(b) in points on the evaluation episodes both models
+    finished (paired by episode: the same world, depth and seed), with its bootstrap interval
+    (:func:`~bucketfill.experiments.stats.paired_difference`) and a verdict — "better" (the
+    interval below 0), "worse" (above 0) or "same" (it holds 0); None without common episodes."""
+    out: dict[str, dict[str, Any] | None] = {}
+    for t in targets:
+        fa = {e["episode"]: e["fill"] for e in a if e["target"] == t and e["fill"] is not None}
+        fb = {e["episode"]: e["fill"] for e in b if e["target"] == t and e["fill"] is not None}
+        common = sorted(set(fa) & set(fb))
+        if not common:
+            out[target_key(t)] = None
+            continue
+        d = paired_difference([fa[i] for i in common], [fb[i] for i in common], t)
+        lo, hi = d["ci"]
+        d["verdict"] = "better" if hi < 0 else "worse" if lo > 0 else "same"
+        out[target_key(t)] = d
     return out
 
 
@@ -261,9 +284,21 @@ def run_flywheel(out: str | Path, settings: FlywheelSettings, *, progress: bool 
         sc = evaluation[key]["scores"]
         echo(f"[flywheel] eval {key}: " + ", ".join(
             f"{k} %: RMSE {fmt(v['rmse'])} bias {fmt(v['pred_bias'])}" for k, v in sc.items()))
+    keys = [f"round{r}" for r, _, _ in models]
+    paired = {
+        # each round against the reference (the goal: the last matches or beats it) and
+        # against the round before it (the flywheel improves)
+        "vs_reference": {k: paired_scores(evaluation[k]["episodes"],
+                                          evaluation["reference"]["episodes"], s.targets)
+                         for k in keys},
+        "vs_previous": {k: paired_scores(evaluation[k]["episodes"],
+                                         evaluation[prev]["episodes"], s.targets)
+                        for prev, k in itertools.pairwise(keys)},
+    }
     result = {"settings": asdict(s), "rounds": rounds,
               "evaluation": {k: {kk: vv for kk, vv in v.items() if kk != "episodes"}
                              for k, v in evaluation.items()},
+              "paired_rmse": paired,
               "seconds": time.perf_counter() - t_all}
     report = Report(out, "The data flywheel on the simulator")
     report.json("flywheel.json", result)
@@ -294,6 +329,22 @@ the central 90 % predictive interval.""")
     report.section("Evaluation")
     report.table(["model", "trials", "target", "mean", "RMSE", "pred bias", "pred err sd",
                   "cov 90"], rows)
+
+    def cell(d: dict[str, Any] | None) -> str:
+        if d is None:
+            return "-"
+        return f"{d['rmse_diff']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}] {d['verdict']}"
+
+    paired = result["paired_rmse"]
+    report.section("Paired RMSE differences", """
+RMSE of a model minus RMSE of another on the evaluation episodes both finished (the same
+worlds; points, 95 % bootstrap interval): "better" where the interval lies below 0, "worse"
+above, "same" where it holds 0.""")
+    report.table(["model", "against", *[f"{target_key(t)} %" for t in s.targets]],
+                 [[k, against, *[cell(paired[group][k][target_key(t)]) for t in s.targets]]
+                  for group, against_of in (("vs_previous", None), ("vs_reference", "reference"))
+                  for k in paired[group]
+                  for against in [against_of or keys[keys.index(k) - 1]]])
     fig, axes = new_figure(ncols=2, size=(4.6, 3.4))
     x = np.arange(len(keys))
     for t in s.targets:

@@ -82,4 +82,37 @@ def test_a_tiny_flywheel_grows_its_data_by_the_exported_episodes(tmp_path):
     assert len(TrialDataset(out / "round2" / "data")) == ev["round2"]["n_trials"]
     for k in ev:
         assert set(ev[k]["scores"]) == {"40", "65"}
+    paired = res["paired_rmse"]
+    assert set(paired["vs_reference"]) == {"round0", "round1", "round2"}
+    assert set(paired["vs_previous"]) == {"round1", "round2"}
+    for k, by_target in paired["vs_reference"].items():
+        for key, d in by_target.items():
+            rmse, ref = ev[k]["scores"][key]["rmse"], ev["reference"]["scores"][key]["rmse"]
+            if d is not None and d["n"] == ev[k]["scores"][key]["n"] == ev["reference"][
+                    "scores"][key]["n"]:
+                assert d["rmse_diff"] == pytest.approx(rmse - ref)
+    assert "Paired RMSE differences" in (out / "report.md").read_text()
     assert (out / "flywheel.png").stat().st_size > 0 and (out / "report.md").is_file()
+
+
+def test_paired_scores_pair_finished_episodes_and_give_a_verdict():
+    from bucketfill.experiments.flywheel import paired_scores
+
+    rng = np.random.default_rng(3)
+    errs = rng.normal(0.0, 0.02, 30)
+    # a: 1 point off each episode at 40 %; b: 4 points off (a resolvably better); at 65 % the
+    # same fills (the same RMSE); episode 0 of b unfinished (left out of the pairs)
+    a = [{"episode": i, "target": 0.4, "fill": 0.40 + 0.01 * np.sign(errs[i])}
+         for i in range(30)]
+    b = [{"episode": i, "target": 0.4, "fill": None if i == 0 else 0.40 + 0.04 * np.sign(errs[i])}
+         for i in range(30)]
+    a += [{"episode": 30 + i, "target": 0.65, "fill": 0.65 + errs[i]} for i in range(30)]
+    b += [{"episode": 30 + i, "target": 0.65, "fill": 0.65 + errs[i]} for i in range(30)]
+    sc = paired_scores(a, b, (0.4, 0.65, 0.95))
+    assert sc["40"]["n"] == 29
+    assert sc["40"]["rmse_diff"] == pytest.approx(1.0 - 4.0)
+    assert sc["40"]["verdict"] == "better" and sc["40"]["ci"][1] < 0
+    assert sc["65"]["rmse_diff"] == pytest.approx(0.0) and sc["65"]["verdict"] == "same"
+    assert sc["95"] is None
+    # the other way round the same difference is "worse"
+    assert paired_scores(b, a, (0.4,))["40"]["verdict"] == "worse"
