@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from toy_fill import BOUNDS, toy_fill_model
+from toy_fill import BOUNDS, toy_fill_model, toy_soil_models
 
 from bucketfill.models import VHGPR, control
 from bucketfill.models.control import ControlSettings, decide_transition
@@ -19,11 +19,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def soil_models():
-    rng = np.random.default_rng(11)
-    X = np.column_stack([rng.uniform(0, 1.5, 120), rng.uniform(0, 1.5, 120),
-                         rng.uniform(0, 0.3, 120)])
-    return [VHGPR(seed=0).fit(X, X[:, c] + 0.8 * X[:, 2] + 0.03 * rng.normal(size=120))
-            for c in (0, 1)]
+    return toy_soil_models()
 
 
 # the last two have samples whose optimum is inside the box (the others' sit on its faces)

@@ -1,5 +1,6 @@
-"""The small fill model that the jet and compiled-loop tests share: 90 points of a toy world
-whose fill grows with the soil state and the action, with noise that grows with the state."""
+"""The small fill model that the jet, compiled-loop and sample-tolerance tests share: 90 points
+of a toy world whose fill grows with the soil state and the action, with noise that grows with
+the state; and two soil models of its drag."""
 
 import numpy as np
 
@@ -16,3 +17,15 @@ def toy_fill_model(cls):
     y = S[:, 0] * (0.5 + 2.5 * U[:, 1]) + 1.5 * U[:, 0]
     y = y + (0.02 + 0.05 * S[:, 0]) * rng.normal(size=n)
     return cls(seed=0).fit(np.hstack([S, U]), y)
+
+
+def toy_soil_models():
+    """The two soil-state models of the toy world's drag: each component grows with the
+    dragged length (120 points, seed 11), VHGPR fits."""
+    from bucketfill.models import VHGPR
+
+    rng = np.random.default_rng(11)
+    X = np.column_stack([rng.uniform(0, 1.5, 120), rng.uniform(0, 1.5, 120),
+                         rng.uniform(0, 0.3, 120)])
+    return [VHGPR(seed=0).fit(X, X[:, c] + 0.8 * X[:, 2] + 0.03 * rng.normal(size=120))
+            for c in (0, 1)]
