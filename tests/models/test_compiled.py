@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from toy_fill import BOUNDS, toy_fill_model
+from toy_fill import BOUNDS, toy_fill_model, toy_soil_models
 
 from bucketfill.core.errors import WorkCancelled
 from bucketfill.models import VHGPR, HomoscedasticGP, compiled, control
@@ -25,11 +25,7 @@ def model(request):
 
 @pytest.fixture(scope="module")
 def soil_models():
-    rng = np.random.default_rng(11)
-    X = np.column_stack([rng.uniform(0, 1.5, 120), rng.uniform(0, 1.5, 120),
-                         rng.uniform(0, 0.3, 120)])
-    return [VHGPR(seed=0).fit(X, X[:, c] + 0.8 * X[:, 2] + 0.03 * rng.normal(size=120))
-            for c in (0, 1)]
+    return toy_soil_models()
 
 
 def _loops(model, S, y_d, settings, U0):
@@ -112,6 +108,11 @@ def test_decisions_and_costs_equal_the_numpy_loops(model, soil_models, sampler):
 
 
 def test_the_engine_setting_chooses_the_loop(model, monkeypatch):
+    S = np.array([[0.4, 0.7]])
+    # the amortised start tables of both settings solved first (a table is solved on the first
+    # problem at its target, by the same loop: counted otherwise when this test runs alone)
+    for settings in (NUMPY, COMPILED):
+        optimise_scoop(model, S, 0.65, BOUNDS, settings=settings)
     calls = []
     real = compiled.minimise
 
@@ -120,7 +121,6 @@ def test_the_engine_setting_chooses_the_loop(model, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(compiled, "minimise", counting)
-    S = np.array([[0.4, 0.7]])
     a = optimise_scoop(model, S, 0.65, BOUNDS, settings=NUMPY)
     assert calls == []
     b = optimise_scoop(model, S, 0.65, BOUNDS, settings=COMPILED)
