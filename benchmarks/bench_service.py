@@ -504,7 +504,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model-dir", type=Path, default=None)
     parser.add_argument("--fresh", action="store_true", help="rebuild the cached bundle set")
-    parser.add_argument("--requests", type=int, default=120,
+    # 800: the p99 is then the 8th-largest answer (of 120, the default until 2026-12-22, it
+    # was the second-largest: one slow answer moved it by milliseconds)
+    parser.add_argument("--requests", type=int, default=800,
                         help="decisions (200 answers) per row at most")
     parser.add_argument("--max-seconds", type=float, default=30.0,
                         help="seconds per row at most (the row then has fewer requests)")
