@@ -100,13 +100,26 @@ def prediction_scores(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     of n episodes (at n = 30 a perfectly calibrated 90 % interval covers 26 to 28 of them, a
     share within 0.85–0.95, only 64 % of the time): ``pred_bias_ci`` (Student t),
     ``pred_err_sd_ci`` (chi-square) and ``coverage_90_ci`` (Wilson score interval of the
-    binomial share)."""
-    pairs = [(e["predicted_fill"], e["fill"], e.get("interval_90")) for e in episodes
-             if e.get("fill") is not None and e.get("predicted_fill") is not None]
+    binomial share). ``foreseen_miss``: how many of them the model saw coming — the target
+    outside the 90 % interval of the very scoop it ran (a target out of reach from that state,
+    e.g. 0.95 after a full stroke at a few millimetres; None without intervals), and
+    ``rmse_unforeseen`` the RMSE to the target (points) of the others: the figure of the
+    episodes the model expected to hit (the goals stay on every episode)."""
+    scored = [e for e in episodes
+              if e.get("fill") is not None and e.get("predicted_fill") is not None]
+    pairs = [(e["predicted_fill"], e["fill"], e.get("interval_90")) for e in scored]
     err = np.array([100.0 * (p - y) for p, y, _ in pairs])
     inside = [lo <= y <= hi for _, y, iv in pairs if iv is not None for lo, hi in [iv]]
     covered = bool(inside) and len(inside) == len(pairs)
+    judged = covered and all(e.get("target") is not None for e in scored)
+    foreseen = [not e["interval_90"][0] <= e["target"] <= e["interval_90"][1]
+                for e in scored] if judged else []
+    rest = np.array([100.0 * (e["fill"] - e["target"])
+                     for e, f in zip(scored, foreseen, strict=True) if not f]
+                    ) if judged else np.array([])
     return {
+        "foreseen_miss": int(sum(foreseen)) if judged else None,
+        "rmse_unforeseen": float(np.sqrt(np.mean(rest**2))) if rest.size else None,
         "pred_bias": float(err.mean()) if err.size else None,
         "pred_err_sd": float(err.std(ddof=1)) if err.size > 1 else None,
         "coverage_90": float(np.mean(inside)) if covered else None,
@@ -208,7 +221,7 @@ def results_table(stats: dict[str, dict[str, dict[str, Any]]],
     (percent / share) with 95 % bootstrap intervals, mean drags and seconds per decision."""
     header = ["target", "controller", "n", "mean [95% CI]", "std", "RMSE [95% CI]",
               "within ±10 [95% CI]", "pred bias", "pred err sd", "cov 90", "cov 90 95% CI",
-              "drags", "s/decision"]
+              "foreseen miss", "RMSE others", "drags", "s/decision"]
     rows = []
     keys = sorted({k for c in stats.values() for k in c}, key=float)
     for k in keys:
@@ -229,6 +242,9 @@ def results_table(stats: dict[str, dict[str, dict[str, Any]]],
                     (st.get("prediction", {}).get("pred_err_sd"), 1),
                     (st.get("prediction", {}).get("coverage_90"), 2))),
                 _interval(st.get("prediction", {}).get("coverage_90_ci")),
+                *(fmt(v, nd) if v is not None else "-" for v, nd in (
+                    (st.get("prediction", {}).get("foreseen_miss"), 0),
+                    (st.get("prediction", {}).get("rmse_unforeseen"), 1))),
                 fmt(np.mean([e["drags"] for e in eps]) if eps else math.nan),
                 fmt(np.mean(lat) if lat else math.nan, 2),
             ])
@@ -467,7 +483,8 @@ def _score(s: ClosedLoopSettings, episodes: list[dict[str, Any]], kinds: tuple[s
             scores = prediction_scores(eps)
             summary[ctrl_name][target_key(t)].update(
                 {k: scores[k] for k in ("pred_bias", "pred_err_sd", "coverage_90",
-                                        "pred_bias_ci", "pred_err_sd_ci", "coverage_90_ci")})
+                                        "pred_bias_ci", "pred_err_sd_ci", "coverage_90_ci",
+                                        "foreseen_miss", "rmse_unforeseen")})
             stats[ctrl_name][target_key(t)]["prediction"] = scores
     summary["bins"] = depth_bins_by_controller(episodes, s)
     return stats, summary, _paired(s, episodes), _model_floor(s, episodes, kinds)

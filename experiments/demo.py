@@ -186,6 +186,11 @@ class DemoResult:
             err = np.array([m - f for (m, _), f in zip(preds, ys, strict=False)])
             cov = [abs(f - m) <= 1.6449 * math.sqrt(v) for (m, v), f in
                    zip(preds, ys, strict=False) if v is not None]
+            # the trials the model saw coming: the target outside the 90 % interval of the
+            # scoop it ran (out of reach from that state)
+            seen = [abs(target - m) > 1.6449 * math.sqrt(v) for m, v in preds if v is not None]
+            judged = bool(seen) and len(seen) == len(preds) == y.size
+            others = y[~np.asarray(seen, dtype=bool)] if judged else y[:0]
             out.append({
                 "target": target, "controller": ctrl, "n": int(y.size),
                 "mean": float(y.mean()) if y.size else math.nan,
@@ -193,6 +198,9 @@ class DemoResult:
                 "rmse": float(np.sqrt(np.mean((y - target) ** 2))) if y.size else math.nan,
                 "bias": float(err.mean()) if err.size else math.nan,
                 "coverage_90": float(np.mean(cov)) if cov and len(cov) == len(preds) else None,
+                "foreseen_miss": int(sum(seen)) if judged else None,
+                "rmse_unforeseen": float(np.sqrt(np.mean((others - target) ** 2)))
+                if others.size else None,
                 "fallback": sum(s == "degraded" for s in st),
                 "aborted": sum(s == "aborted" for s in st),
             })
@@ -201,13 +209,16 @@ class DemoResult:
     def table(self) -> str:
         """The achieved fill factors (fractions of struck capacity) as a text table."""
         head = (f"{'target':>6}  {'controller':<10} {'n':>3} {'mean fill':>9} {'std':>7} "
-                f"{'RMSE':>7} {'pred bias':>9} {'cov 90':>6} {'fallback':>8} {'aborted':>7}")
+                f"{'RMSE':>7} {'pred bias':>9} {'cov 90':>6} {'foreseen':>8} {'RMSE oth':>8} "
+                f"{'fallback':>8} {'aborted':>7}")
         lines = [head, "-" * len(head)]
         for r in self.rows():
             cov = "-" if r["coverage_90"] is None else f"{r['coverage_90']:.2f}"
+            seen = "-" if r["foreseen_miss"] is None else str(r["foreseen_miss"])
+            oth = "-" if r["rmse_unforeseen"] is None else f"{r['rmse_unforeseen']:.3f}"
             lines.append(f"{r['target']:6.2f}  {r['controller']:<10} {r['n']:3d} "
                          f"{r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} {r['bias']:+9.3f} "
-                         f"{cov:>6} {r['fallback']:8d} {r['aborted']:7d}")
+                         f"{cov:>6} {seen:>8} {oth:>8} {r['fallback']:8d} {r['aborted']:7d}")
         return "\n".join(lines)
 
 

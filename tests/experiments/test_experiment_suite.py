@@ -46,7 +46,7 @@ def test_closed_loop_json_has_the_documented_schema(suite_out) -> None:
         for st in per.values():
             assert set(st) == {"n", "mean", "std", "rmse", "within_10", "pred_bias",
                                "pred_err_sd", "coverage_90", "pred_bias_ci", "pred_err_sd_ci",
-                               "coverage_90_ci"}
+                               "coverage_90_ci", "foreseen_miss", "rmse_unforeseen"}
             lo, hi = st["pred_bias_ci"]
             assert lo <= st["pred_bias"] <= hi
             lo, hi = st["pred_err_sd_ci"]
@@ -57,10 +57,14 @@ def test_closed_loop_json_has_the_documented_schema(suite_out) -> None:
             if ctrl == "heuristic":
                 assert st["coverage_90"] is None  # deterministic: no interval
                 assert st["coverage_90_ci"] is None
+                assert st["foreseen_miss"] is None and st["rmse_unforeseen"] is None
             else:
                 assert 0.0 <= st["coverage_90"] <= 1.0
                 lo, hi = st["coverage_90_ci"]
                 assert 0.0 <= lo <= st["coverage_90"] <= hi <= 1.0
+                assert 0 <= st["foreseen_miss"] <= st["n"]
+                if st["foreseen_miss"] == 0:
+                    assert st["rmse_unforeseen"] == pytest.approx(st["rmse"])
         assert len(bins[ctrl]) == 5
         assert sum(b["n"] for b in bins[ctrl]) == EPISODES * len(TARGETS)
 

@@ -80,3 +80,27 @@ def test_interval_helpers_refuse_what_they_cannot_score():
     for fn in (mean_interval, sd_interval):
         with pytest.raises(InputError):
             fn([1.0])
+
+
+def test_foreseen_misses_are_the_episodes_whose_interval_excludes_the_target():
+    def ep(fill, interval, target=0.95):
+        return {**_ep(sum(interval) / 2, fill, interval=interval), "target": target}
+
+    eps = [ep(0.94, [0.90, 0.99]),             # target inside: expected to hit
+           ep(0.78, [0.77, 0.87]),             # out of reach from below, foreseen
+           ep(0.99, [0.96, 1.02]),             # overfill foreseen (target below the interval)
+           ep(0.97, [0.92, 0.98]),
+           ep(None, [0.70, 0.80])]             # aborted: not scored
+    s = prediction_scores(eps)
+    assert s["foreseen_miss"] == 2
+    # the others: errors −1 and +2 points
+    assert s["rmse_unforeseen"] == pytest.approx(((1.0 + 4.0) / 2) ** 0.5)
+    # no interval logged (a deterministic model): nothing to judge
+    assert prediction_scores([{**_ep(0.9, 0.8), "target": 0.95}])["foreseen_miss"] is None
+
+
+def test_no_foreseen_miss_leaves_the_rmse_of_every_episode():
+    eps = [{**_ep(0.40, y, interval=[0.36, 0.44]), "target": 0.40} for y in (0.38, 0.43)]
+    s = prediction_scores(eps)
+    assert s["foreseen_miss"] == 0
+    assert s["rmse_unforeseen"] == pytest.approx(((4.0 + 9.0) / 2) ** 0.5)
