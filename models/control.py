@@ -145,9 +145,11 @@ class ControlSettings:
     sample_gtol: float | None = 1e-5
     """``gtol`` of the look-ahead samples (None: ``gtol``). A sample's cost is one term of
     its option's expected cost, whose own error (the quadrature's estimate, or the importance
-    standard error) is far above the scoop's tolerance: on 235 recorded full-stroke requests
-    1e-5 moved option costs by <= 0.2 of that error and took ~10 % off the heaviest states'
-    decisions (the scoop-now optimum, the one executed, keeps ``gtol``)."""
+    standard error) is far above the scoop's tolerance: on the 16 recorded first requests of
+    the service benchmark 1e-5 moved option costs by <= 0.12 of the quadrature's estimate and
+    took ~12 % off the heaviest states' decisions; on 235 recorded requests the agreement with
+    the method's reference path is unchanged (README). The scoop-now optimum, the one executed,
+    keeps ``gtol``."""
     max_samples: int = 2048
     sample_chunk: int = 1024
     """Look-ahead samples optimised per batched call (bounds the memory of one decision)."""
