@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from sparse_roundoff import roundoff_tol
+from toy_fill import BOUNDS, toy_fill_data
 
 from bucketfill.core.errors import InputError
 from bucketfill.models import SparseSettings, SparseVHGPR
@@ -20,21 +21,14 @@ from bucketfill.models.control import ControlSettings, optimise_scoop, scoop_cos
 from bucketfill.models.gp import BoundLatentJet
 from bucketfill.models.jet import LatentJet
 
-BOUNDS = np.array([[0.0, 0.04], [0.0, 0.12], [0.0, 0.08]])
 FIELDS = ("a", "c2", "mu", "s2")
 
 
 @pytest.fixture(scope="module")
 def model() -> SparseVHGPR:
-    """A fill-like model on [s (2), u (3)]: fill grows with s and the drag, noise with s0."""
-    rng = np.random.default_rng(5)
-    n = 400
-    S = rng.uniform(0, 1.5, size=(n, 2))
-    U = rng.uniform(BOUNDS[:, 0], BOUNDS[:, 1], size=(n, 3))
-    y = S[:, 0] * (0.5 + 2.5 * U[:, 1]) + 1.5 * U[:, 0]
-    y = y + (0.02 + 0.05 * S[:, 0]) * rng.normal(size=n)
+    """A fill-like model on [s (2), u (3)]: the toy world's 400 points."""
     settings = SparseSettings(max_steps=200, init_points=80, batch_size=128)
-    return SparseVHGPR(num_inducing=25, seed=0, training=settings).fit(np.hstack([S, U]), y)
+    return SparseVHGPR(num_inducing=25, seed=0, training=settings).fit(*toy_fill_data(400))
 
 
 def _test_inputs(model: SparseVHGPR, m: int = 7, seed: int = 1) -> torch.Tensor:
