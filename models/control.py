@@ -1088,11 +1088,17 @@ def _degree7_rule() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 def _standard_rule(settings: ControlSettings, n_s: int
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The quadrature's nodes (m, n_s) for the standard normal of ``n_s`` dimensions, their log
-    weights and the embedded rule's (m,): ``settings.quadrature_rule``'s."""
-    if settings.quadrature_rule == "degree7" and n_s == 2:
+    weights and the embedded rule's (m,): ``settings.quadrature_rule``'s. Read only (cached:
+    every decision asks it twice, for its size and for its nodes)."""
+    return _rule_of(settings.quadrature_rule, settings.quadrature_nodes, n_s)
+
+
+@functools.lru_cache(maxsize=16)
+def _rule_of(rule: str, nodes: int, n_s: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    if rule == "degree7" and n_s == 2:
         return _degree7_rule()
-    t, lw, lw3 = _quadrature_rule(settings.quadrature_nodes)
-    grid = _product_grid(settings.quadrature_nodes, n_s)  # (m, n_s)
+    t, lw, lw3 = _quadrature_rule(nodes)
+    grid = _product_grid(nodes, n_s)  # (m, n_s)
     return t[grid], lw[grid].sum(-1), lw3[grid].sum(-1)
 
 
