@@ -172,10 +172,16 @@ def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | N
               help="Decide by importance sampling with this many samples per drag option "
               "(default: the controller's quadrature).")
 @boundary_share_option
+@click.option("--explore-sd", type=float, default=0.0, show_default=True,
+              help="Collection rounds: the executed scoop is the optimum plus a Gaussian step of "
+              "this many scoop-box widths per coordinate (0: the optimum).")
+@click.option("--explore-drag", type=float, default=0.0, show_default=True,
+              help="Collection rounds: the chance of one more drag where the controller would "
+              "scoop (0: never).")
 def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, episodes: int,
              initial_trials: int, reference_trials: int, eval_episodes: int, fill_points: int,
              soil_points: int, targets: str, samples: int | None,
-             boundary_share: float) -> None:
+             boundary_share: float, explore_sd: float, explore_drag: float) -> None:
     """The data flywheel: start from random trials, then collect with the model, retrain."""
     from bucketfill.experiments.flywheel import FlywheelSettings, run_flywheel
 
@@ -184,7 +190,8 @@ def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, epi
                          reference_trials=reference_trials, eval_episodes=eval_episodes,
                          fill_points=fill_points, soil_points=soil_points,
                          targets=_floats(targets, "targets"), samples=samples,
-                         boundary_share=boundary_share, seed=seed)
+                         boundary_share=boundary_share, explore_sd=explore_sd,
+                         explore_drag=explore_drag, seed=seed)
     res = run_flywheel(_out(out), s, progress=progress, echo=_say)
     for key, ev in res["evaluation"].items():
         click.echo(f"{key:<10} {ev['n_trials']:4d} trials  " + "  ".join(

@@ -131,3 +131,62 @@ class RecordingController:
     def scoop(self, depth_map: np.ndarray, target: float, *,
               arm: ArmState | None = None) -> Decision:
         return self._keep(self.inner.scoop(depth_map, target, arm=arm))
+
+
+class ExploringController(BundleController):
+    """A :class:`BundleController` that explores about its own choices, for collecting training
+    data in the loop (the flywheel's collection rounds; never for evaluation).
+
+    Where the controller would scoop, with probability ``extra_drag`` it drags one more step
+    instead (while stroke remains), and the scoop it runs is its optimum plus a Gaussian step of
+    ``action_sd`` times the scoop box's width per coordinate, clipped to the box. The logged
+    prediction (``predicted_fill``, ``predicted_var``, ``interval_90``) is the fill model's for
+    the action actually run; the optimum is kept as ``optimum_action`` and the reason as
+    ``explored`` (``"action"`` or ``"drag"``). The draws are seeded by each trial's seed, so an
+    episode explores alike whenever it is rerun. Both 0: the plain controller.
+    """
+
+    def __init__(self, bundle: ControllerBundle, *, action_sd: float = 0.0,
+                 extra_drag: float = 0.0, name: str | None = None,
+                 samples: int | None = None) -> None:
+        super().__init__(bundle, name=name, samples=samples)
+        for field, v, hi in (("action_sd", action_sd, 1.0), ("extra_drag", extra_drag, 1.0)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= hi:
+                raise InputError(f"{field} must be a number in [0, {hi:g}], got {v!r}",
+                                 field=field)
+        self.action_sd = float(action_sd)
+        self.extra_drag = float(extra_drag)
+        self._rng = np.random.default_rng(0)
+
+    def begin_trial(self, plan: TrialPlan) -> None:
+        self._rng = np.random.default_rng(np.random.SeedSequence([int(plan.seed), 0xE8]))
+
+    def _explore(self, d: Decision, depth_map: np.ndarray, arm: ArmState | None) -> Decision:
+        if self.action_sd == 0.0:
+            return d
+        box = np.asarray(self.bundle.action_bounds, dtype=float)
+        lo, hi = box[:, 0], box[:, 1]
+        u = np.clip(d.action + self.action_sd * (hi - lo) * self._rng.standard_normal(lo.size),
+                    lo, hi)
+        s = self._state(depth_map)
+        pred = self.bundle.predict_fill(s, u[None], **_arm(arm))
+        log = {**d.log, "optimum_action": d.log["action"], "action": u.tolist(),
+               "predicted_fill": float(pred.mean[0]), "predicted_var": float(pred.var[0]),
+               "interval_90": _interval(self.bundle, s, u, arm), "explored": "action"}
+        return Decision("scoop", u, d.drag_step, log)
+
+    def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float, *,
+               arm: ArmState | None = None) -> Decision:
+        d = super().decide(depth_map, target, remaining_stroke, arm=arm)
+        if d.decision != "scoop":
+            return d
+        # drawn at every scoop decision, so that the action draws do not depend on extra_drag
+        more = self._rng.random() < self.extra_drag
+        if more:  # decide is asked only while a step of stroke remains (DigLoop)
+            log = {**d.log, "decision": "drag", "explored": "drag"}
+            return Decision("drag", d.action, self.bundle.drag_step, log)
+        return self._explore(d, depth_map, arm)
+
+    def scoop(self, depth_map: np.ndarray, target: float, *,
+              arm: ArmState | None = None) -> Decision:
+        return self._explore(super().scoop(depth_map, target, arm=arm), depth_map, arm)

@@ -6,7 +6,10 @@
    the edge client's dig loop (:class:`bucketfill.client.loop.DigLoop` on the simulated rig)
    into a trial log (:class:`bucketfill.client.store.TrialStore`), export the log as a trial data
    set (``TrialStore.export``, what ``bucketfill-edge export`` does), merge it with everything
-   collected before, and train model r on the lot.
+   collected before, and train model r on the lot. With ``explore_sd`` / ``explore_drag`` the
+   collection episodes explore about the controller's choices (an
+   :class:`~bucketfill.experiments.controllers.ExploringController`), so that the data they add
+   do not sit only at the points the model currently thinks best.
 3. Evaluate every model 0 … R, and a reference model trained on ``reference_trials`` random
    trials, on the same ``eval_episodes`` seeded worlds and depths per target.
 
@@ -58,8 +61,11 @@ class FlywheelSettings:
     samples per drag option (None: the controller's default); ``depth_range`` penetration depths
     (m) of every episode; ``boundary_share`` the share of the random collections' scoop actions
     (model 0's and the reference's) on the scoop box's faces, edges and corners
-    (:class:`bucketfill.core.exploration.ExplorationSettings`; 0: all uniform); ``seed`` seeds
-    everything.
+    (:class:`bucketfill.core.exploration.ExplorationSettings`; 0: all uniform);
+    ``explore_sd`` and ``explore_drag`` how the collection rounds' episodes explore about the
+    controller's choices (:class:`~bucketfill.experiments.controllers.ExploringController`: the
+    scoop's Gaussian step in box widths, the chance of one more drag where it would scoop; the
+    evaluation episodes never explore); ``seed`` seeds everything.
     """
 
     rounds: int = 3
@@ -73,6 +79,8 @@ class FlywheelSettings:
     samples: int | None = None
     depth_range: tuple[float, float] = (0.005, 0.05)
     boundary_share: float = 0.0
+    explore_sd: float = 0.0
+    explore_drag: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -92,6 +100,10 @@ class FlywheelSettings:
                              field="seed")
         check_targets(self.targets)
         ExplorationSettings(boundary_share=self.boundary_share)  # raises on a bad share
+        for name in ("explore_sd", "explore_drag"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+                raise InputError(f"{name} must be a number in [0, 1], got {v!r}", field=name)
         lo, hi = self.depth_range
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
             raise InputError(f"depth_range must be MIN < MAX (m), got {self.depth_range}",
@@ -183,15 +195,18 @@ class _Rig:
         self.robot, self.camera = SimRobot(rig=self.sim), SimDepthCamera(rig=self.sim)
 
     def run(self, bundle: ControllerBundle, plans: Sequence[Any], log: Path, name: str,
-            samples: int | None, seed: int) -> list[dict[str, Any]]:
+            samples: int | None, seed: int, explore: tuple[float, float] = (0.0, 0.0)
+            ) -> list[dict[str, Any]]:
         """Run ``plans`` with ``bundle``'s controller into the trial log ``log``; return one
-        record per episode (the closed-loop experiment's episode records)."""
+        record per episode (the closed-loop experiment's episode records). ``explore``:
+        (action_sd, extra_drag) of an :class:`ExploringController` (0, 0: the plain one)."""
         from bucketfill.client.loop import DigLoop
         from bucketfill.client.store import TrialStore
         from bucketfill.experiments.closed_loop import _episode_record
-        from bucketfill.experiments.controllers import BundleController, RecordingController
+        from bucketfill.experiments.controllers import ExploringController, RecordingController
 
-        ctrl = RecordingController(BundleController(bundle, name=name, samples=samples))
+        ctrl = RecordingController(ExploringController(
+            bundle, action_sd=explore[0], extra_drag=explore[1], name=name, samples=samples))
         episodes = []
         with TrialStore(log) as store, self.robot, self.camera:
             loop = DigLoop(self.robot, self.camera, store, ctrl, self.rig, fallback="stop",
@@ -200,7 +215,9 @@ class _Rig:
                            run_seed=seed)
             for i, plan in enumerate(plans):
                 outcome = loop.run_trial(plan)
-                episodes.append(_episode_record(name, i, plan, outcome, ctrl.trials[-1]))
+                rec = _episode_record(name, i, plan, outcome, ctrl.trials[-1])
+                rec["explored"] = [x["explored"] for x in ctrl.trials[-1] if "explored" in x]
+                episodes.append(rec)
         return episodes
 
 
@@ -247,7 +264,8 @@ def run_flywheel(out: str | Path, settings: FlywheelSettings, *, progress: bool 
         for suffix in ("", "-wal", "-shm", ".lock"):
             Path(f"{log}{suffix}").unlink(missing_ok=True)
         plans = _plans(rig.rig, s, s.episodes, seed=s.seed + 100 * r)
-        eps = rig.run(models[-1][2], plans, log, f"round{r - 1}", s.samples, s.seed)
+        eps = rig.run(models[-1][2], plans, log, f"round{r - 1}", s.samples, s.seed,
+                      explore=(s.explore_sd, s.explore_drag))
         with TrialStore(log, readonly=True) as store:
             exported = store.export(rdir / "exported")
         merged = rdir / "data"
@@ -260,6 +278,8 @@ def run_flywheel(out: str | Path, settings: FlywheelSettings, *, progress: bool 
         rounds.append({"round": r, "model": f"round{r - 1}", "episodes": len(eps),
                        "exported": exported.written,
                        "skipped": len(exported.skipped) + len(exported.damaged),
+                       "explored": {k: sum(e["explored"].count(k) for e in eps)
+                                    for k in ("action", "drag")},
                        "scores": target_scores(eps, s.targets)})
         echo(f"[flywheel] round {r}: {len(eps)} episodes with model round{r - 1}, data now "
              f"{n} trials")

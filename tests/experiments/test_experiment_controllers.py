@@ -138,3 +138,67 @@ def test_heteroscedasticity_replays_need_bundles(tmp_path) -> None:
     code = main(["experiment", "heteroscedasticity", "--out", str(tmp_path / "h"),
                  "--repeats", "2", "--replays", "3", "--no-progress"])
     assert code != 0
+
+
+def test_exploring_controller_without_exploration_is_the_bundle_controller(bundles, depth_map
+                                                                           ) -> None:
+    from bucketfill.experiments.controllers import ExploringController
+
+    b = bundles["vhgpr"]
+    plain, explorer = BundleController(b, samples=8), ExploringController(b, samples=8)
+    explorer.begin_trial(TrialPlan(0.65, 0.02, 11))
+    for remaining in (0.0, 0.09):
+        a, e = plain.decide(depth_map, 0.65, remaining, arm=ARM), explorer.decide(
+            depth_map, 0.65, remaining, arm=ARM)
+        assert (e.decision, e.log.get("explored")) == (a.decision, None)
+        np.testing.assert_array_equal(e.action, a.action)
+
+
+def test_exploring_controller_runs_a_seeded_step_about_the_optimum_and_predicts_it(
+        bundles, depth_map) -> None:
+    from bucketfill.experiments.controllers import ExploringController
+
+    b = bundles["vhgpr"]
+    opt = BundleController(b).scoop(depth_map, 0.4, arm=ARM)
+    ctrl = ExploringController(b, action_sd=0.2)
+    runs = []
+    for seed in (11, 11, 12):
+        ctrl.begin_trial(TrialPlan(0.4, 0.02, seed))
+        runs.append(ctrl.scoop(depth_map, 0.4, arm=ARM))
+    d = runs[0]
+    box = b.action_bounds
+    assert d.log["explored"] == "action" and d.log["optimum_action"] == pytest.approx(opt.action)
+    assert np.all(d.action >= box[:, 0]) and np.all(d.action <= box[:, 1])
+    assert np.abs(d.action - opt.action).max() > 1e-4
+    np.testing.assert_array_equal(runs[1].action, d.action)  # the same trial seed
+    assert np.abs(runs[2].action - d.action).max() > 1e-6  # another one
+    pred = b.predict_fill(b.encode(depth_map[None]), d.action[None], depth=0.02, dragged=0.0)
+    assert d.log["predicted_fill"] == pytest.approx(float(pred.mean[0]))
+    assert d.log["predicted_var"] == pytest.approx(float(pred.var[0]))
+    lo, hi = d.log["interval_90"]
+    assert lo < d.log["predicted_fill"] < hi
+    assert d.log["predicted_fill"] != pytest.approx(opt.log["predicted_fill"], abs=1e-6)
+
+
+def test_exploring_controller_drags_on_where_it_would_scoop(bundles, depth_map) -> None:
+    from bucketfill.experiments.controllers import ExploringController
+
+    b = bundles["vhgpr"]
+    plain = BundleController(b, samples=8).decide(depth_map, 0.4, 0.09, arm=ARM)
+    ctrl = ExploringController(b, extra_drag=1.0, samples=8)
+    ctrl.begin_trial(TrialPlan(0.4, 0.02, 3))
+    d = ctrl.decide(depth_map, 0.4, 0.09, arm=ARM)
+    assert d.decision == "drag" and d.drag_step == pytest.approx(b.drag_step)
+    assert d.log.get("explored") == ("drag" if plain.decision == "scoop" else None)
+    # with no stroke left it cannot drag: the scoop is the plain controller's
+    s = ctrl.scoop(depth_map, 0.4, arm=ARM)
+    assert s.decision == "scoop" and "explored" not in s.log
+
+
+@pytest.mark.parametrize("kw", [{"action_sd": -0.1}, {"action_sd": 1.5}, {"extra_drag": 2},
+                                {"extra_drag": True}, {"action_sd": "0.1"}])
+def test_exploring_controller_refuses_bad_settings(bundles, kw) -> None:
+    from bucketfill.experiments.controllers import ExploringController
+
+    with pytest.raises(InputError, match=next(iter(kw))):
+        ExploringController(bundles["vhgpr"], **kw)

@@ -69,9 +69,13 @@ def test_a_tiny_flywheel_grows_its_data_by_the_exported_episodes(tmp_path):
     code = main(["experiment", "flywheel", "--out", str(out), "--rounds", "2", "--episodes", "1",
                  "--initial-trials", "12", "--reference-trials", "12", "--eval-episodes", "1",
                  "--fill-points", "20", "--soil-points", "30", "--samples", "8",
-                 "--targets", "0.4,0.65", "--no-progress"])
+                 "--targets", "0.4,0.65", "--explore-sd", "0.1", "--explore-drag", "0.5",
+                 "--no-progress"])
     assert code == 0
     res = json.loads((out / "flywheel.json").read_text())
+    # every collected episode scoops once, about the optimum
+    assert [r["explored"]["action"] for r in res["rounds"]] == [2, 2]
+    assert res["settings"]["explore_sd"] == 0.1 and res["settings"]["explore_drag"] == 0.5
     assert [r["episodes"] for r in res["rounds"]] == [2, 2]  # 1 episode x 2 targets
     ev = res["evaluation"]
     assert set(ev) == {"round0", "round1", "round2", "reference"}
@@ -116,3 +120,10 @@ def test_paired_scores_pair_finished_episodes_and_give_a_verdict():
     assert sc["95"] is None
     # the other way round the same difference is "worse"
     assert paired_scores(b, a, (0.4,))["40"]["verdict"] == "worse"
+
+
+@pytest.mark.parametrize("kw", [{"explore_sd": -0.01}, {"explore_sd": 1.01},
+                                {"explore_drag": 1.5}, {"explore_drag": False}])
+def test_flywheel_settings_refuse_bad_exploration(kw):
+    with pytest.raises(InputError, match=next(iter(kw))):
+        FlywheelSettings(**kw)
