@@ -47,3 +47,46 @@ def hetero_cmd(repeats: int, seed: int, progress: bool) -> None:
     """Long/short drag x deep/shallow scoop, repeated; pairwise F-tests of the fill variances."""
     res = hetero_study(repeats=repeats, seed=seed, progress=progress)
     click.echo(res.table())
+
+
+def _float_list(_ctx: click.Context, param: click.Parameter, text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise click.BadParameter(f"comma-separated numbers expected, got {text!r}",
+                                 param=param) from None
+    if not vals:
+        raise click.BadParameter("give at least one number", param=param)
+    return vals
+
+
+@sim.command("reach")
+@click.option("--depths", default="0.005,0.0075,0.01,0.02,0.03,0.05",
+              show_default=True, callback=_float_list,
+              help="Penetration depths (m), comma-separated.")
+@click.option("--targets", default="0.40,0.65,0.95", show_default=True, callback=_float_list,
+              help="Fill factors to report the fewest drag steps for.")
+@click.option("--worlds", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Seeded worlds per depth.")
+@click.option("--replays", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Random replays of each scoop (the mean is scored).")
+@click.option("--grid", type=click.IntRange(min=2), default=3, show_default=True,
+              help="Scoops per axis of the grid over the scoop box.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
+              help="Also write the results as JSON here.")
+def reach_cmd(depths: tuple[float, ...], targets: tuple[float, ...], worlds: int, replays: int,
+              grid: int, seed: int, json_path: str | None) -> None:
+    """The largest fill any drag count and scoop gets from each penetration depth."""
+    import json
+    from pathlib import Path
+
+    from bucketfill.sim.reach import reach, reach_table
+
+    res = reach(depths, worlds=worlds, replays=replays, grid=grid, seed=seed)
+    click.echo(reach_table(res, targets))
+    if json_path is not None:
+        Path(json_path).write_text(json.dumps(
+            {"worlds": worlds, "replays": replays, "grid": grid, "seed": seed,
+             "depths": [r.to_dict() for r in res]}, indent=2) + "\n")
+        click.echo(f"written: {json_path}")
