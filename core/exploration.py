@@ -73,6 +73,17 @@ class ExplorationSettings:
       of the training scoops there and leaves the rest as they were (a trial's depth, steps,
       world and a non-boundary action do not depend on the share, so collections with and
       without it are paired trial by trial).
+    - ``focus_share``: the probability (0 <= share <= 1) that a trial is drawn in the focus
+      region instead of its stratum: its depth uniform in ``focus_depth_range`` (None: the
+      deepest of the ``depth_bins`` bins of ``depth_range``, or its upper fifth without bins)
+      and its drag steps uniform from ``min_steps`` to ``focus_max_steps`` (the scoop action as
+      for any trial). Why: the per-state scores of the closed loop show where the fill model
+      is wrong (by depth, by drag count), and the fix measured there is data at those states;
+      the default region, scooping straight after a deep penetration, is where the fill
+      spans its widest range over the scoop box and a uniform design puts one cell's share of
+      trials (1/65 at 5 depth bins × 13 step counts). Drawn after everything else of the trial:
+      a trial not drawn into the focus is the one share 0 draws, so collections with and
+      without a focus are paired trial by trial.
     """
 
     depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE
@@ -81,6 +92,9 @@ class ExplorationSettings:
     spec: DepthMapSpec = field(default_factory=DepthMapSpec)
     depth_bins: int = 5
     boundary_share: float = 0.0
+    focus_share: float = 0.0
+    focus_depth_range: tuple[float, float] | None = None
+    focus_max_steps: int = 0
 
     def __post_init__(self) -> None:
         try:
@@ -108,6 +122,35 @@ class ExplorationSettings:
             raise InputError(f"boundary_share must be a probability in [0, 1], got {share!r}",
                              field="boundary_share")
         object.__setattr__(self, "boundary_share", float(share))
+        share = self.focus_share
+        if (isinstance(share, bool) or not isinstance(share, int | float)
+                or not 0.0 <= float(share) <= 1.0):
+            raise InputError(f"focus_share must be a probability in [0, 1], got {share!r}",
+                             field="focus_share")
+        object.__setattr__(self, "focus_share", float(share))
+        if self.focus_depth_range is not None:
+            try:
+                flo, fhi = (float(v) for v in self.focus_depth_range)
+            except (TypeError, ValueError):
+                raise InputError(f"focus_depth_range must be (min, max) in metres, got "
+                                 f"{self.focus_depth_range!r}", field="focus_depth_range") from None
+            if not (math.isfinite(flo) and math.isfinite(fhi) and lo <= flo < fhi <= hi):
+                raise InputError(f"focus_depth_range must be (min, max) with min < max inside the "
+                                 f"depth range ({lo:g}, {hi:g}) m, got {self.focus_depth_range!r}",
+                                 field="focus_depth_range")
+            object.__setattr__(self, "focus_depth_range", (flo, fhi))
+        v = self.focus_max_steps
+        if isinstance(v, bool) or not isinstance(v, int) or (
+                self.focus_share > 0.0 and v < self.min_steps):
+            raise InputError(f"focus_max_steps must be an integer >= min_steps ({self.min_steps}),"
+                             f" got {v!r}", field="focus_max_steps")
+
+    def focus_region(self) -> tuple[float, float]:
+        """The focus trials' depth range (m) (``focus_depth_range`` or its default)."""
+        if self.focus_depth_range is not None:
+            return self.focus_depth_range
+        lo, hi = self.depth_range
+        return hi - (hi - lo) / (self.depth_bins or 5), hi
 
     def design(self) -> dict[str, Any]:
         """The fields that differ from their defaults (the depth-map grid aside: the data-set
@@ -142,7 +185,10 @@ class ExplorationSettings:
         if lo < rlo or hi > rhi:
             raise InputError(f"depth range ({lo:g}, {hi:g}) m must lie in the rig's allowed "
                              f"penetration depths [{rlo:g}, {rhi:g}] m", field="depth_range")
-        self.step_range(rig)
+        _, most = self.step_range(rig)
+        if self.focus_share > 0.0 and self.focus_max_steps > most:
+            raise InputError(f"focus_max_steps {self.focus_max_steps} exceeds the {most} drag "
+                             f"steps a trial may take", field="focus_max_steps")
 
 
 @dataclass(frozen=True)
@@ -225,6 +271,9 @@ def plan_exploration(trial_id: int, collection_seed: int | None, rig: RigSpec,
     u = rng.uniform(box[:, 0], box[:, 1])
     if s.boundary_share > 0.0:  # drawn after u: share 0 draws exactly what it always did
         u = _boundary_action(u, box, rng, s.boundary_share)
+    if s.focus_share > 0.0 and rng.uniform() < s.focus_share:  # drawn last, likewise
+        depth = float(rng.uniform(*s.focus_region()))
+        steps = int(rng.integers(lo_steps, min(s.focus_max_steps, hi_steps) + 1))
     return ExplorationTrial(trial_id=trial_id, seed=int(seed),
                             world_seed=int(wseed.generate_state(1, np.uint32)[0]), depth=depth,
                             steps=steps, action=u)

@@ -23,7 +23,7 @@ from bucketfill.experiments.settings import (
     LearningCurveSettings,
     StatsSettings,
 )
-from bucketfill.sim.options import boundary_share_option
+from bucketfill.sim.options import boundary_share_option, focus_share_option
 
 
 def _floats(text: str, name: str) -> tuple[float, ...]:
@@ -131,17 +131,19 @@ def _closed_loop_settings(episodes: int, seed: int, targets: str, depth_range: s
 @click.option("--bootstrap", type=int, default=StatsSettings.resamples, show_default=True,
               help="Bootstrap resamples.")
 @boundary_share_option
+@focus_share_option
 def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | None,
                 trials: int, fill_points: int, soil_points: int, bundles: str | None,
                 episodes: int, targets: str, depth_range: str, samples: int | None,
-                controllers: str, bootstrap: int, boundary_share: float) -> None:
+                controllers: str, bootstrap: int, boundary_share: float,
+                focus_share: float) -> None:
     """Closed-loop fill control: VHGPR, homoscedastic GP and heuristic (seed Fig 4-6)."""
     from bucketfill.experiments.closed_loop import run_closed_loop
 
     _threads(threads)
     t0 = time.perf_counter()
     ds = DataSettings(trials=trials, fill_points=fill_points, soil_points=soil_points, seed=seed,
-                      boundary_share=boundary_share)
+                      boundary_share=boundary_share, focus_share=focus_share)
     s = _closed_loop_settings(episodes, seed, targets, depth_range, samples, controllers,
                               bootstrap, ds)
     res = run_closed_loop(_out(out), s, data=data, bundles=bundles, progress=progress,
@@ -172,6 +174,7 @@ def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | N
               help="Decide by importance sampling with this many samples per drag option "
               "(default: the controller's quadrature).")
 @boundary_share_option
+@focus_share_option
 @click.option("--explore-sd", type=float, default=0.0, show_default=True,
               help="Collection rounds: the executed scoop is the optimum plus a Gaussian step of "
               "this many scoop-box widths per coordinate (0: the optimum).")
@@ -181,7 +184,8 @@ def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | N
 def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, episodes: int,
              initial_trials: int, reference_trials: int, eval_episodes: int, fill_points: int,
              soil_points: int, targets: str, samples: int | None,
-             boundary_share: float, explore_sd: float, explore_drag: float) -> None:
+             boundary_share: float, focus_share: float, explore_sd: float,
+             explore_drag: float) -> None:
     """The data flywheel: start from random trials, then collect with the model, retrain."""
     from bucketfill.experiments.flywheel import FlywheelSettings, run_flywheel
 
@@ -190,7 +194,8 @@ def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, epi
                          reference_trials=reference_trials, eval_episodes=eval_episodes,
                          fill_points=fill_points, soil_points=soil_points,
                          targets=_floats(targets, "targets"), samples=samples,
-                         boundary_share=boundary_share, explore_sd=explore_sd,
+                         boundary_share=boundary_share, focus_share=focus_share,
+                         explore_sd=explore_sd,
                          explore_drag=explore_drag, seed=seed)
     res = run_flywheel(_out(out), s, progress=progress, echo=_say)
     for key, ev in res["evaluation"].items():

@@ -35,7 +35,7 @@ def ensure_data(out: Path, data: str | Path | None, settings: DataSettings, *,
                 progress: bool = False, echo: Echo = _quiet) -> Path:
     """The data set folder: ``data`` when given (it must hold trials), else ``out/trials``
     filled with ``settings.trials`` simulator trials seeded ``settings.seed``."""
-    from bucketfill.sim.collector import CollectSettings, collect
+    from bucketfill.sim.collector import collect
 
     if data is not None:
         path = Path(data)
@@ -50,7 +50,7 @@ def ensure_data(out: Path, data: str | Path | None, settings: DataSettings, *,
         return path
     path = out / "trials"
     res = collect(path, settings.trials, seed=settings.seed,
-                  settings=CollectSettings(boundary_share=settings.boundary_share),
+                  settings=settings.design(),
                   progress=progress)
     echo(f"[data] {settings.trials} simulator trials in {path} ({res.written} collected now, "
          f"{res.skipped} found)")

@@ -42,7 +42,7 @@ import numpy as np
 from bucketfill.core.errors import InputError, ServiceError
 from bucketfill.core.exploration import ExplorationSettings
 from bucketfill.core.limits import check_targets
-from bucketfill.sim.options import boundary_share_option
+from bucketfill.sim.options import boundary_share_option, focus_share_option
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,8 @@ class DemoSettings:
       service's default).
     - ``boundary_share``: share of the training collection's scoop actions on the scoop box's
       faces, edges and corners (:class:`bucketfill.core.exploration.ExplorationSettings`;
-      0: all uniform in the box).
+      0: all uniform in the box); ``focus_share`` the share of its trials drawn in the
+      exploration's focus region (``ExplorationSettings.focus_share``).
     - ``seed``: seeds the training collection, the training and the closed-loop worlds.
     - ``serve_timeout_s``: how long to wait for the service to become ready.
     """
@@ -77,6 +78,7 @@ class DemoSettings:
     depth: float | None = None
     samples: int | None = None
     boundary_share: float = 0.0
+    focus_share: float = 0.0
     seed: int = 0
     serve_timeout_s: float = 180.0
 
@@ -91,7 +93,8 @@ class DemoSettings:
             raise InputError("train_trials must be >= 4 (training needs 4 trials)",
                              field="train_trials")
         check_targets(self.targets)
-        ExplorationSettings(boundary_share=self.boundary_share)  # raises on a bad share
+        ExplorationSettings(boundary_share=self.boundary_share,
+                            focus_share=self.focus_share)  # raises on a bad share
 
 
     def fill_points_used(self) -> int:
@@ -249,7 +252,8 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
     t = time.perf_counter()
     data = workdir / "trials"
     res = collect(data, s.train_trials, seed=s.seed,
-                  settings=CollectSettings(boundary_share=s.boundary_share), progress=progress)
+                  settings=CollectSettings(boundary_share=s.boundary_share,
+                                           focus_share=s.focus_share), progress=progress)
     timings["collect"] = time.perf_counter() - t
     echo(f"[demo] collected {s.train_trials} training trials ({res.written} new) in "
          f"{timings['collect']:.1f} s -> {data}")
@@ -358,18 +362,20 @@ def _targets(text: str) -> tuple[float, ...]:
 @click.option("--samples", type=int, default=None,
               help="Importance samples per drag option (default: the service's).")
 @boundary_share_option
+@focus_share_option
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workdir", type=click.Path(file_okay=False), default=None,
               help="Keep everything here (default: a temporary folder, removed at the end).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def demo(train_trials: int, fill_points: int | None, soil_points: int, episodes: int,
          targets: str, depth: float | None, samples: int | None, boundary_share: float,
-         seed: int, workdir: str | None, progress: bool) -> None:
+         focus_share: float, seed: int, workdir: str | None, progress: bool) -> None:
     """Collect, train, serve and run: achieved fill factors of VHGPR and the heuristic."""
     settings = DemoSettings(train_trials=train_trials, fill_points=fill_points,
                             soil_points=soil_points, episodes=episodes,
                             targets=_targets(targets), depth=depth, samples=samples,
-                            boundary_share=boundary_share, seed=seed)
+                            boundary_share=boundary_share, focus_share=focus_share,
+                            seed=seed)
     if seed < 0:
         raise InputError("--seed must be >= 0", field="seed")
 

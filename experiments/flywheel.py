@@ -61,7 +61,8 @@ class FlywheelSettings:
     samples per drag option (None: the controller's default); ``depth_range`` penetration depths
     (m) of every episode; ``boundary_share`` the share of the random collections' scoop actions
     (model 0's and the reference's) on the scoop box's faces, edges and corners
-    (:class:`bucketfill.core.exploration.ExplorationSettings`; 0: all uniform);
+    (:class:`bucketfill.core.exploration.ExplorationSettings`; 0: all uniform) and
+    ``focus_share`` the share of their trials in its focus region;
     ``explore_sd`` and ``explore_drag`` how the collection rounds' episodes explore about the
     controller's choices (:class:`~bucketfill.experiments.controllers.ExploringController`: the
     scoop's Gaussian step in box widths, the chance of one more drag where it would scoop; the
@@ -79,6 +80,7 @@ class FlywheelSettings:
     samples: int | None = None
     depth_range: tuple[float, float] = (0.005, 0.05)
     boundary_share: float = 0.0
+    focus_share: float = 0.0
     explore_sd: float = 0.0
     explore_drag: float = 0.0
     seed: int = 0
@@ -99,7 +101,8 @@ class FlywheelSettings:
             raise InputError(f"seed must be a non-negative integer, got {self.seed!r}",
                              field="seed")
         check_targets(self.targets)
-        ExplorationSettings(boundary_share=self.boundary_share)  # raises on a bad share
+        ExplorationSettings(boundary_share=self.boundary_share,
+                            focus_share=self.focus_share)  # raises on a bad share
         for name in ("explore_sd", "explore_drag"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
@@ -237,7 +240,7 @@ def run_flywheel(out: str | Path, settings: FlywheelSettings, *, progress: bool 
     from bucketfill.sim.collector import CollectSettings, collect
 
     s = settings
-    design = CollectSettings(boundary_share=s.boundary_share)
+    design = CollectSettings(boundary_share=s.boundary_share, focus_share=s.focus_share)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()

@@ -72,7 +72,8 @@ class DataSettings:
       model (METHOD §2; the seed's saturation sizes are 250 and 1000).
     - ``boundary_share``: share of the collected trials' scoop actions on the scoop box's faces,
       edges and corners (:class:`bucketfill.core.exploration.ExplorationSettings`; 0: all
-      uniform in the box).
+      uniform in the box); ``focus_share`` the share of them drawn in the exploration's focus
+      region (``ExplorationSettings.focus_share``: scooping straight after a deep penetration).
     """
 
     trials: int = 400
@@ -80,13 +81,19 @@ class DataSettings:
     soil_points: int = 1000
     seed: int = 0
     boundary_share: float = 0.0
+    focus_share: float = 0.0
 
     def __post_init__(self) -> None:
         _pos_int(self, "trials", 4)
         _pos_int(self, "fill_points", 2)
         _pos_int(self, "soil_points", 2)
         _seed(self)
-        ExplorationSettings(boundary_share=self.boundary_share)  # raises on a bad share
+        self.design()  # raises on a bad share
+
+    def design(self) -> ExplorationSettings:
+        """The collection's design (the shares; everything else at its default)."""
+        return ExplorationSettings(boundary_share=self.boundary_share,
+                                   focus_share=self.focus_share)
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ import click
 from bucketfill.core.trials import TrialDataset
 from bucketfill.sim.collector import CollectSettings, explained_variance_ratio, hetero_study
 from bucketfill.sim.collector import collect as _collect
-from bucketfill.sim.options import boundary_share_option
+from bucketfill.sim.options import boundary_share_option, focus_share_option
 
 
 @click.group()
@@ -21,12 +21,13 @@ def sim() -> None:
 @click.option("--out", type=click.Path(file_okay=False), required=True,
               help="Data-set directory (created, or resumed if it exists).")
 @boundary_share_option
+@focus_share_option
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def collect_cmd(trials: int, seed: int, out: str, boundary_share: float,
+def collect_cmd(trials: int, seed: int, out: str, boundary_share: float, focus_share: float,
                 progress: bool) -> None:
     """Run random trials into a resumable data set; print the PCA explained variance."""
-    res = _collect(out, trials, seed, settings=CollectSettings(boundary_share=boundary_share),
-                   progress=progress)
+    design = CollectSettings(boundary_share=boundary_share, focus_share=focus_share)
+    res = _collect(out, trials, seed, settings=design, progress=progress)
     ds = TrialDataset(out)
     click.echo(f"{res.written} trials written, {res.skipped} already present; "
                f"{len(ds)} in {out}")
