@@ -31,6 +31,7 @@ import click
 import numpy as np
 
 from bucketfill.core.errors import BucketfillError, InputError
+from bucketfill.core.exploration import DEFAULT_FOCUS_SHARE
 from bucketfill.core.limits import MAX_TARGET_FILL
 
 ROBOTS = ("sim", "ur10e")
@@ -340,9 +341,14 @@ def run_cmd(service_url: str, target: float, log: str, fallback: str, token: str
                    "collect does.")
 @click.option("--min-steps", type=int, default=0, show_default=True)
 @click.option("--max-steps", type=int, default=None, help="Default: as the stroke allows.")
+@click.option("--focus-share", type=float, default=DEFAULT_FOCUS_SHARE, show_default=True,
+              help="Share of the trials that scoop straight after a penetration in the deepest "
+                   "depth bin instead of in their stratum, as bucketfill sim collect does "
+                   "(0: none).")
 @_with_common
 def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, float],
-                depth_bins: int, min_steps: int, max_steps: int | None, robot_name: str,
+                depth_bins: int, min_steps: int, max_steps: int | None, focus_share: float,
+                robot_name: str,
                 camera_name: str,
                 robot_host: str | None, replay: str | None, start_pose: str | None,
                 trials: int, seed: int, progress: bool, trace: bool) -> None:
@@ -365,7 +371,7 @@ def collect_cmd(log: str | None, out: str | None, depth_range: tuple[float, floa
         raise InputError("--robot ur10e needs --start-pose x,z[,theta]", field="start_pose")
     explore = ExplorationSettings(depth_range=depth_range, min_steps=min_steps,
                                   max_steps=max_steps, spec=devices.spec.spec,
-                                  depth_bins=depth_bins)
+                                  depth_bins=depth_bins, focus_share=focus_share)
     explore.check(devices.spec)
     plans = [plan_exploration(i, seed, devices.spec, explore) for i in range(trials)]
     dataset = collection_manifest(devices.spec, seed, explore)

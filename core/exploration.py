@@ -45,6 +45,10 @@ from bucketfill.core.trials import TrialRecord, trial_seed
 #: The penetration depths (m) a collection draws from unless told otherwise.
 DEFAULT_DEPTH_RANGE = (0.005, 0.05)
 
+#: The share of a collection's trials drawn in its focus region unless told otherwise
+#: (:class:`ExplorationSettings`, ``focus_share``).
+DEFAULT_FOCUS_SHARE = 0.1
+
 
 @dataclass(frozen=True)
 class ExplorationSettings:
@@ -73,17 +77,18 @@ class ExplorationSettings:
       of the training scoops there and leaves the rest as they were (a trial's depth, steps,
       world and a non-boundary action do not depend on the share, so collections with and
       without it are paired trial by trial).
-    - ``focus_share``: the probability (0 <= share <= 1) that a trial is drawn in the focus
-      region instead of its stratum: its depth uniform in ``focus_depth_range`` (None: the
-      deepest of the ``depth_bins`` bins of ``depth_range``, or its upper fifth without bins)
-      and its drag steps uniform from ``min_steps`` to ``focus_max_steps`` (the scoop action as
-      for any trial). Why: the per-state scores of the closed loop show where the fill model
-      is wrong (by depth, by drag count), and the fix measured there is data at those states;
-      the default region, scooping straight after a deep penetration, is where the fill
-      spans its widest range over the scoop box and a uniform design puts one cell's share of
-      trials (1/65 at 5 depth bins × 13 step counts). Drawn after everything else of the trial:
-      a trial not drawn into the focus is the one share 0 draws, so collections with and
-      without a focus are paired trial by trial.
+    - ``focus_share``: the probability (0 <= share <= 1; default :data:`DEFAULT_FOCUS_SHARE`)
+      that a trial is drawn in the focus region instead of its stratum: its depth uniform in
+      ``focus_depth_range`` (None: the deepest of the ``depth_bins`` bins of ``depth_range``, or
+      its upper fifth without bins) and its drag steps uniform from ``min_steps`` to
+      ``max(min_steps, focus_max_steps)`` (the scoop action as for any trial). Why: the
+      per-state scores of the closed loop show where the fill model is wrong (by depth, by
+      drag count), and the fix measured there is data at those states; the default region,
+      scooping straight after a deep penetration, is where the fill spans its widest range
+      over the scoop box, and a uniform design gives it one cell's share of the trials (1/65
+      at 5 depth bins × 13 step counts; 0.1 gives it about 7 times that). Drawn after
+      everything else of the trial: a trial not drawn into the focus is the one share 0 draws,
+      so collections with and without a focus are paired trial by trial.
     """
 
     depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE
@@ -92,7 +97,7 @@ class ExplorationSettings:
     spec: DepthMapSpec = field(default_factory=DepthMapSpec)
     depth_bins: int = 5
     boundary_share: float = 0.0
-    focus_share: float = 0.0
+    focus_share: float = DEFAULT_FOCUS_SHARE
     focus_depth_range: tuple[float, float] | None = None
     focus_max_steps: int = 0
 
@@ -140,10 +145,9 @@ class ExplorationSettings:
                                  field="focus_depth_range")
             object.__setattr__(self, "focus_depth_range", (flo, fhi))
         v = self.focus_max_steps
-        if isinstance(v, bool) or not isinstance(v, int) or (
-                self.focus_share > 0.0 and v < self.min_steps):
-            raise InputError(f"focus_max_steps must be an integer >= min_steps ({self.min_steps}),"
-                             f" got {v!r}", field="focus_max_steps")
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise InputError(f"focus_max_steps must be an integer >= 0, got {v!r}",
+                             field="focus_max_steps")
 
     def focus_region(self) -> tuple[float, float]:
         """The focus trials' depth range (m) (``focus_depth_range`` or its default)."""
@@ -153,16 +157,18 @@ class ExplorationSettings:
         return hi - (hi - lo) / (self.depth_bins or 5), hi
 
     def design(self) -> dict[str, Any]:
-        """The fields that differ from their defaults (the depth-map grid aside: the data-set
-        manifest records it as ``depth_map``), JSON-ready. A simulated collection's manifest
-        records them as ``exploration``, so a data set is never resumed with another design
-        (the trial writer refuses a different manifest); empty at the defaults, so data sets
-        collected before the record resume as they did."""
+        """The fields that differ from the design before the record existed (the depth-map grid
+        aside: the data-set manifest records it as ``depth_map``), JSON-ready. A collection's
+        manifest records them as ``exploration``, so a data set is never resumed with another
+        design (the trial writer refuses a different manifest); empty for that design (today's
+        defaults with ``focus_share`` 0), so data sets collected before the record resume as
+        they did, and the focus share of today's default is recorded."""
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             if f.name == "spec" or f.default is dataclasses.MISSING:
                 continue
-            value, default = getattr(self, f.name), f.default
+            value = getattr(self, f.name)
+            default = 0.0 if f.name == "focus_share" else f.default
             if value != default:
                 out[f.name] = list(value) if isinstance(value, tuple) else value
         return out
@@ -273,7 +279,7 @@ def plan_exploration(trial_id: int, collection_seed: int | None, rig: RigSpec,
         u = _boundary_action(u, box, rng, s.boundary_share)
     if s.focus_share > 0.0 and rng.uniform() < s.focus_share:  # drawn last, likewise
         depth = float(rng.uniform(*s.focus_region()))
-        steps = int(rng.integers(lo_steps, min(s.focus_max_steps, hi_steps) + 1))
+        steps = int(rng.integers(lo_steps, max(lo_steps, min(s.focus_max_steps, hi_steps)) + 1))
     return ExplorationTrial(trial_id=trial_id, seed=int(seed),
                             world_seed=int(wseed.generate_state(1, np.uint32)[0]), depth=depth,
                             steps=steps, action=u)

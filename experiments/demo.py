@@ -40,7 +40,7 @@ import click
 import numpy as np
 
 from bucketfill.core.errors import InputError, ServiceError
-from bucketfill.core.exploration import ExplorationSettings
+from bucketfill.core.exploration import DEFAULT_FOCUS_SHARE, ExplorationSettings
 from bucketfill.core.limits import check_targets
 from bucketfill.sim.options import boundary_share_option, focus_share_option
 
@@ -78,7 +78,7 @@ class DemoSettings:
     depth: float | None = None
     samples: int | None = None
     boundary_share: float = 0.0
-    focus_share: float = 0.0
+    focus_share: float = DEFAULT_FOCUS_SHARE
     seed: int = 0
     serve_timeout_s: float = 180.0
 

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.exploration import ExplorationSettings
+from bucketfill.core.exploration import DEFAULT_FOCUS_SHARE, ExplorationSettings
 from bucketfill.core.limits import check_targets
 from bucketfill.core.trials import TrialDataset, TrialRecord, TrialWriter
 from bucketfill.experiments.closed_loop import prediction_scores
@@ -80,7 +80,7 @@ class FlywheelSettings:
     samples: int | None = None
     depth_range: tuple[float, float] = (0.005, 0.05)
     boundary_share: float = 0.0
-    focus_share: float = 0.0
+    focus_share: float = DEFAULT_FOCUS_SHARE
     explore_sd: float = 0.0
     explore_drag: float = 0.0
     seed: int = 0

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.exploration import ExplorationSettings
+from bucketfill.core.exploration import DEFAULT_FOCUS_SHARE, ExplorationSettings
 from bucketfill.core.limits import MAX_TARGET_FILL
 
 TARGETS: tuple[float, ...] = (0.40, 0.65, 0.95)
@@ -81,7 +81,7 @@ class DataSettings:
     soil_points: int = 1000
     seed: int = 0
     boundary_share: float = 0.0
-    focus_share: float = 0.0
+    focus_share: float = DEFAULT_FOCUS_SHARE
 
     def __post_init__(self) -> None:
         _pos_int(self, "trials", 4)

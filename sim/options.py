@@ -13,8 +13,9 @@ boundary_share_option = click.option(
 """``--boundary-share`` (default 0, ``ExplorationSettings.boundary_share``'s default)."""
 
 focus_share_option = click.option(
-    "--focus-share", type=float, default=0.0, show_default=True,
+    "--focus-share", type=float, default=0.1, show_default=True,
     help="Share of the collected training trials that scoop straight after a penetration in "
     "the deepest fifth of the depth range, instead of in their depth x drag-steps stratum "
     "(ExplorationSettings.focus_share; 0: none).")
-"""``--focus-share`` (default 0, ``ExplorationSettings.focus_share``'s default)."""
+"""``--focus-share`` (default 0.1, ``ExplorationSettings.focus_share``'s default, which a test
+holds it to: this module stays click only)."""

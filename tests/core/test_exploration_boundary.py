@@ -31,13 +31,13 @@ def _snapped(u):
 
 
 def _plans(n, seed, share):
-    s = ExplorationSettings(boundary_share=share)
+    s = ExplorationSettings(boundary_share=share, focus_share=0.0)
     return [plan_exploration(i, seed, RIG, s) for i in range(n)]
 
 
-@pytest.mark.parametrize("settings", [ExplorationSettings(),
-                                      ExplorationSettings(boundary_share=0.0),
-                                      ExplorationSettings(boundary_share=0)])
+@pytest.mark.parametrize("settings", [ExplorationSettings(focus_share=0),
+                                      ExplorationSettings(boundary_share=0.0, focus_share=0.0),
+                                      ExplorationSettings(boundary_share=0, focus_share=0)])
 def test_share_zero_draws_exactly_the_trials_drawn_before(settings):
     assert settings.boundary_share == 0.0
     for i, (u, depth, steps, world_seed) in enumerate(BEFORE):

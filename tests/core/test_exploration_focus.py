@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from bucketfill.core.errors import InputError
-from bucketfill.core.exploration import ExplorationSettings, plan_exploration
+from bucketfill.core.exploration import DEFAULT_FOCUS_SHARE, ExplorationSettings, plan_exploration
 from bucketfill.core.trials import TrialDataset
 from bucketfill.sim.params import WorldParams
 
@@ -23,7 +23,7 @@ def _plans(n, seed, **kw):
 
 def test_the_focus_takes_its_share_and_leaves_every_other_trial_as_it_was():
     n, share = 2000, 0.2
-    base, foc = _plans(n, 4), _plans(n, 4, focus_share=share)
+    base, foc = _plans(n, 4, focus_share=0.0), _plans(n, 4, focus_share=share)
     moved = [(b, f) for b, f in zip(base, foc, strict=True) if (b.depth, b.steps) != (
         f.depth, f.steps)]
     for b, f in zip(base, foc, strict=True):
@@ -52,10 +52,29 @@ def test_an_explicit_focus_region_and_its_drag_steps():
 
 
 def test_the_focus_is_part_of_the_design_record():
-    assert ExplorationSettings().design() == {}
-    assert ExplorationSettings(focus_share=0.1).design() == {"focus_share": 0.1}
+    # share 0 is the design before the record existed (no record); the default share is
+    # recorded, so an old data set is never resumed with it
+    assert ExplorationSettings(focus_share=0).design() == {}
+    assert ExplorationSettings().design() == {"focus_share": DEFAULT_FOCUS_SHARE}
+    assert ExplorationSettings(focus_share=0.2).design() == {"focus_share": 0.2}
     d = ExplorationSettings(focus_share=0.1, focus_depth_range=(0.02, 0.03)).design()
     assert d == {"focus_share": 0.1, "focus_depth_range": [0.02, 0.03]}
+
+
+def test_the_command_line_default_is_the_settings_default():
+    from bucketfill.sim.options import focus_share_option
+
+    @focus_share_option
+    def f(focus_share):
+        return focus_share
+
+    assert DEFAULT_FOCUS_SHARE == 0.1 == ExplorationSettings().focus_share
+    assert f.__click_params__[0].default == DEFAULT_FOCUS_SHARE
+
+
+def test_a_focus_with_more_first_steps_than_allowed_keeps_min_steps():
+    plans = _plans(300, 1, focus_share=1.0, min_steps=2)  # focus_max_steps 0 < min_steps
+    assert {p.steps for p in plans} == {2}
 
 
 @pytest.mark.parametrize(("kw", "field"), [
@@ -64,7 +83,7 @@ def test_the_focus_is_part_of_the_design_record():
     ({"focus_depth_range": (0.03, 0.02)}, "focus_depth_range"),
     ({"focus_depth_range": (0.001, 0.02)}, "focus_depth_range"),
     ({"focus_depth_range": "deep"}, "focus_depth_range"),
-    ({"focus_share": 0.1, "min_steps": 2, "focus_max_steps": 1}, "focus_max_steps"),
+    ({"focus_max_steps": -1}, "focus_max_steps"),
     ({"focus_max_steps": 1.5}, "focus_max_steps")])
 def test_bad_focus_settings_are_refused(kw, field):
     with pytest.raises(InputError, match=field):

@@ -106,10 +106,13 @@ def _files(root):
 def test_a_collection_records_its_design_and_is_not_resumed_with_another(tmp_path):
     out = tmp_path / "d"
     collect(out, 2, seed=3, settings=CollectSettings(boundary_share=0.3), progress=False)
-    assert TrialDataset(out).manifest["exploration"] == {"boundary_share": 0.3}
+    # the default focus share is recorded with it
+    assert TrialDataset(out).manifest["exploration"] == {"boundary_share": 0.3,
+                                                         "focus_share": 0.1}
     before = _files(out)
     for other in (CollectSettings(), CollectSettings(boundary_share=0.5),
-                  CollectSettings(depth_bins=0, boundary_share=0.3)):
+                  CollectSettings(depth_bins=0, boundary_share=0.3),
+                  CollectSettings(boundary_share=0.3, focus_share=0.0)):
         with pytest.raises(InputError) as err:
             collect(out, 4, seed=3, settings=other, progress=False)
         assert "exploration" in str(err.value)
@@ -118,13 +121,18 @@ def test_a_collection_records_its_design_and_is_not_resumed_with_another(tmp_pat
     assert (res.written, res.skipped) == (2, 2)
 
 
-def test_a_default_design_adds_nothing_to_the_manifest(tmp_path):
-    # data sets collected before the design was recorded resume as they did
-    collect(tmp_path / "d", 1, seed=3, progress=False)
+def test_the_design_before_the_record_adds_nothing_to_the_manifest(tmp_path):
+    # data sets collected before the design was recorded (no focus) resume as they did; the
+    # default focus is recorded, so such a data set is never resumed with it
+    collect(tmp_path / "d", 1, seed=3, settings=CollectSettings(focus_share=0), progress=False)
     assert "exploration" not in TrialDataset(tmp_path / "d").manifest
-    assert CollectSettings().design() == {}
-    assert CollectSettings(depth_range=(0.01, 0.04), min_steps=1).design() == {
+    assert CollectSettings(focus_share=0).design() == {}
+    assert CollectSettings(depth_range=(0.01, 0.04), min_steps=1, focus_share=0).design() == {
         "depth_range": [0.01, 0.04], "min_steps": 1}
+    with pytest.raises(InputError, match="exploration"):
+        collect(tmp_path / "d", 2, seed=3, progress=False)
+    collect(tmp_path / "e", 1, seed=3, progress=False)
+    assert TrialDataset(tmp_path / "e").manifest["exploration"] == {"focus_share": 0.1}
 
 
 def test_every_boundary_share_option_defaults_to_the_exploration_default():
@@ -134,3 +142,17 @@ def test_every_boundary_share_option_defaults_to_the_exploration_default():
     for cmd in (sim.commands["collect"], closed_loop, flywheel, demo):
         opt = next(p for p in cmd.params if p.name == "boundary_share")
         assert opt.default == CollectSettings().boundary_share == 0.0, cmd.name
+
+
+def test_every_focus_share_option_defaults_to_the_exploration_default():
+    from bucketfill.client.cli import edge
+    from bucketfill.experiments.cli import closed_loop, flywheel
+    from bucketfill.experiments.demo import DemoSettings, demo
+    from bucketfill.experiments.flywheel import FlywheelSettings
+    from bucketfill.experiments.settings import DataSettings
+
+    for cmd in (sim.commands["collect"], closed_loop, flywheel, demo, edge.commands["collect"]):
+        opt = next(p for p in cmd.params if p.name == "focus_share")
+        assert opt.default == CollectSettings().focus_share == 0.1, cmd.name
+    for s in (DemoSettings(), FlywheelSettings(), DataSettings()):
+        assert s.focus_share == 0.1

@@ -79,7 +79,8 @@ def test_stratified_collection_visits_every_depth_bin_and_step_count_once_per_bl
     from bucketfill.core.trials import TrialDataset
     from bucketfill.sim.collector import CollectSettings, collect
 
-    settings = CollectSettings(depth_range=(0.01, 0.03), max_steps=2, depth_bins=2)
+    settings = CollectSettings(depth_range=(0.01, 0.03), max_steps=2, depth_bins=2,
+                               focus_share=0.0)  # every trial in its stratum
     collect(tmp_path / "d", 12, seed=4, settings=settings, progress=False)
     recs = sorted(TrialDataset(tmp_path / "d"), key=lambda r: r.trial_id)
     cells = [(int(r.drag_depth >= 0.02), r.n_steps) for r in recs]
@@ -92,7 +93,7 @@ def test_stratified_collection_visits_every_depth_bin_and_step_count_once_per_bl
 def test_a_seeded_collection_gives_exactly_the_pinned_trials(tmp_path):
     # trial seed, depth (m), drag steps, scoop action (m), weighed and true fill, sum of the
     # depth maps (m) of trials 0..2 of a collection seeded 11: the values the collection gave
-    # before it ran through the exploration trial of bucketfill.core.exploration
+    # before it ran through the exploration trial of bucketfill.core.exploration (no focus)
     pinned = [
         (4136876978894435649, 0.025691262373680197, 0,
          [0.005800469277370393, 0.05977285504715606, 0.04752315610164813],
@@ -104,7 +105,8 @@ def test_a_seeded_collection_gives_exactly_the_pinned_trials(tmp_path):
          [0.00017730176746455384, 0.03972419983070184, 0.013251784662370857],
          0.5952461833145568, 0.5861735539002974, -2.6426480593545882),
     ]
-    collect(tmp_path, 3, seed=11, settings=CollectSettings(max_steps=2), progress=False)
+    collect(tmp_path, 3, seed=11, settings=CollectSettings(max_steps=2, focus_share=0.0),
+            progress=False)
     recs = list(TrialDataset(tmp_path))
     assert [r.trial_id for r in recs] == [0, 1, 2]
     for rec, (seed, depth, steps, u, fill, true_fill, map_sum) in zip(recs, pinned, strict=True):
