@@ -121,18 +121,13 @@ class ExplorationSettings:
                              f"got {self.max_steps!r}", field="max_steps")
         if not isinstance(self.spec, DepthMapSpec):
             raise InputError("spec must be a DepthMapSpec", field="spec")
-        share = self.boundary_share
-        if (isinstance(share, bool) or not isinstance(share, int | float)
-                or not 0.0 <= float(share) <= 1.0):
-            raise InputError(f"boundary_share must be a probability in [0, 1], got {share!r}",
-                             field="boundary_share")
-        object.__setattr__(self, "boundary_share", float(share))
-        share = self.focus_share
-        if (isinstance(share, bool) or not isinstance(share, int | float)
-                or not 0.0 <= float(share) <= 1.0):
-            raise InputError(f"focus_share must be a probability in [0, 1], got {share!r}",
-                             field="focus_share")
-        object.__setattr__(self, "focus_share", float(share))
+        for name in ("boundary_share", "focus_share"):
+            share = getattr(self, name)
+            if (isinstance(share, bool) or not isinstance(share, int | float)
+                    or not 0.0 <= float(share) <= 1.0):
+                raise InputError(f"{name} must be a probability in [0, 1], got {share!r}",
+                                 field=name)
+            object.__setattr__(self, name, float(share))
         if self.focus_depth_range is not None:
             try:
                 flo, fhi = (float(v) for v in self.focus_depth_range)
