@@ -311,11 +311,32 @@ class HeuristicController:
 # The loop
 
 
+Z90 = 1.6449
+"""z of the central 90 % interval of a normal distribution."""
+
+
+def outside_interval(value: float, mean: float | None, var: float | None,
+                     z: float = Z90) -> bool | None:
+    """Whether ``value`` lies outside ``mean`` ± ``z`` sd of a normal predictive distribution
+    (default its central 90 % interval); None without a mean or a variance (a deterministic
+    model such as the heuristic)."""
+    if mean is None or var is None or not (math.isfinite(mean) and math.isfinite(var)) \
+            or var < 0:
+        return None
+    return bool(abs(value - mean) > z * math.sqrt(var))
+
+
 @dataclass(frozen=True)
 class TrialOutcome:
     """What one trial did: its log id, target and measured fill (fractions; ``None`` when
     aborted), status (``ok | degraded | aborted``), drag steps, decisions asked, the controller
-    that chose the scoop, the faults, and the wall time (s)."""
+    that chose the scoop, the faults, the wall time (s), the penetration depth (m), and the
+    controller's predicted mean and variance of the fill of the scoop it ran (None where it
+    gave none: the heuristic, or no scoop).
+
+    :meth:`foreseen_miss` says whether the model expected to miss: the target outside the
+    central 90 % interval of that scoop (normal approximation), a target it thinks out of reach
+    from that state (e.g. 0.95 after a whole stroke at a few millimetres)."""
 
     trial_id: int
     target: float
@@ -327,6 +348,12 @@ class TrialOutcome:
     faults: list[str]
     elapsed_s: float
     depth: float
+    predicted_fill: float | None = None
+    predicted_var: float | None = None
+
+    def foreseen_miss(self) -> bool | None:
+        """Target outside the 90 % interval of the scoop run (None: no prediction)."""
+        return outside_interval(self.target, self.predicted_fill, self.predicted_var)
 
 
 class _Abort(Exception):
@@ -348,6 +375,7 @@ class _Trial:
     decisions: int = 0
     dragged: float = 0.0
     fill: float | None = None
+    predicted: tuple[float | None, float | None] = (None, None)
 
 
 StepHook = Callable[[int, int, str], None]
@@ -469,6 +497,8 @@ class DigLoop:
         def steps() -> float:
             self._tare_and_penetrate(trial, plan.depth)
             dec = self._drag_until_scoop(trial, plan)
+            trial.predicted = (_number(dec.log.get("predicted_fill")),
+                               _number(dec.log.get("predicted_var")))
             self._scoop(trial, dec.action)
             return self._weigh(trial)
 
@@ -680,7 +710,9 @@ class DigLoop:
                             fill_factor=trial.fill if status != "aborted" else None,
                             drags=trial.drags, decisions=trial.decisions,
                             controller=trial.chosen_by, faults=trial.faults,
-                            elapsed_s=time.monotonic() - trial.t_start, depth=plan.depth)
+                            elapsed_s=time.monotonic() - trial.t_start, depth=plan.depth,
+                            predicted_fill=trial.predicted[0],
+                            predicted_var=trial.predicted[1])
 
     def _safe_stop(self) -> None:
         try:
@@ -733,9 +765,18 @@ class DigLoop:
 # Summary
 
 
+def _number(v: Any) -> float | None:
+    """A logged number as a float (None when absent or not a finite number)."""
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        return None
+    return float(v)
+
+
 def summary_rows(outcomes: Sequence[TrialOutcome]) -> list[dict[str, Any]]:
     """One row per target: trials, ok/degraded/aborted counts, mean / std / RMSE of the fill
-    factor against the target (fractions), mean drag steps and decisions, faults."""
+    factor against the target (fractions), mean drag steps and decisions, faults, and
+    ``foreseen``: the finished trials whose model expected to miss
+    (:meth:`TrialOutcome.foreseen_miss`; None when none of them had a prediction)."""
     rows = []
     for target in sorted({o.target for o in outcomes}):
         group = [o for o in outcomes if o.target == target]
@@ -752,14 +793,19 @@ def summary_rows(outcomes: Sequence[TrialOutcome]) -> list[dict[str, Any]]:
             "drags": float(np.mean([o.drags for o in group])) if group else math.nan,
             "decisions": float(np.mean([o.decisions for o in group])) if group else math.nan,
             "faults": sum(len(o.faults) for o in group),
+            "foreseen": sum(bool(s) for s in seen) if (seen := [
+                o.foreseen_miss() for o in group if o.fill_factor is not None
+                and o.foreseen_miss() is not None]) else None,
         })
     return rows
 
 
 def summary_table(outcomes: Sequence[TrialOutcome]) -> str:
-    """The end-of-run table (text): fill achieved against target, decisions, faults."""
+    """The end-of-run table (text): fill achieved against target, decisions, faults, the
+    trials the model expected to miss (``forsn``; listed below the table with what it
+    expected)."""
     head = (f"{'target':>6} {'trials':>6} {'ok':>4} {'degr':>4} {'abort':>5} {'mean fill':>9} "
-            f"{'std':>7} {'RMSE':>7} {'drags':>6} {'decis.':>6} {'faults':>6}")
+            f"{'std':>7} {'RMSE':>7} {'drags':>6} {'decis.':>6} {'faults':>6} {'forsn':>5}")
     lines = [head, "-" * len(head)]
 
     def num(v: float, width: int, digits: int) -> str:
@@ -771,8 +817,21 @@ def summary_table(outcomes: Sequence[TrialOutcome]) -> str:
             f"{r['target']:6.3f} {r['trials']:6d} {r['ok']:4d} {r['degraded']:4d} "
             f"{r['aborted']:5d} {num(r['mean'], 9, 3)} {num(r['std'], 7, 3)} "
             f"{num(r['rmse'], 7, 3)} {num(r['drags'], 6, 1)} {num(r['decisions'], 6, 1)} "
-            f"{r['faults']:6d}")
+            f"{r['faults']:6d} {'-' if r['foreseen'] is None else r['foreseen']:>5}")
     faults = [f"  trial {o.trial_id}: {f}" for o in outcomes for f in o.faults]
     if faults:
         lines += ["faults:", *faults]
+    seen = [o for o in outcomes if o.fill_factor is not None and o.foreseen_miss()]
+    if seen:
+        lines.append("foreseen misses (the target outside the model's 90 % interval of the scoop "
+                     "it ran: out of reach from that state):")
+        for o in seen:
+            assert o.predicted_fill is not None and o.predicted_var is not None
+            half = Z90 * math.sqrt(o.predicted_var)
+            side = "above" if o.target > o.predicted_fill else "below"
+            lines.append(f"  trial {o.trial_id}: target {o.target:.3f} at {1000 * o.depth:.1f} mm"
+                         f", expected {o.predicted_fill:.3f} [{o.predicted_fill - half:.3f}, "
+                         f"{o.predicted_fill + half:.3f}] after {o.drags} drags, got "
+                         f"{o.fill_factor:.3f}: the target lies {side} what the model expects "
+                         f"from that state")
     return "\n".join(lines)

@@ -39,6 +39,7 @@ from typing import Any
 import click
 import numpy as np
 
+from bucketfill.client.loop import outside_interval
 from bucketfill.core.errors import InputError, ServiceError
 from bucketfill.core.exploration import DEFAULT_FOCUS_SHARE, ExplorationSettings
 from bucketfill.core.limits import check_targets
@@ -187,11 +188,11 @@ class DemoResult:
             st = self.statuses[(ctrl, target)]
             preds = self.predictions.get((ctrl, target), [])
             err = np.array([m - f for (m, _), f in zip(preds, ys, strict=False)])
-            cov = [abs(f - m) <= 1.6449 * math.sqrt(v) for (m, v), f in
+            cov = [not outside_interval(f, m, v) for (m, v), f in
                    zip(preds, ys, strict=False) if v is not None]
             # the trials the model saw coming: the target outside the 90 % interval of the
             # scoop it ran (out of reach from that state)
-            seen = [abs(target - m) > 1.6449 * math.sqrt(v) for m, v in preds if v is not None]
+            seen = [bool(outside_interval(target, m, v)) for m, v in preds if v is not None]
             judged = bool(seen) and len(seen) == len(preds) == y.size
             others = y[~np.asarray(seen, dtype=bool)] if judged else y[:0]
             out.append({

@@ -337,3 +337,60 @@ def test_summary_table_shows_a_dash_where_there_is_no_spread_or_no_fill() -> Non
     assert one[5:8] == ["0.300", "-", "0.100"] and "nan" not in " ".join(one)
     none = summary_table([o(1, None, "aborted")]).splitlines()[2].split()
     assert none[5:8] == ["-", "-", "-"]
+
+
+class Predicting(AlwaysDrag):
+    """Always drags, and logs a predicted fill (mean, variance) with the scoop it asks for."""
+
+    name = "predicting"
+
+    def __init__(self, action: np.ndarray, mean: float, var: float | None) -> None:
+        super().__init__(action)
+        self.mean, self.var = mean, var
+
+    def scoop(self, depth_map: np.ndarray, target: float, **_: object) -> Decision:
+        self.scoops += 1
+        return Decision("scoop", self.action, 0.0, {"controller": self.name,
+                                                    "predicted_fill": self.mean,
+                                                    "predicted_var": self.var})
+
+
+def test_outside_interval_of_a_normal_prediction() -> None:
+    from bucketfill.client.loop import outside_interval
+
+    sd = 0.02  # the 90 % interval is mean +- 0.0329
+    assert outside_interval(0.95, 0.90, sd**2) is True
+    assert outside_interval(0.95, 0.93, sd**2) is False
+    assert outside_interval(0.86, 0.90, sd**2) is True  # below it, too
+    assert outside_interval(0.95, 0.90, None) is None and outside_interval(0.95, None, 0.1) is None
+    assert outside_interval(0.95, 0.90, -1.0) is None
+    assert outside_interval(0.95, 0.90, float("nan")) is None
+
+
+def test_a_trial_keeps_the_prediction_of_the_scoop_it_ran_and_the_table_names_a_foreseen_miss(
+        rig: Rig) -> None:
+    box = rig.spec.scoop_box_array
+    u = box.mean(axis=1)
+    out = rig.loop(Predicting(u, 0.80, 0.02**2)).run_trial(TrialPlan(0.95, 0.006, seed=3))
+    assert out.status == "ok" and (out.predicted_fill, out.predicted_var) == (0.80, 0.02**2)
+    assert out.foreseen_miss() is True
+    table = summary_table([out])
+    assert table.splitlines()[2].split()[-1] == "1"
+    assert "foreseen misses" in table
+    assert f"trial {out.trial_id}: target 0.950 at 6.0 mm, expected 0.800 [0.767, 0.833]" in table
+    assert "lies above what the model expects" in table
+    # a prediction that holds the target: counted 0, nothing listed
+    near = rig.loop(Predicting(u, 0.94, 0.02**2)).run_trial(TrialPlan(0.95, 0.006, seed=3))
+    assert near.foreseen_miss() is False
+    assert summary_rows([near])[0]["foreseen"] == 0 and "foreseen misses" not in summary_table(
+        [near])
+
+
+def test_without_a_predictive_variance_nothing_is_foreseen(rig: Rig) -> None:
+    out = rig.loop(HeuristicController(rig.spec)).run_trial(TrialPlan(0.65, 0.03, seed=5))
+    assert out.predicted_var is None and out.foreseen_miss() is None
+    assert summary_rows([out])[0]["foreseen"] is None
+    assert summary_table([out]).splitlines()[2].split()[-1] == "-"
+    det = rig.loop(Predicting(rig.spec.scoop_box_array.mean(axis=1), 0.5, None)).run_trial(
+        TrialPlan(0.65, 0.03, seed=5))
+    assert det.predicted_fill == 0.5 and det.foreseen_miss() is None
