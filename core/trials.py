@@ -263,8 +263,15 @@ class TrialWriter:
             if existing != manifest:
                 diff = sorted(k for k in set(existing) | set(manifest)
                               if existing.get(k) != manifest.get(k))
+                hint = ""
+                if "exploration" in diff:  # the design: say which, so the user can match it
+                    old_design = existing.get("exploration") or (
+                        "the one before designs were recorded (no focus: --focus-share 0)")
+                    new_design = manifest.get("exploration") or "that one"
+                    hint = (f"; its exploration design is {old_design}, this collection asks "
+                            f"{new_design}: collect with its design or into another folder")
                 raise InputError(f"{self.path} holds a data set with a different manifest "
-                                 f"(differs in {diff})", field="manifest")
+                                 f"(differs in {diff}){hint}", field="manifest")
         else:
             tmp = self.path / (MANIFEST + ".tmp")
             with open(tmp, "w") as fh:

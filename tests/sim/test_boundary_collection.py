@@ -129,8 +129,10 @@ def test_the_design_before_the_record_adds_nothing_to_the_manifest(tmp_path):
     assert CollectSettings(focus_share=0).design() == {}
     assert CollectSettings(depth_range=(0.01, 0.04), min_steps=1, focus_share=0).design() == {
         "depth_range": [0.01, 0.04], "min_steps": 1}
-    with pytest.raises(InputError, match="exploration"):
+    with pytest.raises(InputError, match="exploration") as err:
         collect(tmp_path / "d", 2, seed=3, progress=False)
+    # the refusal says which design the data set has and which was asked
+    assert "--focus-share 0" in str(err.value) and "'focus_share': 0.1" in str(err.value)
     collect(tmp_path / "e", 1, seed=3, progress=False)
     assert TrialDataset(tmp_path / "e").manifest["exploration"] == {"focus_share": 0.1}
 
