@@ -205,6 +205,40 @@ def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, epi
     click.echo(f"report: {Path(out) / 'report.md'} ({res['seconds']:.0f} s)")
 
 
+@experiment.command("designs")
+@common_options
+@click.option("--focus-shares", default="0,0.1", show_default=True,
+              help="The collection designs: focus shares, comma-separated (the first is the "
+              "reference of the paired differences).")
+@click.option("--seeds", "seeds_text", default="0,1,2,3", show_default=True,
+              help="Data seeds every design is run at, comma-separated.")
+@click.option("--trials", type=int, default=400, show_default=True)
+@click.option("--fill-points", type=int, default=250, show_default=True)
+@click.option("--soil-points", type=int, default=1000, show_default=True)
+@click.option("--episodes", type=int, default=30, show_default=True,
+              help="Closed-loop episodes per target (VHGPR).")
+@click.option("--targets", default=",".join(f"{t:.2f}" for t in TARGETS), show_default=True)
+@click.option("--fresh-trials", type=int, default=250, show_default=True,
+              help="Fresh random trials the fill models are scored on.")
+@click.option("--focus-trials", type=int, default=150, show_default=True,
+              help="Fresh trials in the focus region the fill models are scored on.")
+def designs(out: str, seed: int, threads: int, progress: bool, focus_shares: str,
+            seeds_text: str, trials: int, fill_points: int, soil_points: int, episodes: int,
+            targets: str, fresh_trials: int, focus_trials: int) -> None:
+    """Collection designs compared over several data seeds (closed loop and fixed states)."""
+    from bucketfill.experiments.designs import DesignSettings, designs_table, run_designs
+
+    _threads(threads)
+    s = DesignSettings(focus_shares=_floats(focus_shares, "focus-shares"),
+                       seeds=_ints(seeds_text, "seeds"), trials=trials, fill_points=fill_points,
+                       soil_points=soil_points, episodes=episodes,
+                       targets=_floats(targets, "targets"), fresh_trials=fresh_trials,
+                       focus_trials=focus_trials)
+    res = run_designs(_out(out), s, progress=progress, echo=_say)
+    click.echo(designs_table(res))
+    click.echo(f"report: {Path(out) / 'report.md'} ({res['seconds']:.0f} s)")
+
+
 @experiment.command("learning-curves")
 @common_options
 @data_options
