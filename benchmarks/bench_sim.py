@@ -47,7 +47,7 @@ def _dragging_world(seed: int) -> World:
 def main() -> dict[str, float]:
     params = WorldParams()
     spec = DepthMapSpec()
-    settings = CollectSettings(min_steps=10, max_steps=10)
+    settings = CollectSettings(min_steps=10, max_steps=10, focus_share=0.0)  # fixed workload
     run_trial(0, trial_seed(0, 0), params, settings)  # warm-up
     counter = iter(range(1, 10_000))
     t_trial = _median(lambda: run_trial(0, trial_seed(0, next(counter)), params, settings), 15)
