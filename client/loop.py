@@ -772,6 +772,14 @@ def _number(v: Any) -> float | None:
     return float(v)
 
 
+def _count_foreseen(group: Sequence[TrialOutcome]) -> int | None:
+    """How many finished trials of ``group`` the model expected to miss (None: none of them
+    had a prediction)."""
+    seen = [o.foreseen_miss() for o in group if o.fill_factor is not None]
+    judged = [s for s in seen if s is not None]
+    return sum(judged) if judged else None
+
+
 def summary_rows(outcomes: Sequence[TrialOutcome]) -> list[dict[str, Any]]:
     """One row per target: trials, ok/degraded/aborted counts, mean / std / RMSE of the fill
     factor against the target (fractions), mean drag steps and decisions, faults, and
@@ -793,9 +801,7 @@ def summary_rows(outcomes: Sequence[TrialOutcome]) -> list[dict[str, Any]]:
             "drags": float(np.mean([o.drags for o in group])) if group else math.nan,
             "decisions": float(np.mean([o.decisions for o in group])) if group else math.nan,
             "faults": sum(len(o.faults) for o in group),
-            "foreseen": sum(bool(s) for s in seen) if (seen := [
-                o.foreseen_miss() for o in group if o.fill_factor is not None
-                and o.foreseen_miss() is not None]) else None,
+            "foreseen": _count_foreseen(group),
         })
     return rows
 

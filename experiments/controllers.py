@@ -133,6 +133,18 @@ class RecordingController:
         return self._keep(self.inner.scoop(depth_map, target, arm=arm))
 
 
+def check_exploration(action_sd: Any, extra_drag: Any,
+                      names: tuple[str, str] = ("action_sd", "extra_drag")
+                      ) -> tuple[float, float]:
+    """The exploration settings of :class:`ExploringController` as floats; raises
+    :class:`InputError` (naming the field as ``names`` call them) unless each is a number in
+    [0, 1]."""
+    for field, v in zip(names, (action_sd, extra_drag), strict=True):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
+            raise InputError(f"{field} must be a number in [0, 1], got {v!r}", field=field)
+    return float(action_sd), float(extra_drag)
+
+
 class ExploringController(BundleController):
     """A :class:`BundleController` that explores about its own choices, for collecting training
     data in the loop (the flywheel's collection rounds; never for evaluation).
@@ -150,25 +162,20 @@ class ExploringController(BundleController):
                  extra_drag: float = 0.0, name: str | None = None,
                  samples: int | None = None) -> None:
         super().__init__(bundle, name=name, samples=samples)
-        for field, v, hi in (("action_sd", action_sd, 1.0), ("extra_drag", extra_drag, 1.0)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= hi:
-                raise InputError(f"{field} must be a number in [0, {hi:g}], got {v!r}",
-                                 field=field)
-        self.action_sd = float(action_sd)
-        self.extra_drag = float(extra_drag)
+        self.action_sd, self.extra_drag = check_exploration(action_sd, extra_drag)
         self._rng = np.random.default_rng(0)
 
     def begin_trial(self, plan: TrialPlan) -> None:
         self._rng = np.random.default_rng(np.random.SeedSequence([int(plan.seed), 0xE8]))
 
-    def _explore(self, d: Decision, depth_map: np.ndarray, arm: ArmState | None) -> Decision:
+    def _explore(self, d: Decision, arm: ArmState | None) -> Decision:
         if self.action_sd == 0.0:
             return d
         box = np.asarray(self.bundle.action_bounds, dtype=float)
         lo, hi = box[:, 0], box[:, 1]
         u = np.clip(d.action + self.action_sd * (hi - lo) * self._rng.standard_normal(lo.size),
                     lo, hi)
-        s = self._state(depth_map)
+        s = np.asarray(d.log["soil_state"], dtype=float)[None]  # as the decision encoded it
         pred = self.bundle.predict_fill(s, u[None], **_arm(arm))
         log = {**d.log, "optimum_action": d.log["action"], "action": u.tolist(),
                "predicted_fill": float(pred.mean[0]), "predicted_var": float(pred.var[0]),
@@ -185,8 +192,8 @@ class ExploringController(BundleController):
         if more:  # decide is asked only while a step of stroke remains (DigLoop)
             log = {**d.log, "decision": "drag", "explored": "drag"}
             return Decision("drag", d.action, self.bundle.drag_step, log)
-        return self._explore(d, depth_map, arm)
+        return self._explore(d, arm)
 
     def scoop(self, depth_map: np.ndarray, target: float, *,
               arm: ArmState | None = None) -> Decision:
-        return self._explore(super().scoop(depth_map, target, arm=arm), depth_map, arm)
+        return self._explore(super().scoop(depth_map, target, arm=arm), arm)

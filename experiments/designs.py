@@ -98,7 +98,7 @@ def fill_scores(bundle: Any, records: Sequence[Any]) -> dict[str, float]:
     scoops of ``records`` (trial records), with n."""
     from bucketfill.models.training import fill_xy
 
-    X, y = fill_xy(list(records), bundle.encoder, bundle.manifest.get("fill_inputs", "seed"))
+    X, y = fill_xy(list(records), bundle.encoder, bundle.fill_inputs)
     mean, _ = bundle.fill_model.predict(X)
     err = 100.0 * (np.asarray(mean) - y)
     return {"n": int(y.size), "rmse": float(np.sqrt(np.mean(err**2))),
@@ -181,7 +181,7 @@ def run_designs(out: str | Path, settings: DesignSettings, *, progress: bool = F
     content."""
     from bucketfill.core.trials import TrialDataset
     from bucketfill.experiments.closed_loop import run_closed_loop
-    from bucketfill.models.bundleset import ControllerBundle
+    from bucketfill.experiments.data import load_controllers
     from bucketfill.sim.collector import collect
 
     s = settings
@@ -207,8 +207,7 @@ def run_designs(out: str | Path, settings: DesignSettings, *, progress: bool = F
                                   soil_points=s.soil_points, seed=seed, focus_share=share))
             res = run_closed_loop(out / f"s{seed}_focus{share:g}", cl, progress=progress,
                                   echo=_quiet)
-            root = res.out / "models" / "vhgpr"
-            bundle = ControllerBundle.load(sorted(p for p in root.iterdir() if p.is_dir())[-1])
+            bundle = load_controllers(res.out / "models", kinds=("vhgpr",))["vhgpr"]
             runs[key][seed] = {"closed_loop": run_scores(res.summary, s.targets),
                                **{k: fill_scores(bundle, recs) for k, recs in tests.items()}}
             r = runs[key][seed]

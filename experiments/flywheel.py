@@ -37,6 +37,7 @@ from bucketfill.core.exploration import DEFAULT_FOCUS_SHARE, ExplorationSettings
 from bucketfill.core.limits import check_targets
 from bucketfill.core.trials import TrialDataset, TrialRecord, TrialWriter
 from bucketfill.experiments.closed_loop import prediction_scores
+from bucketfill.experiments.controllers import check_exploration
 from bucketfill.experiments.report import Report, fmt, new_figure
 from bucketfill.experiments.settings import TARGETS, target_key
 from bucketfill.experiments.stats import paired_difference
@@ -103,10 +104,7 @@ class FlywheelSettings:
         check_targets(self.targets)
         ExplorationSettings(boundary_share=self.boundary_share,
                             focus_share=self.focus_share)  # raises on a bad share
-        for name in ("explore_sd", "explore_drag"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
-                raise InputError(f"{name} must be a number in [0, 1], got {v!r}", field=name)
+        check_exploration(self.explore_sd, self.explore_drag, ("explore_sd", "explore_drag"))
         lo, hi = self.depth_range
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
             raise InputError(f"depth_range must be MIN < MAX (m), got {self.depth_range}",
