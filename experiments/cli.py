@@ -104,12 +104,13 @@ def experiment() -> None:
 
 def _closed_loop_settings(episodes: int, seed: int, targets: str, depth_range: str,
                           samples: int | None, controllers: str, bootstrap: int,
-                          data: DataSettings) -> ClosedLoopSettings:
+                          data: DataSettings, replays: int = ClosedLoopSettings.replays
+                          ) -> ClosedLoopSettings:
     return ClosedLoopSettings(
         episodes=episodes, seed=seed, targets=_floats(targets, "targets"),
         depth_range=_pair(depth_range, "depth-range"), samples=samples,
         controllers=tuple(c.strip() for c in controllers.split(",") if c.strip()),
-        data=data, stats=StatsSettings(resamples=bootstrap, seed=seed))
+        replays=replays, data=data, stats=StatsSettings(resamples=bootstrap, seed=seed))
 
 
 @experiment.command("closed-loop")
@@ -130,25 +131,31 @@ def _closed_loop_settings(episodes: int, seed: int, targets: str, depth_range: s
 @click.option("--controllers", default="vhgpr,homoscedastic,heuristic", show_default=True)
 @click.option("--bootstrap", type=int, default=StatsSettings.resamples, show_default=True,
               help="Bootstrap resamples.")
+@click.option("--replays", type=int, default=ClosedLoopSettings.replays, show_default=True,
+              help="Rerun each executed scoop this many times in a copy of its world from just "
+                   "before it, for the world-expected scores (0: none).")
 @boundary_share_option
 @focus_share_option
 def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | None,
                 trials: int, fill_points: int, soil_points: int, bundles: str | None,
                 episodes: int, targets: str, depth_range: str, samples: int | None,
-                controllers: str, bootstrap: int, boundary_share: float,
+                controllers: str, bootstrap: int, replays: int, boundary_share: float,
                 focus_share: float) -> None:
     """Closed-loop fill control: VHGPR, homoscedastic GP and heuristic (seed Fig 4-6)."""
-    from bucketfill.experiments.closed_loop import run_closed_loop
+    from bucketfill.experiments.closed_loop import run_closed_loop, world_table
 
     _threads(threads)
     t0 = time.perf_counter()
     ds = DataSettings(trials=trials, fill_points=fill_points, soil_points=soil_points, seed=seed,
                       boundary_share=boundary_share, focus_share=focus_share)
     s = _closed_loop_settings(episodes, seed, targets, depth_range, samples, controllers,
-                              bootstrap, ds)
+                              bootstrap, ds, replays)
     res = run_closed_loop(_out(out), s, data=data, bundles=bundles, progress=progress,
                           echo=_say)
     click.echo(res.table())
+    if s.replays:
+        click.echo(f"world-expected ({s.replays} reruns of every executed scoop):")
+        click.echo(world_table(res.stats))
     for k, v in res.goals.items():
         click.echo(f"{k}: {v}")
     click.echo(f"report: {res.out / 'report.md'} ({time.perf_counter() - t0:.0f} s)")

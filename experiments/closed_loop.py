@@ -12,9 +12,11 @@ heuristic is :class:`bucketfill.client.loop.HeuristicController`. Every episode 
 ``closed_loop_log.sqlite`` (the edge client's trial store).
 
 Outputs in the report folder: ``closed_loop.json`` ({controller: {target percent: {n, mean, std,
-rmse, within_10}}}, fill in percent of struck capacity, ``within_10`` a share in [0, 1]; see
-:mod:`bucketfill.experiments.stats` for the definitions), ``closed_loop_details.json`` (bootstrap
-intervals, paired RMSE differences, every episode, the reachability numbers, the goals),
+rmse, within_10, the prediction scores, world}}, bins}, fill in percent of struck capacity,
+``within_10`` a share in [0, 1]; see :mod:`bucketfill.experiments.stats` for the definitions;
+``world`` the world-expected scores of :mod:`bucketfill.experiments.replays`, ``null`` with
+``replays`` 0), ``closed_loop_details.json`` (bootstrap intervals, paired RMSE differences,
+realised and world-expected, every episode with its reruns, the reachability numbers, the goals),
 ``closed_loop_hist.png``, ``closed_loop_rmse.png`` and ``report.md``.
 """
 
@@ -35,11 +37,13 @@ from bucketfill.core.rig import RigSpec
 from bucketfill.core.trials import TrialDataset
 from bucketfill.experiments.controllers import BundleController, RecordingController
 from bucketfill.experiments.data import ensure_data, load_controllers, train_controllers
+from bucketfill.experiments.replays import ReplayingSimRobot, replay_record, world_scores
 from bucketfill.experiments.report import Report, fmt, new_figure, text_table
 from bucketfill.experiments.settings import ClosedLoopSettings, target_key
 from bucketfill.experiments.stats import (
     mean_interval,
     paired_difference,
+    paired_rmse_difference,
     proportion_interval,
     sd_interval,
     summarise,
@@ -134,17 +138,23 @@ def prediction_scores(episodes: list[dict[str, Any]]) -> dict[str, Any]:
 def depth_bins(episodes: list[dict[str, Any]], depth_range: tuple[float, float],
                n_bins: int = 5) -> list[dict[str, Any]]:
     """Prediction bias (mean of predicted − realised, points) in ``n_bins`` equal-width bins of
-    the penetration depth over ``depth_range`` (m): [{depth_lo, depth_hi, n, bias}] (``bias``
-    ``None`` in an empty bin). The last bin includes its upper edge."""
+    the penetration depth over ``depth_range`` (m): [{depth_lo, depth_hi, n, bias,
+    world_bias}] (``bias`` ``None`` in an empty bin; ``world_bias`` the mean of predicted −
+    world mean over the bin's replayed episodes, ``None`` without replays). The last bin
+    includes its upper edge."""
     edges = np.linspace(depth_range[0], depth_range[1], n_bins + 1)
     out = []
     for i in range(n_bins):
         lo, hi = float(edges[i]), float(edges[i + 1])
-        errs = [100.0 * (e["predicted_fill"] - e["fill"]) for e in episodes
-                if e.get("fill") is not None and e.get("predicted_fill") is not None
-                and (lo <= e["depth"] < hi or (i == n_bins - 1 and e["depth"] == hi))]
+        inside = [e for e in episodes
+                  if e.get("fill") is not None and e.get("predicted_fill") is not None
+                  and (lo <= e["depth"] < hi or (i == n_bins - 1 and e["depth"] == hi))]
+        errs = [100.0 * (e["predicted_fill"] - e["fill"]) for e in inside]
+        world = [100.0 * (e["predicted_fill"] - e["replays"]["mean"]) for e in inside
+                 if e.get("replays")]
         out.append({"depth_lo": lo, "depth_hi": hi, "n": len(errs),
-                    "bias": float(np.mean(errs)) if errs else None})
+                    "bias": float(np.mean(errs)) if errs else None,
+                    "world_bias": float(np.mean(world)) if world else None})
     return out
 
 
@@ -330,6 +340,7 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     report.json("closed_loop.json", summary)
     report.json("closed_loop_details.json", {
         "settings": asdict(s), "stats": stats, "paired_rmse_vs_vhgpr": paired,
+        "paired_world_rmse_vs_vhgpr": paired_world(s, episodes),
         "model_predicted": model_floor, "reachability": reach, "goals": goals,
         "calibration_pooled": pooled_calibration(episodes, s.controllers),
         "timings_s": timings, "episodes": episodes,
@@ -408,10 +419,13 @@ def _run_episodes(out: Path, s: ClosedLoopSettings, params: WorldParams, rig: Ri
     base = make_plans(rig, s.targets[0], s.episodes, depth_range=s.depth_range, seed=s.seed)
     plans = {t: [TrialPlan(t, p.depth, p.seed) for p in base] for t in s.targets}
     sim = SimRig(seed=s.seed, params=params)
-    robot, camera = SimRobot(rig=sim), SimDepthCamera(rig=sim)
+    robot = ReplayingSimRobot(rig=sim) if s.replays else SimRobot(rig=sim)
+    camera = SimDepthCamera(rig=sim)
 
     def reset(plan: TrialPlan) -> None:
         sim.reset(plan.seed)
+        if isinstance(robot, ReplayingSimRobot):
+            robot.forget()
 
     log_path = out / "closed_loop_log.sqlite"
     for suffix in ("", "-wal", "-shm"):
@@ -426,6 +440,7 @@ def _run_episodes(out: Path, s: ClosedLoopSettings, params: WorldParams, rig: Ri
                                        "controller": ctrl_name},
                            run_seed=s.seed)
             t = time.perf_counter()
+            replay_s = 0.0
             total = len(s.targets) * s.episodes
             bar = None
             if progress:
@@ -437,7 +452,14 @@ def _run_episodes(out: Path, s: ClosedLoopSettings, params: WorldParams, rig: Ri
                     for ep, plan in enumerate(plans[target]):
                         outcome = loop.run_trial(plan)
                         logs = ctrl.trials[-1] if ctrl.trials else []
-                        episodes.append(_episode_record(ctrl_name, ep, plan, outcome, logs))
+                        rec = _episode_record(ctrl_name, ep, plan, outcome, logs)
+                        if isinstance(robot, ReplayingSimRobot):
+                            t_rep = time.perf_counter()
+                            fills = robot.replay(s.replays, plan.seed)
+                            rec["replays"] = None if fills is None or rec["fill"] is None \
+                                else replay_record(fills, plan.target, rec["interval_90"])
+                            replay_s += time.perf_counter() - t_rep
+                        episodes.append(rec)
                         if bar is not None:
                             bar.update(1)
                             if outcome.fill_factor is not None:
@@ -446,6 +468,8 @@ def _run_episodes(out: Path, s: ClosedLoopSettings, params: WorldParams, rig: Ri
                 if bar is not None:
                     bar.close()
             timings[f"run_{ctrl_name}"] = time.perf_counter() - t
+            if s.replays:
+                timings[f"replays_{ctrl_name}"] = replay_s
             echo(f"[closed-loop] {ctrl_name}: {total} episodes in "
                  f"{timings[f'run_{ctrl_name}']:.1f} s")
     return episodes
@@ -486,6 +510,9 @@ def _score(s: ClosedLoopSettings, episodes: list[dict[str, Any]], kinds: tuple[s
                                         "pred_bias_ci", "pred_err_sd_ci", "coverage_90_ci",
                                         "foreseen_miss", "rmse_unforeseen")})
             stats[ctrl_name][target_key(t)]["prediction"] = scores
+            world = world_scores(eps)
+            summary[ctrl_name][target_key(t)]["world"] = world
+            stats[ctrl_name][target_key(t)]["world"] = world
     summary["bins"] = depth_bins_by_controller(episodes, s)
     return stats, summary, _paired(s, episodes), _model_floor(s, episodes, kinds)
 
@@ -512,6 +539,32 @@ def _paired(s: ClosedLoopSettings, episodes: list[dict[str, Any]]
     return paired
 
 
+def paired_world(s: ClosedLoopSettings, episodes: list[dict[str, Any]]
+                 ) -> dict[str, dict[str, Any]]:
+    """World-expected RMSE differences, VHGPR against every other controller, per target: the
+    per-episode expected squared errors over the reruns (:mod:`bucketfill.experiments.replays`)
+    of the episodes both controllers ran and replayed, paired by episode."""
+    out: dict[str, dict[str, Any]] = {}
+    if "vhgpr" not in s.controllers:
+        return out
+
+    def mse(ctrl: str, t: float) -> dict[int, float]:
+        return {e["episode"]: 1e4 * e["replays"]["mse"] for e in episodes
+                if e["controller"] == ctrl and e["target"] == t and e.get("replays")}
+
+    for other in s.controllers:
+        if other == "vhgpr":
+            continue
+        out[other] = {}
+        for t in s.targets:
+            a, b = mse("vhgpr", t), mse(other, t)
+            common = sorted(set(a) & set(b))
+            if common:
+                out[other][target_key(t)] = paired_rmse_difference(
+                    [a[i] for i in common], [b[i] for i in common], s.stats)
+    return out
+
+
 def _model_floor(s: ClosedLoopSettings, episodes: list[dict[str, Any]], kinds: tuple[str, ...]
                  ) -> dict[str, dict[str, Any]]:
     """Per GP controller and target: its mean predicted fill and sd at the scoops it ran and the
@@ -531,6 +584,48 @@ def _model_floor(s: ClosedLoopSettings, episodes: list[dict[str, Any]], kinds: t
                     "mean_predicted_fill": float(np.mean(pm)),
                 }
     return model_floor
+
+
+def world_table(stats: dict[str, dict[str, dict[str, Any]]]) -> str:
+    """The world-expected scores (:func:`bucketfill.experiments.replays.world_scores`) per
+    target and controller beside the realised RMSE, as a text table."""
+    header = ["target", "controller", "n", "world mean", "world RMSE", "realised RMSE",
+              "scatter sd", "bias [95% CI]", "err sd", "cov 90 [95% CI]"]
+    rows = []
+    keys = sorted({k for c in stats.values() for k in c}, key=float)
+    for k in keys:
+        for ctrl, per in stats.items():
+            w = per[k].get("world")
+            if not w:
+                continue
+            rows.append([
+                f"{k} %", ctrl, w["n"], fmt(w["mean"]), fmt(w["rmse"]), fmt(per[k]["rmse"]),
+                fmt(w["scatter_sd"]),
+                "-" if w["bias"] is None else f"{fmt(w['bias'], 1)} {_interval(w['bias_ci'], 1)}",
+                "-" if w["err_sd"] is None else fmt(w["err_sd"], 1),
+                "-" if w["coverage_90"] is None
+                else f"{fmt(w['coverage_90'], 2)} {_interval(w['coverage_90_ci'])}"])
+    return text_table(header, rows)
+
+
+def _world_section(report: Report, s: ClosedLoopSettings,
+                   stats: dict[str, dict[str, dict[str, Any]]],
+                   bins: dict[str, list[dict[str, Any]]]) -> None:
+    report.section("World-expected scores", f"""
+Each executed scoop rerun {s.replays} times in a copy of its world from just before it, each
+rerun with its own physics stream (the same streams for every controller in the same world):
+what the realised scores would be on these episodes' states without the luck of each scoop's
+one draw. `world RMSE`: sqrt of the mean expected squared error to the target; `scatter sd`:
+the scoops' own scatter; `bias`: mean of predicted − world mean (the model's error at the
+states it scooped from); `err sd`: the expected sd of predicted − realised; `cov 90`: the
+expected share of fills inside the model's 90 % interval.""")
+    report.text("```\n" + world_table(stats) + "\n```")
+    rows = [[c] + [f"{fmt(b['world_bias'], 1) if b['world_bias'] is not None else '-'} "
+                   f"(n {b['n']})" for b in per] for c, per in bins.items()]
+    edges = next(iter(bins.values()))
+    report.text("Predicted − world mean fill (points) by penetration depth, all targets:")
+    report.table(["controller"] + [f"{1000 * b['depth_lo']:.0f}–{1000 * b['depth_hi']:.0f} mm"
+                                   for b in edges], rows)
 
 
 def _write_report(report: Report, s: ClosedLoopSettings,
@@ -571,17 +666,24 @@ intervals over episodes ({s.stats.resamples} resamples).""")
                    "in five equal-width depth bins.")
     report.table(["controller"] + [f"{1000 * b['depth_lo']:.0f}–{1000 * b['depth_hi']:.0f} mm"
                                    for b in edges], rows)
+    if s.replays:
+        _world_section(report, s, stats, bins)
     if paired:
+        world = paired_world(s, episodes)
         rows = []
         for other, per in paired.items():
             for k, d in per.items():
+                w = world.get(other, {}).get(k)
                 rows.append([f"{k} %", f"vhgpr − {other}", fmt(d["rmse_diff"]),
-                             f"[{fmt(d['ci'][0])}, {fmt(d['ci'][1])}]", fmt(d["p_better"], 2)])
+                             f"[{fmt(d['ci'][0])}, {fmt(d['ci'][1])}]", fmt(d["p_better"], 2),
+                             "-" if w is None else
+                             f"{fmt(w['rmse_diff'])} [{fmt(w['ci'][0])}, {fmt(w['ci'][1])}]"])
         report.section("Paired RMSE differences (same worlds)",
                        "Negative: VHGPR closer to the target. `P(better)` is the bootstrap "
-                       "share of resamples in which VHGPR's RMSE is lower.")
-        report.table(["target", "difference", "RMSE diff (points)", "95 % CI", "P(better)"],
-                     rows)
+                       "share of resamples in which VHGPR's RMSE is lower; `world-expected` the "
+                       "same difference of the world-expected RMSEs (reruns of every scoop).")
+        report.table(["target", "difference", "RMSE diff (points)", "95 % CI", "P(better)",
+                      "world-expected diff [95 % CI]"], rows)
     if goals:
         report.section("Goals", "\n".join(f"- `{k}`: {v if not isinstance(v, float) else fmt(v)}"
                                           for k, v in goals.items()))

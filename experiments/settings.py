@@ -128,6 +128,8 @@ class ClosedLoopSettings:
     - ``samples``: importance samples k per drag option (None: the controller's default).
     - ``controllers``: which of ``vhgpr``, ``homoscedastic``, ``heuristic`` (default: all
       three) and ``sparse-vhgpr`` to run.
+    - ``replays``: reruns of each executed scoop in a copy of its world from just before it
+      (:mod:`bucketfill.experiments.replays`), for the world-expected scores; 0: none.
     """
 
     episodes: int = 30
@@ -136,11 +138,16 @@ class ClosedLoopSettings:
     samples: int | None = None
     controllers: tuple[str, ...] = CONTROLLERS
     seed: int = 0
+    replays: int = 16
     data: DataSettings = field(default_factory=DataSettings)
     stats: StatsSettings = field(default_factory=StatsSettings)
 
     def __post_init__(self) -> None:
         _pos_int(self, "episodes", 1)
+        _pos_int(self, "replays", 0)
+        if self.replays == 1:
+            raise InputError("replays must be 0 (none) or at least 2 (a spread needs two), "
+                             "got 1", field="replays")
         _seed(self)
         _targets(self)
         _range(self, "depth_range")

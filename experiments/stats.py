@@ -70,16 +70,29 @@ def paired_difference(fills_a: Any, fills_b: Any, target: float,
                       settings: StatsSettings | None = None) -> dict[str, Any]:
     """RMSE(a) − RMSE(b) (percent points) on paired episodes (same worlds, same order), with
     a bootstrap percentile interval and the bootstrap share of resamples where a is better."""
-    s = settings or StatsSettings()
     a = 100.0 * _fills(fills_a, "fills_a")
     b = 100.0 * _fills(fills_b, "fills_b")
     if a.size != b.size or a.size == 0:
         raise InputError(f"paired fills must have the same non-zero length, got {a.size} and "
                          f"{b.size}", field="fills_b")
     t = 100.0 * float(target)
+    return paired_rmse_difference((a - t) ** 2, (b - t) ** 2, settings)
 
-    def rmse(Y: np.ndarray) -> np.ndarray:
-        return np.sqrt(np.mean((Y - t) ** 2, axis=-1))
+
+def paired_rmse_difference(sq_a: Any, sq_b: Any,
+                           settings: StatsSettings | None = None) -> dict[str, Any]:
+    """sqrt(mean(sq_a)) − sqrt(mean(sq_b)) for paired per-episode squared errors (points²; e.g.
+    expected squared errors over replays), with the bootstrap interval and P(a better) of
+    :func:`paired_difference`."""
+    s = settings or StatsSettings()
+    a = _fills(sq_a, "sq_a")
+    b = _fills(sq_b, "sq_b")
+    if a.size != b.size or a.size == 0 or (a < 0).any() or (b < 0).any():
+        raise InputError(f"paired squared errors must be >= 0 with the same non-zero length, "
+                         f"got {a.size} and {b.size}", field="sq_b")
+
+    def rmse(sq: np.ndarray) -> np.ndarray:
+        return np.sqrt(np.mean(sq, axis=-1))
 
     diff = float(rmse(a) - rmse(b))
     rng = np.random.default_rng(np.random.SeedSequence([s.seed, a.size, 0xD1FF]))

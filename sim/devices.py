@@ -390,6 +390,11 @@ class SimRobot(Robot):
         if not self._tared_in(world):
             raise DeviceError("sim: weigh() before tare() in this world; tare the empty bucket "
                               "first")
+        return self.weighed_mass(world)
+
+    def weighed_mass(self, world: World) -> float:
+        """What a weighing of ``world`` reads (kg): the mean of ``weigh_samples`` tared readings
+        ``-Fz / g`` of its wrist sensor (drawing from that world's sensor stream)."""
         g = self.rig.params.force.gravity
         fz = np.mean([world.wrist_force()[2] for _ in range(self.settings.weigh_samples)])
         return float(-fz / g)

@@ -46,7 +46,11 @@ def test_closed_loop_json_has_the_documented_schema(suite_out) -> None:
         for st in per.values():
             assert set(st) == {"n", "mean", "std", "rmse", "within_10", "pred_bias",
                                "pred_err_sd", "coverage_90", "pred_bias_ci", "pred_err_sd_ci",
-                               "coverage_90_ci", "foreseen_miss", "rmse_unforeseen"}
+                               "coverage_90_ci", "foreseen_miss", "rmse_unforeseen", "world"}
+            w = st["world"]  # every executed scoop rerun 16 times (the default)
+            assert w["n"] == EPISODES and w["replays"] == 16
+            assert 0.0 < w["scatter_sd"] < 10.0 and math.isfinite(w["rmse"])
+            assert w["err_sd"] >= w["scatter_sd"] * (1 - 1e-12)  # scatter is part of it
             lo, hi = st["pred_bias_ci"]
             assert lo <= st["pred_bias"] <= hi
             lo, hi = st["pred_err_sd_ci"]
@@ -56,16 +60,19 @@ def test_closed_loop_json_has_the_documented_schema(suite_out) -> None:
             assert 0.0 <= st["within_10"] <= 1.0
             if ctrl == "heuristic":
                 assert st["coverage_90"] is None  # deterministic: no interval
+                assert w["coverage_90"] is None
                 assert st["coverage_90_ci"] is None
                 assert st["foreseen_miss"] is None and st["rmse_unforeseen"] is None
             else:
                 assert 0.0 <= st["coverage_90"] <= 1.0
+                assert 0.0 <= w["coverage_90"] <= 1.0
                 lo, hi = st["coverage_90_ci"]
                 assert 0.0 <= lo <= st["coverage_90"] <= hi <= 1.0
                 assert 0 <= st["foreseen_miss"] <= st["n"]
                 if st["foreseen_miss"] == 0:
                     assert st["rmse_unforeseen"] == pytest.approx(st["rmse"])
         assert len(bins[ctrl]) == 5
+        assert all((b["world_bias"] is None) == (b["n"] == 0) for b in bins[ctrl])
         assert sum(b["n"] for b in bins[ctrl]) == EPISODES * len(TARGETS)
 
 
@@ -115,9 +122,30 @@ def test_closed_loop_runs_every_controller_on_the_same_worlds(suite_out) -> None
     assert all(0.005 <= d <= 0.05 for d in depths)
 
 
+def test_closed_loop_world_expected_scores_come_from_each_episodes_reruns(suite_out) -> None:
+    details = _json(suite_out / "closed-loop" / "closed_loop_details.json")
+    eps = details["episodes"]
+    assert all(e["replays"]["n"] == 16 for e in eps)
+    for e in eps:  # the reruns of one world scatter around its realised fill
+        assert abs(e["replays"]["mean"] - e["fill"]) < 0.15
+        assert e["replays"]["mse"] >= (e["replays"]["mean"] - e["target"]) ** 2 - 1e-12
+    for ctrl, per in details["stats"].items():
+        for key, st in per.items():
+            mine = [e for e in eps if e["controller"] == ctrl
+                    and str(round(100 * e["target"])) == key]
+            rmse = 100 * float(np.sqrt(np.mean([e["replays"]["mse"] for e in mine])))
+            assert st["world"]["rmse"] == pytest.approx(rmse)
+    paired = details["paired_world_rmse_vs_vhgpr"]
+    assert set(paired) == {"homoscedastic", "heuristic"}
+    for per in paired.values():
+        for d in per.values():
+            assert d["n"] == EPISODES and d["ci"][0] <= d["rmse_diff"] <= d["ci"][1]
+
+
 def test_closed_loop_histogram_and_table_are_in_the_report(suite_out) -> None:
     md = (suite_out / "closed-loop" / "report.md").read_text()
     assert "closed_loop_hist.png" in md and "RMSE [95% CI]" in md
+    assert "World-expected scores" in md and "world RMSE" in md
     for ctrl in CONTROLLERS:
         assert ctrl in md
 
