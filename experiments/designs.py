@@ -8,9 +8,11 @@ collections: a trial outside the focus is the same trial for every focus share,
 :class:`~bucketfill.core.exploration.ExplorationSettings`) and reports per design:
 
 - the closed loop with VHGPR alone (:func:`~bucketfill.experiments.closed_loop.run_closed_loop`,
-  ``episodes`` per target): per seed the RMSE per target, the prediction bias and 90 %
-  coverage per target, the largest |bias| of the depth bins with at least 5 episodes, and
-  whether every such bin lies within ±2.5 points (the issue's goal);
+  ``episodes`` per target): per seed the RMSE per target, its world-expected RMSE (every
+  executed scoop rerun in its world, :mod:`bucketfill.experiments.replays`: the same states
+  without the luck of each scoop's one draw), the prediction bias and 90 % coverage per
+  target, the largest |bias| of the depth bins with at least 5 episodes, and whether every
+  such bin lies within ±2.5 points (the issue's goal);
 - the fill model at fixed states, free of the closed loop's choices: RMSE and bias (points) on
   ``fresh_trials`` fresh random trials of every kind (no focus) and on ``focus_trials`` fresh
   trials all drawn in the focus region (scooping straight after a deep penetration);
@@ -110,8 +112,12 @@ def run_scores(summary: dict[str, Any], targets: Sequence[float]) -> dict[str, A
     v = summary["vhgpr"]
     keys = [target_key(t) for t in targets]
     worst = max_bin_bias(summary["bins"]["vhgpr"])
+    world = [v[k].get("world") for k in keys]
     return {
         "rmse": {k: v[k]["rmse"] for k in keys},
+        "world_rmse": {k: w["rmse"] if w else None for k, w in zip(keys, world, strict=True)},
+        "mean_world_rmse": float(np.mean([w["rmse"] for w in world]))
+        if all(world) else None,
         "pred_bias": {k: v[k]["pred_bias"] for k in keys},
         "coverage_90": {k: v[k]["coverage_90"] for k in keys},
         "mean_rmse": float(np.mean([v[k]["rmse"] for k in keys])),
@@ -124,6 +130,13 @@ def _mean_se(x: Sequence[float]) -> dict[str, float | None]:
     a = np.asarray(x, dtype=float)
     return {"mean": float(a.mean()) if a.size else None,
             "se": float(a.std(ddof=1) / math.sqrt(a.size)) if a.size > 1 else None}
+
+
+def _mean_or_none(x: Sequence[float | None]) -> float | None:
+    """The mean of ``x``, ``None`` when any value is missing (runs without reruns)."""
+    if not x or any(v is None for v in x):
+        return None
+    return float(np.mean([float(v) for v in x if v is not None]))
 
 
 def _paired(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]],
@@ -153,6 +166,8 @@ def summarise(runs: dict[str, dict[int, dict[str, Any]]], targets: Sequence[floa
             "rmse": {k: float(np.mean([r["closed_loop"]["rmse"][k] for r in rs.values()]))
                      for k in keys},
             "mean_rmse": float(np.mean([r["closed_loop"]["mean_rmse"] for r in rs.values()])),
+            "mean_world_rmse": _mean_or_none([r["closed_loop"].get("mean_world_rmse")
+                                              for r in rs.values()]),
             "abs_pred_bias": {k: float(np.mean([abs(r["closed_loop"]["pred_bias"][k])
                                                 for r in rs.values()])) for k in keys},
             "seeds_bins_within_goal": sum(bool(r["closed_loop"]["bins_within_goal"])
@@ -164,6 +179,8 @@ def summarise(runs: dict[str, dict[int, dict[str, Any]]], targets: Sequence[floa
             ref = runs[designs[0]]
             out[d]["vs_first"] = {
                 "mean_rmse": _paired(rs, ref, lambda r: r["closed_loop"]["mean_rmse"]),
+                "mean_world_rmse": _paired(rs, ref,
+                                           lambda r: r["closed_loop"].get("mean_world_rmse")),
                 "max_bin_bias": _paired(rs, ref, lambda r: r["closed_loop"]["max_bin_bias"]),
                 "fresh_rmse": _paired(rs, ref, lambda r: r["fresh"]["rmse"]),
                 "focus_rmse": _paired(rs, ref, lambda r: r["focus"]["rmse"]),
@@ -234,9 +251,11 @@ def designs_table(result: dict[str, Any]) -> str:
     keys = [target_key(t) for t in s["targets"]]
     n = len(s["seeds"])
     lines = [f"{'design':<12} " + " ".join(f"RMSE {k:>3}" for k in keys)
-             + f"  {'|bias|':>6}  {'bins ok':>7}  {'fresh':>6}  {'focus':>6}"]
+             + f"  {'world':>6}  {'|bias|':>6}  {'bins ok':>7}  {'fresh':>6}  {'focus':>6}"]
     for d, v in result["summary"].items():
+        world = v.get("mean_world_rmse")
         lines.append(f"{d:<12} " + " ".join(f"{v['rmse'][k]:8.2f}" for k in keys)
+                     + f"  {'-' if world is None else f'{world:.2f}':>6}"
                      + f"  {np.mean(list(v['abs_pred_bias'].values())):6.2f}"
                      + f"  {v['seeds_bins_within_goal']:>3}/{n:<3}  {v['fresh_rmse']:6.2f}"
                      + f"  {v['focus_rmse']:6.2f}")

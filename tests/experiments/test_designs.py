@@ -43,6 +43,28 @@ def test_run_scores_from_a_closed_loop_summary():
     sc = run_scores(summary, (0.4, 0.95))
     assert sc["mean_rmse"] == pytest.approx(3.0) and sc["rmse"] == {"40": 2.0, "95": 4.0}
     assert sc["max_bin_bias"] == 3.0 and sc["bins_within_goal"] is False
+    assert sc["mean_world_rmse"] is None and sc["world_rmse"] == {"40": None, "95": None}
+    summary["vhgpr"]["40"]["world"] = {"rmse": 2.5}
+    assert run_scores(summary, (0.4, 0.95))["mean_world_rmse"] is None  # one target without
+    summary["vhgpr"]["95"]["world"] = {"rmse": 3.5}
+    sc = run_scores(summary, (0.4, 0.95))
+    assert sc["mean_world_rmse"] == pytest.approx(3.0)
+    assert sc["world_rmse"] == {"40": 2.5, "95": 3.5}
+
+
+def test_summarise_pairs_the_world_expected_rmse_by_seed():
+    runs = {"focus 0": {0: _run(3.0, 2.0, 1.0, 4.0, 5.0), 1: _run(2.0, 2.0, 1.0, 3.5, 6.0)},
+            "focus 0.1": {0: _run(2.0, 2.0, 1.0, 4.2, 4.0), 1: _run(2.0, 1.0, 1.5, 3.5, 4.5)}}
+    for d, worlds in (("focus 0", (3.0, 2.5)), ("focus 0.1", (2.0, 2.7))):
+        for seed, w in enumerate(worlds):
+            runs[d][seed]["closed_loop"]["mean_world_rmse"] = w
+    out = summarise(runs, (0.4, 0.65))
+    assert out["focus 0"]["mean_world_rmse"] == pytest.approx(2.75)
+    d = out["focus 0.1"]["vs_first"]["mean_world_rmse"]
+    assert d["per_seed"] == pytest.approx([-1.0, 0.2]) and d["mean"] == pytest.approx(-0.4)
+    text = designs_table({"settings": {"targets": [0.4, 0.65], "seeds": [0, 1]},
+                          "summary": out})
+    assert "mean_world_rmse -0.4 ± 0.60" in text and " 2.35 " in text
 
 
 def test_summarise_pairs_the_designs_by_seed():
@@ -60,6 +82,7 @@ def test_summarise_pairs_the_designs_by_seed():
     assert d["max_bin_bias"]["mean"] == pytest.approx(-1.05)
     assert d["max_bin_bias"]["se"] == pytest.approx(np.std([-2.6, 0.5], ddof=1) / np.sqrt(2))
     assert d["focus_rmse"]["per_seed"] == pytest.approx([-1.0, -1.5])
+    assert a["mean_world_rmse"] is None and d["mean_world_rmse"]["per_seed"] == []
     text = designs_table({"settings": {"targets": [0.4, 0.65], "seeds": [0, 1, 2]},
                           "summary": out})
     assert "focus 0.1 − focus 0" in text and "max_bin_bias -1.1 ± 1.55" in text
@@ -90,6 +113,7 @@ def test_a_tiny_design_study_runs_every_design_at_every_seed(tmp_path):
         for r in rs.values():
             assert r["fresh"]["n"] == 3 and r["focus"]["n"] == 3
             assert np.isfinite(r["closed_loop"]["rmse"]["40"])
+            assert np.isfinite(r["closed_loop"]["mean_world_rmse"])
     assert len(res["summary"]["focus 0.5"]["vs_first"]["mean_rmse"]["per_seed"]) == 2
     # the focus test set lies in the focus region; the collections carry their designs
     assert all(0.041 <= rec.drag_depth <= 0.05 and len(rec.drag_lengths) == 0
