@@ -102,6 +102,12 @@ def experiment() -> None:
     """The seed's Chapter 4 experiments on the simulator (report folders: Markdown, JSON, PNG)."""
 
 
+replays_option = click.option(
+    "--replays", type=int, default=ClosedLoopSettings.replays, show_default=True,
+    help="Rerun each executed (evaluation) scoop this many times in a copy of its world from "
+         "just before it, for the world-expected scores (0: none).")
+
+
 def _closed_loop_settings(episodes: int, seed: int, targets: str, depth_range: str,
                           samples: int | None, controllers: str, bootstrap: int,
                           data: DataSettings, replays: int = ClosedLoopSettings.replays
@@ -131,9 +137,7 @@ def _closed_loop_settings(episodes: int, seed: int, targets: str, depth_range: s
 @click.option("--controllers", default="vhgpr,homoscedastic,heuristic", show_default=True)
 @click.option("--bootstrap", type=int, default=StatsSettings.resamples, show_default=True,
               help="Bootstrap resamples.")
-@click.option("--replays", type=int, default=ClosedLoopSettings.replays, show_default=True,
-              help="Rerun each executed scoop this many times in a copy of its world from just "
-                   "before it, for the world-expected scores (0: none).")
+@replays_option
 @boundary_share_option
 @focus_share_option
 def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | None,
@@ -188,11 +192,12 @@ def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | N
 @click.option("--explore-drag", type=float, default=0.0, show_default=True,
               help="Collection rounds: the chance of one more drag where the controller would "
               "scoop (0: never).")
+@replays_option
 def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, episodes: int,
              initial_trials: int, reference_trials: int, eval_episodes: int, fill_points: int,
              soil_points: int, targets: str, samples: int | None,
              boundary_share: float, focus_share: float, explore_sd: float,
-             explore_drag: float) -> None:
+             explore_drag: float, replays: int) -> None:
     """The data flywheel: start from random trials, then collect with the model, retrain."""
     from bucketfill.experiments.flywheel import FlywheelSettings, run_flywheel
 
@@ -202,12 +207,14 @@ def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, epi
                          fill_points=fill_points, soil_points=soil_points,
                          targets=_floats(targets, "targets"), samples=samples,
                          boundary_share=boundary_share, focus_share=focus_share,
-                         explore_sd=explore_sd,
-                         explore_drag=explore_drag, seed=seed)
+                         explore_sd=explore_sd, explore_drag=explore_drag, replays=replays,
+                         seed=seed)
     res = run_flywheel(_out(out), s, progress=progress, echo=_say)
     for key, ev in res["evaluation"].items():
         click.echo(f"{key:<10} {ev['n_trials']:4d} trials  " + "  ".join(
-            f"{k} %: RMSE {v['rmse']:.1f} bias {v['pred_bias']:+.1f} cov {v['coverage_90']}"
+            f"{k} %: RMSE {v['rmse']:.1f}"
+            + (f" (world {v['world']['rmse']:.1f})" if v.get("world") else "")
+            + f" bias {v['pred_bias']:+.1f} cov {v['coverage_90']}"
             for k, v in ev["scores"].items()))
     click.echo(f"report: {Path(out) / 'report.md'} ({res['seconds']:.0f} s)")
 

@@ -37,7 +37,7 @@ from bucketfill.core.rig import RigSpec
 from bucketfill.core.trials import TrialDataset
 from bucketfill.experiments.controllers import BundleController, RecordingController
 from bucketfill.experiments.data import ensure_data, load_controllers, train_controllers
-from bucketfill.experiments.replays import ReplayingSimRobot, replay_record, world_scores
+from bucketfill.experiments.replays import ReplayingSimRobot, attach_replays, world_scores
 from bucketfill.experiments.report import Report, fmt, new_figure, text_table
 from bucketfill.experiments.settings import ClosedLoopSettings, target_key
 from bucketfill.experiments.stats import (
@@ -453,12 +453,7 @@ def _run_episodes(out: Path, s: ClosedLoopSettings, params: WorldParams, rig: Ri
                         outcome = loop.run_trial(plan)
                         logs = ctrl.trials[-1] if ctrl.trials else []
                         rec = _episode_record(ctrl_name, ep, plan, outcome, logs)
-                        if isinstance(robot, ReplayingSimRobot):
-                            t_rep = time.perf_counter()
-                            fills = robot.replay(s.replays, plan.seed)
-                            rec["replays"] = None if fills is None or rec["fill"] is None \
-                                else replay_record(fills, plan.target, rec["interval_90"])
-                            replay_s += time.perf_counter() - t_rep
+                        replay_s += attach_replays(rec, robot, s.replays, plan.seed)
                         episodes.append(rec)
                         if bar is not None:
                             bar.update(1)

@@ -38,9 +38,10 @@ from bucketfill.core.limits import check_targets
 from bucketfill.core.trials import TrialDataset, TrialRecord, TrialWriter
 from bucketfill.experiments.closed_loop import prediction_scores
 from bucketfill.experiments.controllers import check_exploration
+from bucketfill.experiments.replays import ReplayingSimRobot, attach_replays, world_scores
 from bucketfill.experiments.report import Report, fmt, new_figure
-from bucketfill.experiments.settings import TARGETS, target_key
-from bucketfill.experiments.stats import paired_difference
+from bucketfill.experiments.settings import TARGETS, check_replays, target_key
+from bucketfill.experiments.stats import paired_difference, paired_rmse_difference
 from bucketfill.models.bundleset import ControllerBundle
 
 Echo = Callable[[str], None]
@@ -67,7 +68,9 @@ class FlywheelSettings:
     ``explore_sd`` and ``explore_drag`` how the collection rounds' episodes explore about the
     controller's choices (:class:`~bucketfill.experiments.controllers.ExploringController`: the
     scoop's Gaussian step in box widths, the chance of one more drag where it would scoop; the
-    evaluation episodes never explore); ``seed`` seeds everything.
+    evaluation episodes never explore); ``replays`` reruns of every evaluation episode's scoop
+    in its world for the world-expected scores (:mod:`bucketfill.experiments.replays`; 0:
+    none); ``seed`` seeds everything.
     """
 
     rounds: int = 3
@@ -84,6 +87,7 @@ class FlywheelSettings:
     focus_share: float = DEFAULT_FOCUS_SHARE
     explore_sd: float = 0.0
     explore_drag: float = 0.0
+    replays: int = 16
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -102,6 +106,7 @@ class FlywheelSettings:
             raise InputError(f"seed must be a non-negative integer, got {self.seed!r}",
                              field="seed")
         check_targets(self.targets)
+        check_replays(self.replays)
         ExplorationSettings(boundary_share=self.boundary_share,
                             focus_share=self.focus_share)  # raises on a bad share
         check_exploration(self.explore_sd, self.explore_drag, ("explore_sd", "explore_drag"))
@@ -154,6 +159,7 @@ def target_scores(episodes: list[dict[str, Any]], targets: Sequence[float]
             "mean": float(y.mean()) if y.size else None,
             "rmse": float(np.sqrt(np.mean((y - 100 * t) ** 2))) if y.size else None,
             **prediction_scores(eps),
+            "world": world_scores(eps),
         }
     return out
 
@@ -163,7 +169,9 @@ def paired_scores(a: list[dict[str, Any]], b: list[dict[str, Any]], targets: Seq
     """Per target key: RMSE(a) − RMSE(b) in points on the evaluation episodes both models
     finished (paired by episode: the same world, depth and seed), with its bootstrap interval
     (:func:`~bucketfill.experiments.stats.paired_difference`) and a verdict — "better" (the
-    interval below 0), "worse" (above 0) or "same" (it holds 0); None without common episodes."""
+    interval below 0), "worse" (above 0) or "same" (it holds 0); None without common episodes.
+    Under ``"world"`` the same for the world-expected RMSEs of the episodes both replayed
+    (:func:`~bucketfill.experiments.stats.paired_rmse_difference`; None without reruns)."""
     out: dict[str, dict[str, Any] | None] = {}
     for t in targets:
         fa = {e["episode"]: e["fill"] for e in a if e["target"] == t and e["fill"] is not None}
@@ -172,11 +180,22 @@ def paired_scores(a: list[dict[str, Any]], b: list[dict[str, Any]], targets: Seq
         if not common:
             out[target_key(t)] = None
             continue
-        d = paired_difference([fa[i] for i in common], [fb[i] for i in common], t)
-        lo, hi = d["ci"]
-        d["verdict"] = "better" if hi < 0 else "worse" if lo > 0 else "same"
+        d = _verdict(paired_difference([fa[i] for i in common], [fb[i] for i in common], t))
+        wa = {e["episode"]: 1e4 * e["replays"]["mse"] for e in a
+              if e["target"] == t and e.get("replays")}
+        wb = {e["episode"]: 1e4 * e["replays"]["mse"] for e in b
+              if e["target"] == t and e.get("replays")}
+        both = sorted(set(wa) & set(wb))
+        d["world"] = _verdict(paired_rmse_difference([wa[i] for i in both],
+                                                     [wb[i] for i in both])) if both else None
         out[target_key(t)] = d
     return out
+
+
+def _verdict(d: dict[str, Any]) -> dict[str, Any]:
+    lo, hi = d["ci"]
+    d["verdict"] = "better" if hi < 0 else "worse" if lo > 0 else "same"
+    return d
 
 
 class _Rig:
@@ -185,7 +204,7 @@ class _Rig:
     def __init__(self, data: Path, seed: int) -> None:
         from bucketfill.client.loop import RigSpec
         from bucketfill.core.geometry import DepthMapSpec
-        from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
+        from bucketfill.sim.devices import SimDepthCamera, SimRig
         from bucketfill.sim.params import WorldParams
 
         man = TrialDataset(data).manifest
@@ -193,14 +212,20 @@ class _Rig:
         self.spec = DepthMapSpec.from_dict(man["depth_map"])
         self.rig = RigSpec.from_world_params(self.params, spec=self.spec)
         self.sim = SimRig(seed=seed, params=self.params)
-        self.robot, self.camera = SimRobot(rig=self.sim), SimDepthCamera(rig=self.sim)
+        self.robot = ReplayingSimRobot(rig=self.sim)
+        self.camera = SimDepthCamera(rig=self.sim)
+
+    def _reset(self, plan: Any) -> None:
+        self.sim.reset(plan.seed)
+        self.robot.forget()
 
     def run(self, bundle: ControllerBundle, plans: Sequence[Any], log: Path, name: str,
-            samples: int | None, seed: int, explore: tuple[float, float] = (0.0, 0.0)
-            ) -> list[dict[str, Any]]:
+            samples: int | None, seed: int, explore: tuple[float, float] = (0.0, 0.0),
+            replays: int = 0) -> list[dict[str, Any]]:
         """Run ``plans`` with ``bundle``'s controller into the trial log ``log``; return one
         record per episode (the closed-loop experiment's episode records). ``explore``:
-        (action_sd, extra_drag) of an :class:`ExploringController` (0, 0: the plain one)."""
+        (action_sd, extra_drag) of an :class:`ExploringController` (0, 0: the plain one);
+        ``replays``: reruns of each episode's scoop (:func:`attach_replays`; 0: none)."""
         from bucketfill.client.loop import DigLoop
         from bucketfill.client.store import TrialStore
         from bucketfill.experiments.closed_loop import _episode_record
@@ -211,13 +236,14 @@ class _Rig:
         episodes = []
         with TrialStore(log) as store, self.robot, self.camera:
             loop = DigLoop(self.robot, self.camera, store, ctrl, self.rig, fallback="stop",
-                           prepare_trial=lambda plan: self.sim.reset(plan.seed),
+                           prepare_trial=self._reset,
                            run_config={"command": "experiment flywheel", "controller": name},
                            run_seed=seed)
             for i, plan in enumerate(plans):
                 outcome = loop.run_trial(plan)
                 rec = _episode_record(name, i, plan, outcome, ctrl.trials[-1])
                 rec["explored"] = [x["explored"] for x in ctrl.trials[-1] if "explored" in x]
+                attach_replays(rec, self.robot, replays, plan.seed)
                 episodes.append(rec)
         return episodes
 
@@ -299,7 +325,7 @@ def run_flywheel(out: str | Path, settings: FlywheelSettings, *, progress: bool 
         log.parent.mkdir(exist_ok=True)
         for suffix in ("", "-wal", "-shm", ".lock"):
             Path(f"{log}{suffix}").unlink(missing_ok=True)
-        eps = rig.run(bundle, eval_plans, log, key, s.samples, s.seed)
+        eps = rig.run(bundle, eval_plans, log, key, s.samples, s.seed, replays=s.replays)
         evaluation[key] = {"n_trials": len(TrialDataset(d)), "scores": target_scores(
             eps, s.targets), "episodes": eps}
         sc = evaluation[key]["scores"]
@@ -344,12 +370,15 @@ the central 90 % predictive interval.""")
     for k in [*keys, "reference"]:
         for t in s.targets:
             sc = ev[k]["scores"][target_key(t)]
+            w = sc.get("world") or {}
             rows.append([k, ev[k]["n_trials"], f"{target_key(t)} %", fmt(sc["mean"]),
-                         fmt(sc["rmse"]), fmt(sc["pred_bias"]), fmt(sc["pred_err_sd"]),
-                         fmt(sc["coverage_90"], 2)])
-    report.section("Evaluation")
-    report.table(["model", "trials", "target", "mean", "RMSE", "pred bias", "pred err sd",
-                  "cov 90"], rows)
+                         fmt(sc["rmse"]), fmt(w.get("rmse")), fmt(sc["pred_bias"]),
+                         fmt(w.get("bias")), fmt(sc["pred_err_sd"]),
+                         fmt(sc["coverage_90"], 2), fmt(w.get("coverage_90"), 2)])
+    report.section("Evaluation", f"""`world`: world-expected, each evaluation scoop rerun
+{s.replays} times in its world (`-` without reruns).""")
+    report.table(["model", "trials", "target", "mean", "RMSE", "world RMSE", "pred bias",
+                  "world bias", "pred err sd", "cov 90", "world cov 90"], rows)
 
     def cell(d: dict[str, Any] | None) -> str:
         if d is None:
@@ -361,8 +390,11 @@ the central 90 % predictive interval.""")
 RMSE of a model minus RMSE of another on the evaluation episodes both finished (the same
 worlds; points, 95 % bootstrap interval): "better" where the interval lies below 0, "worse"
 above, "same" where it holds 0.""")
-    report.table(["model", "against", *[f"{target_key(t)} %" for t in s.targets]],
-                 [[k, against, *[cell(paired[group][k][target_key(t)]) for t in s.targets]]
+    report.table(["model", "against", *[f"{target_key(t)} %" for t in s.targets],
+                  *[f"world {target_key(t)} %" for t in s.targets]],
+                 [[k, against, *[cell(paired[group][k][target_key(t)]) for t in s.targets],
+                   *[cell((paired[group][k][target_key(t)] or {}).get("world"))
+                     for t in s.targets]]
                   for group, against_of in (("vs_previous", None), ("vs_reference", "reference"))
                   for k in paired[group]
                   for against in [against_of or keys[keys.index(k) - 1]]])

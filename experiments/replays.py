@@ -19,6 +19,7 @@ predicted − realised, the expected 90 % coverage and the scoop scatter itself.
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -67,6 +68,19 @@ class ReplayingSimRobot(SimRobot):
             w.scoop(self.action_run, settle=False)
             fills[r] = max(0.0, fill_factor_of(self.weighed_mass(w), rig))
         return fills
+
+
+def attach_replays(record: dict[str, Any], robot: SimRobot, replays: int, key: int) -> float:
+    """Put the :func:`replay_record` of ``replays`` reruns of the episode's scoop under
+    ``record["replays"]`` (``None`` when the episode ran no scoop or got no fill), if ``robot``
+    is a :class:`ReplayingSimRobot` and ``replays`` > 0; returns the seconds it took."""
+    if not isinstance(robot, ReplayingSimRobot) or replays <= 0:
+        return 0.0
+    t = time.perf_counter()
+    fills = robot.replay(replays, key)
+    record["replays"] = None if fills is None or record.get("fill") is None \
+        else replay_record(fills, record["target"], record.get("interval_90"))
+    return time.perf_counter() - t
 
 
 def replay_record(fills: np.ndarray, target: float,

@@ -29,6 +29,14 @@ def _pos_int(obj: Any, name: str, minimum: int = 1) -> None:
         raise InputError(f"{name} must be an integer >= {minimum}, got {v!r}", field=name)
 
 
+def check_replays(value: Any) -> None:
+    """Raise ``InputError`` unless ``value`` is a number of scoop reruns: 0 (none) or an
+    integer >= 2 (a spread needs two)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0 or value == 1:
+        raise InputError(f"replays must be 0 (none) or at least 2 (a spread needs two), got "
+                         f"{value!r}", field="replays")
+
+
 def _seed(obj: Any) -> None:
     _pos_int(obj, "seed", 0)
 
@@ -144,10 +152,7 @@ class ClosedLoopSettings:
 
     def __post_init__(self) -> None:
         _pos_int(self, "episodes", 1)
-        _pos_int(self, "replays", 0)
-        if self.replays == 1:
-            raise InputError("replays must be 0 (none) or at least 2 (a spread needs two), "
-                             "got 1", field="replays")
+        check_replays(self.replays)
         _seed(self)
         _targets(self)
         _range(self, "depth_range")

@@ -56,11 +56,18 @@ def test_target_scores_in_points_per_target():
     assert sc["40"]["rmse"] == pytest.approx(2.0) and sc["40"]["mean"] == pytest.approx(40.0)
     assert sc["40"]["pred_bias"] == pytest.approx(0.0) and sc["40"]["coverage_90"] == 0.5
     assert sc["65"]["n"] == 0 and sc["65"]["rmse"] is None
+    assert sc["40"]["world"] is None  # no reruns
 
 
 def test_settings_refuse_zero_rounds():
     with pytest.raises(InputError, match="rounds"):
         FlywheelSettings(rounds=0)
+
+
+@pytest.mark.parametrize("bad", [1, -2, 2.0, None])
+def test_settings_refuse_a_bad_number_of_replays(bad):
+    with pytest.raises(InputError, match="replays must be 0"):
+        FlywheelSettings(replays=bad)
 
 
 @pytest.mark.slow
@@ -70,7 +77,7 @@ def test_a_tiny_flywheel_grows_its_data_by_the_exported_episodes(tmp_path):
                  "--initial-trials", "12", "--reference-trials", "12", "--eval-episodes", "1",
                  "--fill-points", "20", "--soil-points", "30", "--samples", "8",
                  "--targets", "0.4,0.65", "--explore-sd", "0.1", "--explore-drag", "0.5",
-                 "--no-progress"])
+                 "--replays", "3", "--no-progress"])
     assert code == 0
     res = json.loads((out / "flywheel.json").read_text())
     # every collected episode scoops once, about the optimum
@@ -86,6 +93,11 @@ def test_a_tiny_flywheel_grows_its_data_by_the_exported_episodes(tmp_path):
     assert len(TrialDataset(out / "round2" / "data")) == ev["round2"]["n_trials"]
     for k in ev:
         assert set(ev[k]["scores"]) == {"40", "65"}
+        for sc in ev[k]["scores"].values():  # the evaluation episode rerun 3 times
+            assert sc["world"]["n"] == 1 and sc["world"]["replays"] == 3
+            assert abs(sc["world"]["mean"] - sc["mean"]) < 15.0
+    episodes = json.loads((out / "flywheel_episodes.json").read_text())
+    assert all(e["replays"]["n"] == 3 for eps in episodes.values() for e in eps)
     paired = res["paired_rmse"]
     assert set(paired["vs_reference"]) == {"round0", "round1", "round2"}
     assert set(paired["vs_previous"]) == {"round1", "round2"}
@@ -118,8 +130,23 @@ def test_paired_scores_pair_finished_episodes_and_give_a_verdict():
     assert sc["40"]["verdict"] == "better" and sc["40"]["ci"][1] < 0
     assert sc["65"]["rmse_diff"] == pytest.approx(0.0) and sc["65"]["verdict"] == "same"
     assert sc["95"] is None
+    assert sc["40"]["world"] is None  # no reruns: no world-expected difference
     # the other way round the same difference is "worse"
     assert paired_scores(b, a, (0.4,))["40"]["verdict"] == "worse"
+
+
+def test_paired_scores_of_the_world_expected_rmse():
+    from bucketfill.experiments.flywheel import paired_scores
+
+    # a's reruns 1 point off the target in every world, b's 3 points: a better, realised same
+    a = [{"episode": i, "target": 0.4, "fill": 0.42, "replays": {"mse": 1e-4}}
+         for i in range(10)]
+    b = [{"episode": i, "target": 0.4, "fill": 0.42, "replays": {"mse": 9e-4}}
+         for i in range(10)]
+    sc = paired_scores(a, b, (0.4,))["40"]
+    assert sc["rmse_diff"] == pytest.approx(0.0) and sc["verdict"] == "same"
+    assert sc["world"]["rmse_diff"] == pytest.approx(1.0 - 3.0)
+    assert sc["world"]["n"] == 10 and sc["world"]["verdict"] == "better"
 
 
 @pytest.mark.parametrize("kw", [{"explore_sd": -0.01}, {"explore_sd": 1.01},
