@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -85,9 +84,11 @@ def _hash_arrays(*arrays: np.ndarray) -> str:
 
 def _metrics(
     model: GPModel, X: np.ndarray, y: np.ndarray, y_train: np.ndarray
-) -> dict[str, float]:
+) -> dict[str, Any]:
+    """Held-out NMSE and NLPD of ``model`` on (X, y); both ``None`` (JSON null) without
+    held-out points (``holdout`` 0: the model trained on every trial)."""
     if X.shape[0] == 0:
-        return {"nmse": math.nan, "nlpd": math.nan, "n_test": 0}
+        return {"nmse": None, "nlpd": None, "n_test": 0}
     mean, _ = model.predict(X)
     lpd = model.log_predictive_density(X, y)
     return {
@@ -183,6 +184,11 @@ def _subsample(X: np.ndarray, Y: np.ndarray, n: int, rng: np.random.Generator
     return X[idx], Y[idx]
 
 
+def _score(value: float | None) -> str:
+    """A held-out score for the log and the table: 3 decimals, ``-`` without held-out trials."""
+    return "-" if value is None else f"{value:.3f}"
+
+
 def _fit_and_score(label: str, model: GPModel, X: np.ndarray, y: np.ndarray, X_e: np.ndarray,
                    y_e: np.ndarray, say: Callable[[str], None]
                    ) -> tuple[dict[str, Any], list[str]]:
@@ -192,7 +198,7 @@ def _fit_and_score(label: str, model: GPModel, X: np.ndarray, y: np.ndarray, X_e
     model.fit(X, y)
     m = _metrics(model, X_e, y_e, y)
     m.update(n_train=int(X.shape[0]), fit_seconds=time.perf_counter() - t, fit=model.fit_report)
-    say(f"{label}: n={X.shape[0]} NMSE={m['nmse']:.3f} NLPD={m['nlpd']:.3f} "
+    say(f"{label}: n={X.shape[0]} NMSE={_score(m['nmse'])} NLPD={_score(m['nlpd'])} "
         f"({m['fit_seconds']:.1f} s; {_fit_line(model)})")
     return m, [f"{label}: {w}" for w in model.fit_warnings()]
 
@@ -311,7 +317,8 @@ def metrics_table(metrics: dict[str, Any]) -> str:
         status = "converged" if fit.get("converged") else ("NOT converged" if fit else "-")
         ratio = fit.get("noise_sd_ratio")
         lines.append(
-            f"{name:<8} {m['n_train']:>8d} {m['n_test']:>7d} {m['nmse']:>8.3f} {m['nlpd']:>8.3f} "
+            f"{name:<8} {m['n_train']:>8d} {m['n_test']:>7d} {_score(m['nmse']):>8} "
+            f"{_score(m['nlpd']):>8} "
             f"{status:>13} {fit.get('iterations', 0):>5d} "
             f"{'-' if ratio is None else f'{ratio:.2f}':>14}"
         )

@@ -190,6 +190,21 @@ def test_train_command_prints_a_metrics_table_and_json(data_dir, tmp_path):
     assert loaded.model_kind == "homoscedastic"
 
 
+def test_train_with_no_holdout_fits_every_trial_and_reports_no_held_out_scores(data_dir,
+                                                                               tmp_path):
+    res = CliRunner().invoke(train, ["--data", str(data_dir), "--out", str(tmp_path),
+                                     "--fill-points", "500", "--soil-points", "40",
+                                     "--holdout", "0", "--model", "homoscedastic"])
+    assert res.exit_code == 0, res.output
+    fill_row = res.stdout.strip().splitlines()[1].split()
+    assert fill_row[:5] == ["fill", "24", "0", "-", "-"]  # one scoop per trial, all 24
+    loaded = ControllerBundle.load(json.loads(res.stdout.strip().splitlines()[-1])["bundle"])
+    assert loaded.manifest["training"]["n_holdout_trials"] == 0
+    fill = loaded.metrics["fill"]
+    assert fill["n_train"] == 24 and fill["n_test"] == 0
+    assert fill["nmse"] is None and fill["nlpd"] is None  # JSON null, not NaN
+
+
 def test_train_on_a_folder_without_trials_fails_with_one_clear_line(tmp_path, capsys):
     rc = cli_main(["train", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "b")])
     err = capsys.readouterr().err.strip().splitlines()
