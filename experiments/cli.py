@@ -193,11 +193,14 @@ def closed_loop(out: str, seed: int, threads: int, progress: bool, data: str | N
               help="Collection rounds: the chance of one more drag where the controller would "
               "scoop (0: never).")
 @replays_option
+@click.option("--holdout", type=float, default=0.0, show_default=True,
+              help="Share of each data set's trials its training holds out for the bundle's "
+                   "metrics (0: every model trains on everything it has).")
 def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, episodes: int,
              initial_trials: int, reference_trials: int, eval_episodes: int, fill_points: int,
              soil_points: int, targets: str, samples: int | None,
              boundary_share: float, focus_share: float, explore_sd: float,
-             explore_drag: float, replays: int) -> None:
+             explore_drag: float, replays: int, holdout: float) -> None:
     """The data flywheel: start from random trials, then collect with the model, retrain."""
     from bucketfill.experiments.flywheel import FlywheelSettings, run_flywheel
 
@@ -208,7 +211,7 @@ def flywheel(out: str, seed: int, threads: int, progress: bool, rounds: int, epi
                          targets=_floats(targets, "targets"), samples=samples,
                          boundary_share=boundary_share, focus_share=focus_share,
                          explore_sd=explore_sd, explore_drag=explore_drag, replays=replays,
-                         seed=seed)
+                         holdout=holdout, seed=seed)
     res = run_flywheel(_out(out), s, progress=progress, echo=_say)
     for key, ev in res["evaluation"].items():
         click.echo(f"{key:<10} {ev['n_trials']:4d} trials  " + "  ".join(

@@ -70,7 +70,10 @@ class FlywheelSettings:
     scoop's Gaussian step in box widths, the chance of one more drag where it would scoop; the
     evaluation episodes never explore); ``replays`` reruns of every evaluation episode's scoop
     in its world for the world-expected scores (:mod:`bucketfill.experiments.replays`; 0:
-    none); ``seed`` seeds everything.
+    none); ``holdout`` the share of a data set's trials its training holds out for the bundle's
+    metrics (default 0: every model, the reference too, trains on everything it has — a
+    round's retraining on everything collected; the models are judged in the closed loop);
+    ``seed`` seeds everything.
     """
 
     rounds: int = 3
@@ -88,6 +91,7 @@ class FlywheelSettings:
     explore_sd: float = 0.0
     explore_drag: float = 0.0
     replays: int = 16
+    holdout: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -107,6 +111,10 @@ class FlywheelSettings:
                              field="seed")
         check_targets(self.targets)
         check_replays(self.replays)
+        if isinstance(self.holdout, bool) or not isinstance(self.holdout, int | float) \
+                or not 0.0 <= self.holdout < 1.0:
+            raise InputError(f"holdout must be a share in [0, 1), got {self.holdout!r}",
+                             field="holdout")
         ExplorationSettings(boundary_share=self.boundary_share,
                             focus_share=self.focus_share)  # raises on a bad share
         check_exploration(self.explore_sd, self.explore_drag, ("explore_sd", "explore_drag"))
@@ -268,7 +276,8 @@ def run_flywheel(out: str | Path, settings: FlywheelSettings, *, progress: bool 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
-    cfg = TrainConfig(fill_points=s.fill_points, soil_points=s.soil_points, seed=s.seed)
+    cfg = TrainConfig(fill_points=s.fill_points, soil_points=s.soil_points,
+                      holdout=s.holdout, seed=s.seed)
 
     def train(data: Path, name: str) -> ControllerBundle:
         t = time.perf_counter()

@@ -70,6 +70,12 @@ def test_settings_refuse_a_bad_number_of_replays(bad):
         FlywheelSettings(replays=bad)
 
 
+@pytest.mark.parametrize("bad", [1.0, -0.1, True, "0.2"])
+def test_settings_refuse_a_bad_holdout(bad):
+    with pytest.raises(InputError, match="holdout must be a share"):
+        FlywheelSettings(holdout=bad)
+
+
 @pytest.mark.slow
 def test_a_tiny_flywheel_grows_its_data_by_the_exported_episodes(tmp_path):
     out = tmp_path / "fw"
@@ -91,6 +97,10 @@ def test_a_tiny_flywheel_grows_its_data_by_the_exported_episodes(tmp_path):
         12 + res["rounds"][0]["exported"] + res["rounds"][1]["exported"]]
     assert all(r["exported"] == 2 for r in res["rounds"])
     assert len(TrialDataset(out / "round2" / "data")) == ev["round2"]["n_trials"]
+    for k in ev:  # every model trains on every trial it has (holdout 0)
+        manifest = json.loads(next((out / "models" / k).glob("*/manifest.json")).read_text())
+        assert manifest["training"]["n_holdout_trials"] == 0
+        assert manifest["training"]["n_train_trials"] == ev[k]["n_trials"]
     for k in ev:
         assert set(ev[k]["scores"]) == {"40", "65"}
         for sc in ev[k]["scores"].values():  # the evaluation episode rerun 3 times
