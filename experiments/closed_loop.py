@@ -37,7 +37,12 @@ from bucketfill.core.rig import RigSpec
 from bucketfill.core.trials import TrialDataset
 from bucketfill.experiments.controllers import BundleController, RecordingController
 from bucketfill.experiments.data import ensure_data, load_controllers, train_controllers
-from bucketfill.experiments.replays import ReplayingSimRobot, attach_replays, world_scores
+from bucketfill.experiments.replays import (
+    ReplayingSimRobot,
+    attach_replays,
+    noise_tracking,
+    world_scores,
+)
 from bucketfill.experiments.report import Report, fmt, new_figure, text_table
 from bucketfill.experiments.settings import ClosedLoopSettings, target_key
 from bucketfill.experiments.stats import (
@@ -341,6 +346,8 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     report.json("closed_loop_details.json", {
         "settings": asdict(s), "stats": stats, "paired_rmse_vs_vhgpr": paired,
         "paired_world_rmse_vs_vhgpr": paired_world(s, episodes),
+        "noise_tracking": {c: noise_tracking([e for e in episodes if e["controller"] == c])
+                           for c in s.controllers},
         "model_predicted": model_floor, "reachability": reach, "goals": goals,
         "calibration_pooled": pooled_calibration(episodes, s.controllers),
         "timings_s": timings, "episodes": episodes,
@@ -605,7 +612,8 @@ def world_table(stats: dict[str, dict[str, dict[str, Any]]]) -> str:
 
 def _world_section(report: Report, s: ClosedLoopSettings,
                    stats: dict[str, dict[str, dict[str, Any]]],
-                   bins: dict[str, list[dict[str, Any]]]) -> None:
+                   bins: dict[str, list[dict[str, Any]]],
+                   episodes: list[dict[str, Any]]) -> None:
     report.section("World-expected scores", f"""
 Each executed scoop rerun {s.replays} times in a copy of its world from just before it, each
 rerun with its own physics stream (the same streams for every controller in the same world):
@@ -621,6 +629,16 @@ expected share of fills inside the model's 90 % interval.""")
     report.text("Predicted − world mean fill (points) by penetration depth, all targets:")
     report.table(["controller"] + [f"{1000 * b['depth_lo']:.0f}–{1000 * b['depth_hi']:.0f} mm"
                                    for b in edges], rows)
+    report.text("Does the model know which scoops scatter? Over each controller's episodes, "
+                "the correlation of its log predicted sd with the log sd of the scoop's reruns, "
+                "and the means of both (points):")
+    rows = []
+    for c in s.controllers:
+        nt = noise_tracking([e for e in episodes if e["controller"] == c])
+        if nt is not None:
+            rows.append([c, nt["n"], fmt(nt["corr"], 2), fmt(nt["predicted_sd"]),
+                         fmt(nt["scatter_sd"])])
+    report.table(["controller", "n", "corr(log sd)", "predicted sd", "scatter sd"], rows)
 
 
 def _write_report(report: Report, s: ClosedLoopSettings,
@@ -662,7 +680,7 @@ intervals over episodes ({s.stats.resamples} resamples).""")
     report.table(["controller"] + [f"{1000 * b['depth_lo']:.0f}–{1000 * b['depth_hi']:.0f} mm"
                                    for b in edges], rows)
     if s.replays:
-        _world_section(report, s, stats, bins)
+        _world_section(report, s, stats, bins, episodes)
     if paired:
         world = paired_world(s, episodes)
         rows = []

@@ -140,3 +140,21 @@ def world_scores(episodes: list[dict[str, Any]]) -> dict[str, Any] | None:
                 lo, hi = mean_interval(cov) if cov.std() > 0 else (cov.mean(), cov.mean())
                 out["coverage_90_ci"] = [max(0.0, float(lo)), min(1.0, float(hi))]
     return out
+
+
+def noise_tracking(episodes: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """How the model's predicted sd at the executed scoops follows the world's scatter there,
+    over the ``episodes`` with a predicted sd > 0 and reruns with a spread: ``n``, ``corr`` the
+    correlation of log predicted sd with log rerun sd (a heteroscedastic model that knows
+    which scoops scatter: clearly above 0; a homoscedastic one: about 0, its sd varying only
+    with its epistemic part), ``predicted_sd`` and ``scatter_sd`` their means (points).
+    ``None`` with fewer than 3 such episodes."""
+    pairs = [(e["predicted_sd"], e["replays"]["sd"]) for e in episodes
+             if e.get("predicted_sd") and e.get("replays") and e["replays"].get("sd")]
+    if len(pairs) < 3:
+        return None
+    p, w = (100.0 * np.array(x) for x in zip(*pairs, strict=True))
+    lp, lw = np.log(p), np.log(w)
+    corr = float(np.corrcoef(lp, lw)[0, 1]) if lp.std() > 0 and lw.std() > 0 else None
+    return {"n": len(pairs), "corr": corr, "predicted_sd": float(p.mean()),
+            "scatter_sd": float(w.mean())}

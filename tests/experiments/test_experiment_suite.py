@@ -135,6 +135,12 @@ def test_closed_loop_world_expected_scores_come_from_each_episodes_reruns(suite_
                     and str(round(100 * e["target"])) == key]
             rmse = 100 * float(np.sqrt(np.mean([e["replays"]["mse"] for e in mine])))
             assert st["world"]["rmse"] == pytest.approx(rmse)
+    tracking = details["noise_tracking"]
+    assert set(tracking) == set(CONTROLLERS)
+    assert tracking["heuristic"] is None  # no predicted sd
+    for kind in ("vhgpr", "homoscedastic"):
+        assert tracking[kind]["n"] == EPISODES * len(TARGETS)
+        assert tracking[kind]["corr"] is None or -1.0 <= tracking[kind]["corr"] <= 1.0
     paired = details["paired_world_rmse_vs_vhgpr"]
     assert set(paired) == {"homoscedastic", "heuristic"}
     for per in paired.values():

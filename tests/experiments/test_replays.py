@@ -10,7 +10,12 @@ from bucketfill.core.errors import InputError
 from bucketfill.core.exploration import fill_factor_of
 from bucketfill.core.geometry import scoop_trajectory
 from bucketfill.experiments.closed_loop import depth_bins
-from bucketfill.experiments.replays import ReplayingSimRobot, replay_record, world_scores
+from bucketfill.experiments.replays import (
+    ReplayingSimRobot,
+    noise_tracking,
+    replay_record,
+    world_scores,
+)
 from bucketfill.experiments.settings import ClosedLoopSettings
 from bucketfill.experiments.stats import paired_difference, paired_rmse_difference
 from bucketfill.sim.devices import SimRig
@@ -97,6 +102,25 @@ def test_world_scores_without_model_or_reruns() -> None:
     w = world_scores([_ep(None, [0.40, 0.42], target=0.4)])  # a model that logs no prediction
     assert w is not None and w["rmse"] == pytest.approx(math.sqrt((0 + 4) / 2))
     assert w["bias"] is None and w["err_sd"] is None and w["coverage_90"] is None
+
+
+def _sd_ep(pred_sd, scatter):
+    return {"predicted_sd": pred_sd, "replays": {"sd": scatter}, "fill": 0.5}
+
+
+def test_noise_tracking_correlates_predicted_sd_with_the_rerun_scatter() -> None:
+    knows = [_sd_ep(0.01, 0.008), _sd_ep(0.02, 0.017), _sd_ep(0.04, 0.03),
+             _sd_ep(0.03, 0.025)]
+    nt = noise_tracking(knows)
+    assert nt is not None and nt["n"] == 4 and nt["corr"] > 0.95
+    assert nt["predicted_sd"] == pytest.approx(2.5) and nt["scatter_sd"] == pytest.approx(2.0)
+    backwards = [_sd_ep(0.01, 0.03), _sd_ep(0.02, 0.02), _sd_ep(0.04, 0.01)]
+    assert noise_tracking(backwards)["corr"] < -0.95
+    flat = [_sd_ep(0.02, 0.01), _sd_ep(0.02, 0.03), _sd_ep(0.02, 0.02)]
+    assert noise_tracking(flat)["corr"] is None  # a constant sd correlates with nothing
+    # too few episodes with both numbers (no reruns, no sd, a zero sd): no figure
+    assert noise_tracking([_sd_ep(0.02, 0.01), _sd_ep(None, 0.02), _sd_ep(0.0, 0.02),
+                           {"predicted_sd": 0.02, "replays": None}]) is None
 
 
 def test_depth_bins_carry_the_bias_against_the_world_mean() -> None:
