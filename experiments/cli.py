@@ -265,22 +265,33 @@ def designs(out: str, seed: int, threads: int, progress: bool, focus_shares: str
               show_default=True, help="Training sizes of each soil model.")
 @click.option("--repeats", type=int, default=LearningCurveSettings.repeats, show_default=True,
               help="Random subsets per size (averaged).")
+@click.option("--fresh-trials", type=int, default=LearningCurveSettings.fresh_trials,
+              show_default=True,
+              help="Also score every fit on this many fresh trials of the data's world (0: none).")
+@click.option("--fresh-seed", type=int, default=LearningCurveSettings.fresh_seed,
+              show_default=True, help="Seed of the fresh trials (not the data's).")
 def learning_curves(out: str, seed: int, threads: int, progress: bool, data: str | None,
                     trials: int, fill_points: int, soil_points: int, fill_sizes: str,
-                    soil_sizes: str, repeats: int) -> None:
+                    soil_sizes: str, repeats: int, fresh_trials: int, fresh_seed: int) -> None:
     """Held-out NMSE and NLPD against training-set size, VHGPR and homoscedastic GP (seed
     Fig 4-3, 4-4). --fill-points/--soil-points are not used here (see --*-sizes)."""
-    from bucketfill.experiments.learning_curves import curves_table, run_learning_curves
+    from bucketfill.experiments.learning_curves import (
+        curves_table,
+        gains_table,
+        run_learning_curves,
+    )
 
     _threads(threads)
     t0 = time.perf_counter()
     s = LearningCurveSettings(
         fill_sizes=_ints(fill_sizes, "fill-sizes"), soil_sizes=_ints(soil_sizes, "soil-sizes"),
-        repeats=repeats, seed=seed,
+        repeats=repeats, fresh_trials=fresh_trials, fresh_seed=fresh_seed, seed=seed,
         data=DataSettings(trials=trials, fill_points=fill_points, soil_points=soil_points,
                           seed=seed))
     res = run_learning_curves(_out(out), s, data=data, progress=progress, echo=_say)
     click.echo(curves_table(res))
+    click.echo("NLPD gain of VHGPR over the homoscedastic GP (nats ± se):")
+    click.echo(gains_table(res))
     click.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
 
 

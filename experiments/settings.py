@@ -175,6 +175,9 @@ class LearningCurveSettings:
     - ``holdout``: share of the trials held out (split by trial); ``max_eval_points``: held-out
       points evaluated at most per model; ``repeats``: independent subsets per size (averaged).
     - ``components``: encoder components (soil-state dimension).
+    - ``fresh_trials``: fresh simulator trials (uniform random design, world seed stream
+      ``fresh_seed``, the data set's world) every fit is scored on as well: a test set larger
+      than the held-out share and independent of the data (0: none).
     """
 
     fill_sizes: tuple[int, ...] = (25, 50, 100, 175, 250)
@@ -183,6 +186,8 @@ class LearningCurveSettings:
     max_eval_points: int = 500
     repeats: int = 1
     components: int = 2
+    fresh_trials: int = 250
+    fresh_seed: int = 50
     seed: int = 0
     data: DataSettings = field(default_factory=DataSettings)
 
@@ -199,6 +204,11 @@ class LearningCurveSettings:
         _pos_int(self, "max_eval_points", 2)
         _pos_int(self, "repeats", 1)
         _pos_int(self, "components", 1)
+        _pos_int(self, "fresh_trials", 0)
+        if self.fresh_trials == 1:
+            raise InputError("fresh_trials must be 0 (none) or at least 2, got 1",
+                             field="fresh_trials")
+        _pos_int(self, "fresh_seed", 0)
         _seed(self)
 
 

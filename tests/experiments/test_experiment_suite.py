@@ -167,6 +167,23 @@ def test_learning_curves_cover_each_size_for_both_kinds(suite_out) -> None:
             assert all(math.isfinite(v) for v in per[kind]["nlpd"])
 
 
+def test_learning_curves_score_every_fit_on_fresh_trials_too(suite_out) -> None:
+    lc = _json(suite_out / "learning-curves" / "learning_curves.json")
+    assert lc["n_fresh"]["fill"] == 250  # one scoop per fresh trial (the default 250)
+    assert lc["n_fresh"]["soil"] > 250
+    for model, per in lc["curves"].items():
+        g = lc["gains"][model]
+        assert g["n"] == per["vhgpr"]["n"]
+        for i in range(len(g["n"])):
+            for p in ("", "fresh_"):
+                # one repeat: the gain is the difference of the two NLPDs on the same points
+                assert g[f"{p}nlpd_gain"][i] == pytest.approx(
+                    per["homoscedastic"][f"{p}nlpd"][i] - per["vhgpr"][f"{p}nlpd"][i])
+                assert g[f"{p}nlpd_gain_se"][i] > 0
+    md = (suite_out / "learning-curves" / "report.md").read_text()
+    assert "gain fresh" in md and "fresh NLPD vhgpr" in md
+
+
 def test_learning_curve_nmse_uses_the_training_mean(suite_out) -> None:
     lc = _json(suite_out / "learning-curves" / "learning_curves.json")
     # a fit no better than the training mean has NMSE about 1; the tiny fill model beats it
