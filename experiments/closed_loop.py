@@ -87,12 +87,14 @@ def _episode_record(ctrl: str, ep: int, plan: Any, outcome: Any,
     last = logs[-1] if logs else {}
     lat = [float(x["latency_s"]) for x in logs if "latency_s" in x]
     pvar = last.get("predicted_var")
+    nvar = last.get("noise_var")
     return {
         "controller": ctrl, "target": plan.target, "episode": ep, "depth": plan.depth,
         "seed": plan.seed, "status": outcome.status, "fill": outcome.fill_factor,
         "drags": outcome.drags, "decisions": outcome.decisions,
         "predicted_fill": last.get("predicted_fill"),
         "predicted_sd": math.sqrt(pvar) if pvar is not None and pvar >= 0 else None,
+        "noise_sd": math.sqrt(nvar) if nvar is not None and nvar >= 0 else None,
         "interval_90": last.get("interval_90"),
         "action": last.get("action"), "decision_s": lat, "faults": list(outcome.faults),
         "elapsed_s": outcome.elapsed_s,
@@ -630,15 +632,18 @@ expected share of fills inside the model's 90 % interval.""")
     report.table(["controller"] + [f"{1000 * b['depth_lo']:.0f}–{1000 * b['depth_hi']:.0f} mm"
                                    for b in edges], rows)
     report.text("Does the model know which scoops scatter? Over each controller's episodes, "
-                "the correlation of its log predicted sd with the log sd of the scoop's reruns, "
-                "and the means of both (points):")
+                "the correlation of its log predicted sd (total, and its noise part alone) "
+                "with the log sd of the scoop's reruns, the means (points), and its noise sd "
+                "over the reruns' sd: median and share within ×1.5:")
     rows = []
     for c in s.controllers:
         nt = noise_tracking([e for e in episodes if e["controller"] == c])
         if nt is not None:
-            rows.append([c, nt["n"], fmt(nt["corr"], 2), fmt(nt["predicted_sd"]),
-                         fmt(nt["scatter_sd"])])
-    report.table(["controller", "n", "corr(log sd)", "predicted sd", "scatter sd"], rows)
+            rows.append([c, nt["n"], fmt(nt["corr"], 2), fmt(nt["noise_corr"], 2),
+                         fmt(nt["predicted_sd"]), fmt(nt["noise_sd"]), fmt(nt["scatter_sd"]),
+                         fmt(nt["ratio_median"], 2), fmt(nt["within_1_5"], 2)])
+    report.table(["controller", "n", "corr(log sd)", "corr(log noise sd)", "predicted sd",
+                  "noise sd", "scatter sd", "noise / scatter", "within ×1.5"], rows)
 
 
 def _write_report(report: Report, s: ClosedLoopSettings,

@@ -34,13 +34,16 @@ INTERVAL = 0.9
 """Probability of the central predictive interval logged with each scoop."""
 
 
-def _interval(bundle: ControllerBundle, s: np.ndarray, action: Any,
-              arm: ArmState | None) -> list[float]:
-    """The fill model's exact central ``INTERVAL`` predictive interval [lower, upper] of the
-    scoop ``action`` from state ``s`` (1, n_s)."""
+def _scoop_prediction(bundle: ControllerBundle, s: np.ndarray, action: Any,
+                      arm: ArmState | None) -> dict[str, Any]:
+    """What the fill model says of the scoop ``action`` from state ``s`` (1, n_s), for the
+    log: ``interval_90``, its exact central ``INTERVAL`` predictive interval [lower, upper],
+    and ``noise_var``, its expected noise variance E[exp(g)] (the world's scatter of that
+    scoop as the model sees it, without the epistemic part)."""
     pred = bundle.predict_fill(s, np.asarray(action, dtype=float)[None], **_arm(arm))
     lo, hi = pred.interval(INTERVAL)
-    return [float(lo[0]), float(hi[0])]
+    return {"interval_90": [float(lo[0]), float(hi[0])],
+            "noise_var": float(np.exp(pred.mu[0] + 0.5 * pred.s2[0]))}
 
 
 class BundleController:
@@ -82,7 +85,7 @@ class BundleController:
                            model_version=self.model_version, soil_state=s[0].tolist(),
                            latency_s=time.perf_counter() - t0)
         if d.decision == "scoop":
-            log["interval_90"] = _interval(self.bundle, s, d.scoop.action, arm)
+            log.update(_scoop_prediction(self.bundle, s, d.scoop.action, arm))
         return Decision(d.decision, np.asarray(d.scoop.action, dtype=float), d.drag_step, log)
 
     def scoop(self, depth_map: np.ndarray, target: float, *,
@@ -93,7 +96,7 @@ class BundleController:
         log = decision_log(controller=self.name, decision="scoop", **_scoop_log(r),
                            model_version=self.model_version, soil_state=s[0].tolist(),
                            latency_s=time.perf_counter() - t0,
-                           interval_90=_interval(self.bundle, s, r.action, arm))
+                           **_scoop_prediction(self.bundle, s, r.action, arm))
         return Decision("scoop", np.asarray(r.action, dtype=float), 0.0, log)
 
 
@@ -179,7 +182,7 @@ class ExploringController(BundleController):
         pred = self.bundle.predict_fill(s, u[None], **_arm(arm))
         log = {**d.log, "optimum_action": d.log["action"], "action": u.tolist(),
                "predicted_fill": float(pred.mean[0]), "predicted_var": float(pred.var[0]),
-               "interval_90": _interval(self.bundle, s, u, arm), "explored": "action"}
+               **_scoop_prediction(self.bundle, s, u, arm), "explored": "action"}
         return Decision("scoop", u, d.drag_step, log)
 
     def decide(self, depth_map: np.ndarray, target: float, remaining_stroke: float, *,

@@ -142,19 +142,48 @@ def world_scores(episodes: list[dict[str, Any]]) -> dict[str, Any] | None:
     return out
 
 
+RATIO_BAND = 1.5
+"""A predicted noise sd within this factor of the reruns' sd counts as right (the issue's ×1.5)."""
+
+
 def noise_tracking(episodes: list[dict[str, Any]]) -> dict[str, Any] | None:
-    """How the model's predicted sd at the executed scoops follows the world's scatter there,
-    over the ``episodes`` with a predicted sd > 0 and reruns with a spread: ``n``, ``corr`` the
-    correlation of log predicted sd with log rerun sd (a heteroscedastic model that knows
-    which scoops scatter: clearly above 0; a homoscedastic one: about 0, its sd varying only
-    with its epistemic part), ``predicted_sd`` and ``scatter_sd`` their means (points).
-    ``None`` with fewer than 3 such episodes."""
-    pairs = [(e["predicted_sd"], e["replays"]["sd"]) for e in episodes
+    """How the model's sd at the executed scoops follows the world's scatter there, over the
+    ``episodes`` with a predicted sd > 0 and reruns with a spread (``None`` with fewer than 3):
+
+    - ``n``; ``corr`` the correlation of log predicted sd with log rerun sd (a heteroscedastic
+      model that knows which scoops scatter: clearly above 0; a homoscedastic one: about 0,
+      its sd varying only with its epistemic part), ``predicted_sd`` and ``scatter_sd`` their
+      means (points);
+    - from the episodes that log the model's noise sd (its expected noise variance, without the
+      epistemic part): ``n_noise``, ``noise_corr`` the same correlation for the noise sd,
+      ``noise_sd`` its mean, ``ratio_median`` the median of noise sd / rerun sd and
+      ``within_1_5`` the share of episodes with that ratio within ×1.5 (both ``None`` without
+      noise sds).
+    """
+    pairs = [(e["predicted_sd"], e["replays"]["sd"], e.get("noise_sd")) for e in episodes
              if e.get("predicted_sd") and e.get("replays") and e["replays"].get("sd")]
     if len(pairs) < 3:
         return None
-    p, w = (100.0 * np.array(x) for x in zip(*pairs, strict=True))
-    lp, lw = np.log(p), np.log(w)
-    corr = float(np.corrcoef(lp, lw)[0, 1]) if lp.std() > 0 and lw.std() > 0 else None
-    return {"n": len(pairs), "corr": corr, "predicted_sd": float(p.mean()),
-            "scatter_sd": float(w.mean())}
+    p = 100.0 * np.array([a for a, _, _ in pairs])
+    w = 100.0 * np.array([b for _, b, _ in pairs])
+    out: dict[str, Any] = {"n": len(pairs), "corr": _log_corr(p, w),
+                           "predicted_sd": float(p.mean()), "scatter_sd": float(w.mean()),
+                           "n_noise": 0, "noise_corr": None, "noise_sd": None,
+                           "ratio_median": None, "within_1_5": None}
+    noisy = [(100.0 * c, 100.0 * b) for _, b, c in pairs if c]
+    if noisy:
+        nz = np.array([c for c, _ in noisy])
+        wz = np.array([b for _, b in noisy])
+        ratio = nz / wz
+        out.update(n_noise=len(noisy), noise_corr=_log_corr(nz, wz) if len(noisy) > 2 else None,
+                   noise_sd=float(nz.mean()), ratio_median=float(np.median(ratio)),
+                   within_1_5=float(np.mean((ratio >= 1 / RATIO_BAND) & (ratio <= RATIO_BAND))))
+    return out
+
+
+def _log_corr(a: np.ndarray, b: np.ndarray) -> float | None:
+    """The correlation of log a with log b; ``None`` where either is constant."""
+    la, lb = np.log(a), np.log(b)
+    if la.std() == 0 or lb.std() == 0:
+        return None
+    return float(np.corrcoef(la, lb)[0, 1])

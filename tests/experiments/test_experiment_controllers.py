@@ -178,6 +178,10 @@ def test_exploring_controller_runs_a_seeded_step_about_the_optimum_and_predicts_
     lo, hi = d.log["interval_90"]
     assert lo < d.log["predicted_fill"] < hi
     assert d.log["predicted_fill"] != pytest.approx(opt.log["predicted_fill"], abs=1e-6)
+    # the noise part of that variance: E[exp(g)], below the total (which adds f's variance)
+    assert d.log["noise_var"] == pytest.approx(float(np.exp(pred.mu[0] + 0.5 * pred.s2[0])))
+    assert 0.0 < d.log["noise_var"] < d.log["predicted_var"]
+    assert d.log["predicted_var"] - d.log["noise_var"] == pytest.approx(float(pred.c2[0]))
 
 
 def test_exploring_controller_drags_on_where_it_would_scoop(bundles, depth_map) -> None:

@@ -141,6 +141,11 @@ def test_closed_loop_world_expected_scores_come_from_each_episodes_reruns(suite_
     for kind in ("vhgpr", "homoscedastic"):
         assert tracking[kind]["n"] == EPISODES * len(TARGETS)
         assert tracking[kind]["corr"] is None or -1.0 <= tracking[kind]["corr"] <= 1.0
+        assert tracking[kind]["n_noise"] == EPISODES * len(TARGETS)  # every scoop logs it
+        assert 0.0 <= tracking[kind]["within_1_5"] <= 1.0
+    for e in eps:  # the noise part of the predicted variance, never more than all of it
+        if e["controller"] != "heuristic":
+            assert 0.0 < e["noise_sd"] <= e["predicted_sd"] * (1 + 1e-9)
     paired = details["paired_world_rmse_vs_vhgpr"]
     assert set(paired) == {"homoscedastic", "heuristic"}
     for per in paired.values():

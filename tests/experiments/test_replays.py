@@ -123,6 +123,20 @@ def test_noise_tracking_correlates_predicted_sd_with_the_rerun_scatter() -> None
                            {"predicted_sd": 0.02, "replays": None}]) is None
 
 
+def test_noise_tracking_compares_the_noise_sd_with_the_rerun_scatter() -> None:
+    eps = [_sd_ep(0.02, 0.010), _sd_ep(0.03, 0.020), _sd_ep(0.04, 0.030), _sd_ep(0.05, 0.020)]
+    for e, noise in zip(eps, (0.012, 0.018, 0.050, 0.021), strict=True):
+        e["noise_sd"] = noise  # ratios 1.2, 0.9, 1.67, 1.05
+    nt = noise_tracking(eps)
+    assert nt is not None and nt["n_noise"] == 4
+    assert nt["noise_sd"] == pytest.approx(2.525)
+    assert nt["ratio_median"] == pytest.approx((1.05 + 1.2) / 2)
+    assert nt["within_1_5"] == pytest.approx(0.75)  # 1.67 lies outside ×1.5
+    assert nt["noise_corr"] > 0.5
+    plain = noise_tracking([_sd_ep(0.02, 0.01), _sd_ep(0.03, 0.02), _sd_ep(0.04, 0.03)])
+    assert plain is not None and plain["n_noise"] == 0 and plain["within_1_5"] is None
+
+
 def test_depth_bins_carry_the_bias_against_the_world_mean() -> None:
     eps = [_ep(0.95, [0.93, 0.97], depth=0.006, fill=0.90),  # realised +5, world 0
            _ep(0.95, [0.90, 0.92], depth=0.007, fill=0.99),  # realised −4, world +4
