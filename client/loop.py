@@ -733,9 +733,13 @@ class DigLoop:
     # -- a run ------------------------------------------------------------------------------
 
     def run(self, plans: Sequence[TrialPlan], *, progress: bool = False,
-            desc: str = "trials") -> list[TrialOutcome]:
+            desc: str = "trials",
+            on_trial: Callable[[TrialPlan, TrialOutcome], None] | None = None
+            ) -> list[TrialOutcome]:
         """Run ``plans`` in order; stop after an aborted trial (the arm or the service needs
-        attention). ``progress`` shows a tqdm bar on stderr."""
+        attention). ``progress`` shows a tqdm bar on stderr; ``on_trial(plan, outcome)`` is
+        called after each trial, before the next one starts (while the rig still holds that
+        trial's bucket)."""
         bar = None
         if progress:
             from tqdm import tqdm
@@ -749,6 +753,8 @@ class DigLoop:
                 except ServiceUnavailable:
                     break
                 out.append(outcome)
+                if on_trial is not None:
+                    on_trial(plan, outcome)
                 if bar is not None:
                     bar.update(1)
                     if outcome.fill_factor is not None:

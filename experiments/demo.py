@@ -43,6 +43,7 @@ from bucketfill.client.loop import outside_interval
 from bucketfill.core.errors import InputError, ServiceError
 from bucketfill.core.exploration import DEFAULT_FOCUS_SHARE, ExplorationSettings
 from bucketfill.core.limits import check_targets
+from bucketfill.experiments.settings import check_replays
 from bucketfill.sim.options import boundary_share_option, focus_share_option
 
 
@@ -69,6 +70,9 @@ class DemoSettings:
       exploration's focus region (``ExplorationSettings.focus_share``).
     - ``seed``: seeds the training collection, the training and the closed-loop worlds.
     - ``serve_timeout_s``: how long to wait for the service to become ready.
+    - ``replays``: reruns of each trial's scoop in a copy of its world from just before it
+      (:mod:`bucketfill.experiments.replays`), for the world-expected RMSE beside the realised
+      one (0: none).
     """
 
     train_trials: int = 600
@@ -82,6 +86,7 @@ class DemoSettings:
     focus_share: float = DEFAULT_FOCUS_SHARE
     seed: int = 0
     serve_timeout_s: float = 180.0
+    replays: int = 16
 
     def __post_init__(self) -> None:
         for name in ("train_trials", "fill_points", "soil_points", "episodes"):
@@ -94,6 +99,7 @@ class DemoSettings:
             raise InputError("train_trials must be >= 4 (training needs 4 trials)",
                              field="train_trials")
         check_targets(self.targets)
+        check_replays(self.replays)
         ExplorationSettings(boundary_share=self.boundary_share,
                             focus_share=self.focus_share)  # raises on a bad share
 
@@ -174,12 +180,19 @@ class DemoResult:
         dataclasses.field(default_factory=dict)
     """Per (controller, target), for each trial the controller finished itself: the predicted
     mean and variance (None when the model has none) of the fill of the scoop it ran."""
+    world: dict[tuple[str, float], list[dict[str, Any]]] = \
+        dataclasses.field(default_factory=dict)
+    """Per (controller, target), for each trial the controller finished itself: the
+    :func:`~bucketfill.experiments.replays.replay_record` of its scoop's reruns (empty lists
+    without reruns)."""
 
     def rows(self) -> list[dict[str, Any]]:
         """Table rows: target, controller, n (trials the controller finished itself), mean,
         std, RMSE (fractions), the prediction's bias (mean predicted − realised, fraction) and
         90 % coverage (normal approximation of the predictive distribution; None without a
-        variance), trials finished by the fallback and aborted trials (not in the statistics).
+        variance), trials finished by the fallback and aborted trials (not in the statistics);
+        ``world_mean`` / ``world_rmse``: the same trials' world-expected mean fill and RMSE over
+        their scoops' reruns (None without reruns for every one of them).
         """
         out = []
         for (ctrl, target), ys in sorted(self.fills.items(), key=lambda kv: (kv[0][1], kv[0][0]
@@ -207,23 +220,35 @@ class DemoResult:
                 if others.size else None,
                 "fallback": sum(s == "degraded" for s in st),
                 "aborted": sum(s == "aborted" for s in st),
+                **_world_row(self.world.get((ctrl, target), []), y.size),
             })
         return out
 
     def table(self) -> str:
         """The achieved fill factors (fractions of struck capacity) as a text table."""
         head = (f"{'target':>6}  {'controller':<10} {'n':>3} {'mean fill':>9} {'std':>7} "
-                f"{'RMSE':>7} {'pred bias':>9} {'cov 90':>6} {'foreseen':>8} {'RMSE oth':>8} "
-                f"{'fallback':>8} {'aborted':>7}")
+                f"{'RMSE':>7} {'world RMSE':>10} {'pred bias':>9} {'cov 90':>6} "
+                f"{'foreseen':>8} {'RMSE oth':>8} {'fallback':>8} {'aborted':>7}")
         lines = [head, "-" * len(head)]
         for r in self.rows():
             cov = "-" if r["coverage_90"] is None else f"{r['coverage_90']:.2f}"
             seen = "-" if r["foreseen_miss"] is None else str(r["foreseen_miss"])
             oth = "-" if r["rmse_unforeseen"] is None else f"{r['rmse_unforeseen']:.3f}"
+            world = "-" if r["world_rmse"] is None else f"{r['world_rmse']:.3f}"
             lines.append(f"{r['target']:6.2f}  {r['controller']:<10} {r['n']:3d} "
-                         f"{r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} {r['bias']:+9.3f} "
-                         f"{cov:>6} {seen:>8} {oth:>8} {r['fallback']:8d} {r['aborted']:7d}")
+                         f"{r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} {world:>10} "
+                         f"{r['bias']:+9.3f} {cov:>6} {seen:>8} {oth:>8} {r['fallback']:8d} "
+                         f"{r['aborted']:7d}")
         return "\n".join(lines)
+
+
+def _world_row(records: list[dict[str, Any]], n: int) -> dict[str, float | None]:
+    """``world_mean`` and ``world_rmse`` (fractions) of a row's ``n`` trials from their rerun
+    records; both None unless every one of them has one."""
+    if not records or len(records) != n:
+        return {"world_mean": None, "world_rmse": None}
+    return {"world_mean": float(np.mean([r["mean"] for r in records])),
+            "world_rmse": float(np.sqrt(np.mean([r["mse"] for r in records])))}
 
 
 def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
@@ -241,9 +266,10 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
     from bucketfill.client.service_client import ServiceClient, ServiceClientSettings
     from bucketfill.client.store import TrialStore
     from bucketfill.experiments.controllers import RecordingController
+    from bucketfill.experiments.replays import ReplayingSimRobot, replay_record
     from bucketfill.models.training import TrainConfig, train_bundle_set
     from bucketfill.sim.collector import CollectSettings, collect
-    from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
+    from bucketfill.sim.devices import SimDepthCamera, SimRig
 
     s = settings
     workdir.mkdir(parents=True, exist_ok=True)
@@ -270,14 +296,25 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
 
     t = time.perf_counter()
     sim = SimRig(seed=s.seed)
-    robot, camera = SimRobot(rig=sim), SimDepthCamera(rig=sim)
+    robot, camera = ReplayingSimRobot(rig=sim), SimDepthCamera(rig=sim)
     rig = sim.rig_spec()
     def reset(plan: TrialPlan) -> None:
         sim.reset(plan.seed)
+        robot.forget()
+
+    reruns: list[tuple[Any, dict[str, Any] | None]] = []  # (outcome, its reruns), one run
+
+    def rerun(plan: TrialPlan, outcome: Any) -> None:
+        # the trial's scoop rerun in its world, while the rig still holds it
+        fills = robot.replay(s.replays, plan.seed) \
+            if s.replays and outcome.fill_factor is not None else None
+        reruns.append((outcome, None if fills is None
+                       else replay_record(fills, plan.target, None)))
 
     fills: dict[tuple[str, float], list[float]] = {}
     statuses: dict[tuple[str, float], list[str]] = {}
     predictions: dict[tuple[str, float], list[tuple[float, float | None]]] = {}
+    world: dict[tuple[str, float], list[dict[str, Any]]] = {}
     version = None
     # authentication off for this private loopback service, whatever the environment says
     with serve(models, timeout_s=s.serve_timeout_s, log_path=workdir / "serve.log",
@@ -304,13 +341,18 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
                              make_plans(rig, target, s.episodes, depth=s.depth,
                                         depth_range=depth_range, seed=s.seed + 1000)]
                     first = len(ctrl.trials)
-                    outs = loop.run(plans, progress=progress, desc=f"{name} {target:.2f}")
+                    reruns.clear()
+                    outs = loop.run(plans, progress=progress, desc=f"{name} {target:.2f}",
+                                    on_trial=rerun)
                     logs = ctrl.trials[first:]
                     # trials the controller finished itself; fallback ones are counted apart
                     own = [(o, lg[-1] if lg else {}) for o, lg in zip(outs, logs, strict=False)
                            if o.status == "ok" and o.fill_factor is not None]
                     fills[(name, target)] = [o.fill_factor for o, _ in own]
                     predictions[(name, target)] = [_predicted(lg) for _, lg in own]
+                    by_outcome = {id(o): rec for o, rec in reruns if rec is not None}
+                    world[(name, target)] = [by_outcome[id(o)] for o, _ in own
+                                             if id(o) in by_outcome]
                     statuses[(name, target)] = [o.status for o in outs]
                 timings[f"run_{name}"] = time.perf_counter() - t
                 n = len(s.targets) * s.episodes
@@ -320,7 +362,7 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
         client.close()
     timings["total"] = time.perf_counter() - t_all
     result = DemoResult(fills=fills, statuses=statuses, timings=timings, model_version=version,
-                        predictions=predictions)
+                        predictions=predictions, world=world)
     (workdir / "demo-results.json").write_text(json.dumps({
         "settings": {k: getattr(s, k) for k in s.__dataclass_fields__},
         "rows": result.rows(), "timings_s": timings, "model_version": version,
@@ -364,19 +406,23 @@ def _targets(text: str) -> tuple[float, ...]:
               help="Importance samples per drag option (default: the service's).")
 @boundary_share_option
 @focus_share_option
+@click.option("--replays", type=int, default=DemoSettings.replays, show_default=True,
+              help="Rerun each trial's scoop this many times in its world, for the "
+              "world-expected RMSE beside the realised one (0: none).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workdir", type=click.Path(file_okay=False), default=None,
               help="Keep everything here (default: a temporary folder, removed at the end).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def demo(train_trials: int, fill_points: int | None, soil_points: int, episodes: int,
          targets: str, depth: float | None, samples: int | None, boundary_share: float,
-         focus_share: float, seed: int, workdir: str | None, progress: bool) -> None:
+         focus_share: float, replays: int, seed: int, workdir: str | None,
+         progress: bool) -> None:
     """Collect, train, serve and run: achieved fill factors of VHGPR and the heuristic."""
     settings = DemoSettings(train_trials=train_trials, fill_points=fill_points,
                             soil_points=soil_points, episodes=episodes,
                             targets=_targets(targets), depth=depth, samples=samples,
                             boundary_share=boundary_share, focus_share=focus_share,
-                            seed=seed)
+                            replays=replays, seed=seed)
     if seed < 0:
         raise InputError("--seed must be >= 0", field="seed")
 

@@ -186,6 +186,28 @@ def test_service_down_with_stop_fallback_aborts_before_the_scoop_and_ends_the_ru
     client.close()
 
 
+def test_run_calls_on_trial_after_each_trial_while_the_rig_holds_its_bucket(rig: Rig) -> None:
+    loop = rig.loop(HeuristicController(rig.spec))
+    plans = [TrialPlan(0.4, 0.02, seed=5), TrialPlan(0.65, 0.03, seed=6)]
+    seen: list[tuple[TrialPlan, TrialOutcome, float]] = []
+    outcomes = loop.run(plans, on_trial=lambda plan, outcome: seen.append(
+        (plan, outcome, rig.sim.world.fill_factor())))
+    assert [p for p, _, _ in seen] == plans
+    assert [o for _, o, _ in seen] == outcomes
+    for _, o, held in seen:  # the hook sees that trial's bucket, not the next one's
+        assert o.fill_factor == pytest.approx(held, abs=0.02)
+
+
+def test_run_stops_calling_on_trial_after_an_aborted_trial(rig: Rig) -> None:
+    client = _dead_service()
+    loop = rig.loop(ServiceController(client), fallback="stop")
+    seen: list[str] = []
+    loop.run([TrialPlan(0.65, 0.03, seed=2), TrialPlan(0.65, 0.03, seed=3)],
+             on_trial=lambda plan, outcome: seen.append(outcome.status))
+    assert seen == ["aborted"]
+    client.close()
+
+
 class FailingDrag(SimRobot):
     """A sim arm whose second drag faults (as a protective stop would)."""
 

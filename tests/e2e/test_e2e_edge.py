@@ -219,6 +219,9 @@ def test_demo_runs_end_to_end_at_a_small_size(tmp_path: Path) -> None:
     rows = {(r["controller"], r["target"]): r for r in results["rows"]}
     assert set(rows) == {(c, t) for c in ("vhgpr", "heuristic") for t in (0.4, 0.9)}
     assert all(r["n"] == 2 for r in rows.values())
+    for r in rows.values():  # every finished trial's scoop rerun in its world (16, default)
+        assert r["world_rmse"] is not None and abs(r["world_mean"] - r["mean"]) < 0.1
+    assert "world RMSE" in res.output
     assert {"collect", "train", "serve_start", "run_vhgpr", "run_heuristic"} <= set(
         results["timings_s"])
 

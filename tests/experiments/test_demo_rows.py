@@ -3,6 +3,7 @@ the model saw coming (its 90 % interval of the executed scoop excluding the targ
 
 import math
 
+import numpy as np
 import pytest
 
 from bucketfill.experiments.demo import DemoResult
@@ -37,4 +38,24 @@ def test_the_table_prints_the_new_columns():
     head, _, *lines = table.splitlines()
     assert "foreseen" in head and "RMSE oth" in head
     vhgpr = next(line for line in lines if "vhgpr" in line).split()
-    assert vhgpr[8] == "1" and vhgpr[9] == "0.016"
+    assert vhgpr[9] == "1" and vhgpr[10] == "0.016"
+    assert "world RMSE" in head and vhgpr[6] == "-"  # no reruns
+
+
+def test_rows_carry_the_world_expected_rmse_of_the_reruns():
+    from bucketfill.experiments.replays import replay_record
+
+    res = _result()
+    reruns = [replay_record(np.array(f), 0.95, None) for f in
+              ([0.93, 0.97], [0.78, 0.80], [0.95, 0.97])]
+    res = DemoResult(res.fills, res.statuses, {}, "v1", res.predictions,
+                     world={("vhgpr", 0.95): reruns,
+                            ("heuristic", 0.95): reruns[:1]})  # one of two: not scored
+    rows = {r["controller"]: r for r in res.rows()}
+    v = rows["vhgpr"]
+    sq = [(0.02**2 + 0.02**2) / 2, (0.17**2 + 0.15**2) / 2, (0.0 + 0.02**2) / 2]
+    assert v["world_rmse"] == pytest.approx(math.sqrt(sum(sq) / 3))
+    assert v["world_mean"] == pytest.approx((0.95 + 0.79 + 0.96) / 3)
+    assert rows["heuristic"]["world_rmse"] is None
+    line = next(ln for ln in res.table().splitlines() if "vhgpr" in ln).split()
+    assert line[6] == f"{v['world_rmse']:.3f}"

@@ -39,3 +39,10 @@ def test_default_fill_points_keep_every_training_scoop(tmp_path: Path, fill_poin
     metrics = json.loads((path / "manifest.json").read_text())["metrics"]
     assert metrics["fill"]["n_train"] == expected
     assert metrics["fill"]["n_test"] == 3
+
+
+@pytest.mark.parametrize("bad", [1, -1, True, 3.0])
+def test_demo_replays_must_be_zero_or_at_least_two(bad: object) -> None:
+    with pytest.raises(InputError, match="replays must be 0"):
+        DemoSettings(replays=bad)  # type: ignore[arg-type]
+    assert DemoSettings().replays == 16 and DemoSettings(replays=0).replays == 0
