@@ -227,7 +227,7 @@ class DemoResult:
     def table(self) -> str:
         """The achieved fill factors (fractions of struck capacity) as a text table."""
         head = (f"{'target':>6}  {'controller':<10} {'n':>3} {'mean fill':>9} {'std':>7} "
-                f"{'RMSE':>7} {'world RMSE':>10} {'pred bias':>9} {'cov 90':>6} "
+                f"{'RMSE':>7} {'world mean':>10} {'world RMSE':>10} {'pred bias':>9} {'cov 90':>6} "
                 f"{'foreseen':>8} {'RMSE oth':>8} {'fallback':>8} {'aborted':>7}")
         lines = [head, "-" * len(head)]
         for r in self.rows():
@@ -235,8 +235,10 @@ class DemoResult:
             seen = "-" if r["foreseen_miss"] is None else str(r["foreseen_miss"])
             oth = "-" if r["rmse_unforeseen"] is None else f"{r['rmse_unforeseen']:.3f}"
             world = "-" if r["world_rmse"] is None else f"{r['world_rmse']:.3f}"
+            wmean = "-" if r["world_mean"] is None else f"{r['world_mean']:.3f}"
             lines.append(f"{r['target']:6.2f}  {r['controller']:<10} {r['n']:3d} "
-                         f"{r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} {world:>10} "
+                         f"{r['mean']:9.3f} {r['std']:7.3f} {r['rmse']:7.3f} {wmean:>10} "
+                         f"{world:>10} "
                          f"{r['bias']:+9.3f} {cov:>6} {seen:>8} {oth:>8} {r['fallback']:8d} "
                          f"{r['aborted']:7d}")
         return "\n".join(lines)

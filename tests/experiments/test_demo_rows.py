@@ -38,8 +38,8 @@ def test_the_table_prints_the_new_columns():
     head, _, *lines = table.splitlines()
     assert "foreseen" in head and "RMSE oth" in head
     vhgpr = next(line for line in lines if "vhgpr" in line).split()
-    assert vhgpr[9] == "1" and vhgpr[10] == "0.016"
-    assert "world RMSE" in head and vhgpr[6] == "-"  # no reruns
+    assert vhgpr[10] == "1" and vhgpr[11] == "0.016"
+    assert "world RMSE" in head and vhgpr[6] == vhgpr[7] == "-"  # no reruns
 
 
 def test_rows_carry_the_world_expected_rmse_of_the_reruns():
@@ -58,4 +58,4 @@ def test_rows_carry_the_world_expected_rmse_of_the_reruns():
     assert v["world_mean"] == pytest.approx((0.95 + 0.79 + 0.96) / 3)
     assert rows["heuristic"]["world_rmse"] is None
     line = next(ln for ln in res.table().splitlines() if "vhgpr" in ln).split()
-    assert line[6] == f"{v['world_rmse']:.3f}"
+    assert line[6] == f"{v['world_mean']:.3f}" and line[7] == f"{v['world_rmse']:.3f}"
