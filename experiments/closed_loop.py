@@ -220,6 +220,63 @@ def _goals(stats: dict[str, dict[str, dict[str, Any]]],
     return g
 
 
+GOAL_STATE_RMSE = 4.0
+GOAL_STATE_ABS_BIAS = 1.5
+GOAL_STATE_ERR_SD = 3.0
+GOAL_STATE_COVERAGE = (0.85, 0.95)
+GOAL_STATE_BIN_BIAS = 2.5
+GOAL_STATE_BIN_MIN_N = 5
+"""The per-state goals of VHGPR in the closed loop (points; coverage a share; bins with at
+least ``GOAL_STATE_BIN_MIN_N`` episodes)."""
+
+
+def _every(test: Callable[[Any], bool], values: list[Any]) -> bool | None:
+    """``test`` holds for every value; ``None`` without values or with a missing one."""
+    if not values or any(x is None for x in values):
+        return None
+    return all(test(x) for x in values)
+
+
+def state_goals(stats: dict[str, dict[str, dict[str, Any]]],
+                bins: dict[str, list[dict[str, Any]]],
+                paired: dict[str, dict[str, Any]], world_paired: dict[str, dict[str, Any]],
+                targets: tuple[float, ...]) -> dict[str, bool | None]:
+    """VHGPR against the per-state goals at every target, once on the realised episodes and
+    once world-expected (``world_`` keys, from the reruns; ``None`` without them): RMSE,
+    |prediction bias|, prediction error sd, 90 % coverage, every depth bin with enough episodes
+    within the bin goal, and the RMSE resolvably below each other controller's (the paired 95 %
+    interval below 0) at every target. Empty without a VHGPR controller."""
+    v = stats.get("vhgpr")
+    if v is None:
+        return {}
+    keys = [target_key(t) for t in targets]
+    lo_cov, hi_cov = GOAL_STATE_COVERAGE
+    realised = [v[k]["prediction"] | {"rmse": v[k]["rmse"]} for k in keys]
+    world: list[dict[str, Any]] = [v[k]["world"] for k in keys if v[k].get("world")]
+    out: dict[str, bool | None] = {}
+    for prefix, cells, names, bias_key, pairs in (
+            ("", realised, ("pred_bias", "pred_err_sd"), "bias", paired),
+            ("world_", world if len(world) == len(keys) else [], ("bias", "err_sd"),
+             "world_bias",
+             world_paired)):
+        out[f"{prefix}rmse_at_most_{GOAL_STATE_RMSE:g}_every_target"] = _every(
+            lambda x: x <= GOAL_STATE_RMSE, [c["rmse"] for c in cells])
+        out[f"{prefix}abs_pred_bias_at_most_{GOAL_STATE_ABS_BIAS:g}_every_target"] = _every(
+            lambda x: abs(x) <= GOAL_STATE_ABS_BIAS, [c[names[0]] for c in cells])
+        out[f"{prefix}pred_err_sd_at_most_{GOAL_STATE_ERR_SD:g}_every_target"] = _every(
+            lambda x: x <= GOAL_STATE_ERR_SD, [c[names[1]] for c in cells])
+        out[f"{prefix}coverage_90_within_{lo_cov:g}_{hi_cov:g}_every_target"] = _every(
+            lambda x: lo_cov <= x <= hi_cov, [c["coverage_90"] for c in cells])
+        judged = [b.get(bias_key) for b in bins.get("vhgpr", [])
+                  if b["n"] >= GOAL_STATE_BIN_MIN_N]
+        out[f"{prefix}depth_bins_within_{GOAL_STATE_BIN_BIAS:g}"] = _every(
+            lambda x: abs(x) <= GOAL_STATE_BIN_BIAS, judged)
+        for other, per in pairs.items():
+            out[f"{prefix}vhgpr_below_{other}_every_target"] = _every(
+                lambda d: d["ci"][1] < 0, [per.get(k) for k in keys])
+    return out
+
+
 def _interval(ci: list[float] | None, digits: int = 2) -> str:
     return "-" if ci is None else f"[{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
@@ -342,6 +399,8 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     stats, summary, paired, model_floor = _score(s, episodes, tuple(models))
     reach = _reachability(data_path, params, s.targets)
     goals = _goals(stats, s.targets)
+    goals.update(state_goals(stats, summary["bins"], paired, paired_world(s, episodes),
+                             s.targets))
     timings["total"] = time.perf_counter() - t_all
 
     report.json("closed_loop.json", summary)

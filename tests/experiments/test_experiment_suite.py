@@ -146,6 +146,11 @@ def test_closed_loop_world_expected_scores_come_from_each_episodes_reruns(suite_
     for e in eps:  # the noise part of the predicted variance, never more than all of it
         if e["controller"] != "heuristic":
             assert 0.0 < e["noise_sd"] <= e["predicted_sd"] * (1 + 1e-9)
+    goals = details["goals"]  # the per-state goals, realised and world-expected
+    for key in ("rmse_at_most_4_every_target", "world_rmse_at_most_4_every_target",
+                "world_coverage_90_within_0.85_0.95_every_target",
+                "world_vhgpr_below_homoscedastic_every_target"):
+        assert isinstance(goals[key], bool)
     paired = details["paired_world_rmse_vs_vhgpr"]
     assert set(paired) == {"homoscedastic", "heuristic"}
     for per in paired.values():
