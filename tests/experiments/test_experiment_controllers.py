@@ -98,6 +98,8 @@ def test_closed_loop_command_is_reproducible_from_its_seed(suite_out, tmp_path, 
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
     printed = capsys.readouterr().out
     assert "RMSE [95% CI]" in printed and "vhgpr_rmse_below_heuristic_every_target" in printed
+    assert "world-expected (16 reruns" in printed and "world RMSE" in printed
+    assert "world_rmse_at_most_4_every_target" in printed
     assert main([*args, "--out", str(tmp_path / "b")]) == 0
     a = json.loads((tmp_path / "a" / "closed_loop.json").read_text())
     b = json.loads((tmp_path / "b" / "closed_loop.json").read_text())
