@@ -435,7 +435,10 @@ def _gmres(matvec: Any, b: torch.Tensor, rtol: float, maxiter: int) -> torch.Ten
             w = w - v.T @ h
             hess[:k + 1, k] += h
         hess[k + 1, k] = w.norm()
-        coef = torch.linalg.lstsq(hess[:k + 2, :k + 1], rhs[:k + 2, None]).solution[:, 0]
+        # driver "gelsd" (SVD): the CPU default "gelsy" does not return the same bits for the
+        # same matrix from call to call, which made VHGPR fits differ run to run
+        coef = torch.linalg.lstsq(hess[:k + 2, :k + 1], rhs[:k + 2, None],
+                                  driver="gelsd").solution[:, 0]
         resid = float((hess[:k + 2, :k + 1] @ coef - rhs[:k + 2]).norm())
         if resid <= rtol * norm_b or float(hess[k + 1, k]) <= 1e-14 * norm_b:
             return v.T @ coef if resid <= rtol * norm_b * 10 else None
