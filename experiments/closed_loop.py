@@ -44,10 +44,9 @@ from bucketfill.experiments.replays import (
     world_scores,
 )
 from bucketfill.experiments.report import Report, fmt, new_figure, text_table
-from bucketfill.experiments.settings import ClosedLoopSettings, target_key
+from bucketfill.experiments.settings import ClosedLoopSettings, StatsSettings, target_key
 from bucketfill.experiments.stats import (
     mean_interval,
-    paired_difference,
     paired_rmse_difference,
     proportion_interval,
     sd_interval,
@@ -398,17 +397,17 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
     episodes = _run_episodes(out, s, params, rig, models, timings, progress, echo)
     stats, summary, paired, model_floor = _score(s, episodes, tuple(models))
     reach = _reachability(data_path, params, s.targets)
+    world_paired = paired_vs_vhgpr(s, episodes, world_sq)
+    tracking = {c: noise_tracking([e for e in episodes if e["controller"] == c])
+                for c in s.controllers}
     goals = _goals(stats, s.targets)
-    goals.update(state_goals(stats, summary["bins"], paired, paired_world(s, episodes),
-                             s.targets))
+    goals.update(state_goals(stats, summary["bins"], paired, world_paired, s.targets))
     timings["total"] = time.perf_counter() - t_all
 
     report.json("closed_loop.json", summary)
     report.json("closed_loop_details.json", {
         "settings": asdict(s), "stats": stats, "paired_rmse_vs_vhgpr": paired,
-        "paired_world_rmse_vs_vhgpr": paired_world(s, episodes),
-        "noise_tracking": {c: noise_tracking([e for e in episodes if e["controller"] == c])
-                           for c in s.controllers},
+        "paired_world_rmse_vs_vhgpr": world_paired, "noise_tracking": tracking,
         "model_predicted": model_floor, "reachability": reach, "goals": goals,
         "calibration_pooled": pooled_calibration(episodes, s.controllers),
         "timings_s": timings, "episodes": episodes,
@@ -416,7 +415,8 @@ def run_closed_loop(out: str | Path, settings: ClosedLoopSettings, *,
                     for k, b in models.items()},
         "data": str(data_path) if data_path is not None else None,
     })
-    _write_report(report, s, stats, episodes, paired, model_floor, reach, goals, timings)
+    _write_report(report, s, stats, episodes, paired, model_floor, reach, goals, timings,
+                  world_paired, tracking)
     _histograms(report, episodes, s.controllers, s.targets)
     _rmse_plot(report, stats, s.targets)
     report.write()
@@ -482,18 +482,16 @@ def _run_episodes(out: Path, s: ClosedLoopSettings, params: WorldParams, rig: Ri
     (:func:`_episode_record`); each controller's wall time into ``timings``."""
     from bucketfill.client.loop import DigLoop, TrialPlan, make_plans
     from bucketfill.client.store import TrialStore
-    from bucketfill.sim.devices import SimDepthCamera, SimRig, SimRobot
+    from bucketfill.sim.devices import SimDepthCamera, SimRig
 
     base = make_plans(rig, s.targets[0], s.episodes, depth_range=s.depth_range, seed=s.seed)
     plans = {t: [TrialPlan(t, p.depth, p.seed) for p in base] for t in s.targets}
     sim = SimRig(seed=s.seed, params=params)
-    robot = ReplayingSimRobot(rig=sim) if s.replays else SimRobot(rig=sim)
-    camera = SimDepthCamera(rig=sim)
+    robot, camera = ReplayingSimRobot(rig=sim), SimDepthCamera(rig=sim)
 
     def reset(plan: TrialPlan) -> None:
         sim.reset(plan.seed)
-        if isinstance(robot, ReplayingSimRobot):
-            robot.forget()
+        robot.forget()
 
     log_path = out / "closed_loop_log.sqlite"
     for suffix in ("", "-wal", "-shm"):
@@ -577,54 +575,61 @@ def _score(s: ClosedLoopSettings, episodes: list[dict[str, Any]], kinds: tuple[s
             summary[ctrl_name][target_key(t)]["world"] = world
             stats[ctrl_name][target_key(t)]["world"] = world
     summary["bins"] = depth_bins_by_controller(episodes, s)
-    return stats, summary, _paired(s, episodes), _model_floor(s, episodes, kinds)
+    return stats, summary, paired_vs_vhgpr(s, episodes), _model_floor(s, episodes, kinds)
 
 
-def _paired(s: ClosedLoopSettings, episodes: list[dict[str, Any]]
-            ) -> dict[str, dict[str, Any]]:
-    """Paired RMSE differences, VHGPR against every other controller, per target."""
-    paired: dict[str, dict[str, Any]] = {}
-    if "vhgpr" not in s.controllers:
-        return paired
-    for other in s.controllers:
-        if other == "vhgpr":
-            continue
-        paired[other] = {}
-        for t in s.targets:
-            a = {e["episode"]: e["fill"] for e in episodes if e["controller"] == "vhgpr"
-                 and e["target"] == t and e["fill"] is not None}
-            b = {e["episode"]: e["fill"] for e in episodes if e["controller"] == other
-                 and e["target"] == t and e["fill"] is not None}
-            common = sorted(set(a) & set(b))
-            if common:
-                paired[other][target_key(t)] = paired_difference(
-                    [a[i] for i in common], [b[i] for i in common], t, s.stats)
-    return paired
+def realised_sq(e: dict[str, Any]) -> float | None:
+    """An episode's squared error to its target (points²); ``None`` without a fill."""
+    if e.get("fill") is None:
+        return None
+    return float((100.0 * e["fill"] - 100.0 * float(e["target"])) ** 2)
 
 
-def paired_world(s: ClosedLoopSettings, episodes: list[dict[str, Any]]
-                 ) -> dict[str, dict[str, Any]]:
-    """World-expected RMSE differences, VHGPR against every other controller, per target: the
-    per-episode expected squared errors over the reruns (:mod:`bucketfill.experiments.replays`)
-    of the episodes both controllers ran and replayed, paired by episode."""
-    out: dict[str, dict[str, Any]] = {}
-    if "vhgpr" not in s.controllers:
+def world_sq(e: dict[str, Any]) -> float | None:
+    """An episode's expected squared error over its scoop's reruns (points²); ``None``
+    without reruns."""
+    return 1e4 * e["replays"]["mse"] if e.get("replays") else None
+
+
+def paired_episodes(a: list[dict[str, Any]], b: list[dict[str, Any]], target: float,
+                    sq_of: Callable[[dict[str, Any]], float | None],
+                    settings: StatsSettings | None = None) -> dict[str, Any] | None:
+    """RMSE(a) − RMSE(b) (points) over the episodes at ``target`` that both lists scored,
+    paired by episode number (the same world and depth), from the squared errors ``sq_of``
+    (:func:`realised_sq` or :func:`world_sq`), with :func:`~bucketfill.experiments.stats.
+    paired_rmse_difference`'s interval; ``None`` without a common episode."""
+    def scored(eps: list[dict[str, Any]]) -> dict[int, float]:
+        out = {}
+        for e in eps:
+            if e["target"] == target and (v := sq_of(e)) is not None:
+                out[e["episode"]] = v
         return out
 
-    def mse(ctrl: str, t: float) -> dict[int, float]:
-        return {e["episode"]: 1e4 * e["replays"]["mse"] for e in episodes
-                if e["controller"] == ctrl and e["target"] == t and e.get("replays")}
+    sa, sb = scored(a), scored(b)
+    common = sorted(set(sa) & set(sb))
+    if not common:
+        return None
+    return paired_rmse_difference([sa[i] for i in common], [sb[i] for i in common], settings)
 
+
+def paired_vs_vhgpr(s: ClosedLoopSettings, episodes: list[dict[str, Any]],
+                    sq_of: Callable[[dict[str, Any]], float | None] = realised_sq
+                    ) -> dict[str, dict[str, Any]]:
+    """Paired RMSE differences, VHGPR against every other controller, per target, realised
+    (default) or world-expected (``sq_of=world_sq``: the reruns' expected squared errors)."""
+    if "vhgpr" not in s.controllers:
+        return {}
+    mine = [e for e in episodes if e["controller"] == "vhgpr"]
+    out: dict[str, dict[str, Any]] = {}
     for other in s.controllers:
         if other == "vhgpr":
             continue
+        theirs = [e for e in episodes if e["controller"] == other]
         out[other] = {}
         for t in s.targets:
-            a, b = mse("vhgpr", t), mse(other, t)
-            common = sorted(set(a) & set(b))
-            if common:
-                out[other][target_key(t)] = paired_rmse_difference(
-                    [a[i] for i in common], [b[i] for i in common], s.stats)
+            d = paired_episodes(mine, theirs, t, sq_of, s.stats)
+            if d is not None:
+                out[other][target_key(t)] = d
     return out
 
 
@@ -674,7 +679,7 @@ def world_table(stats: dict[str, dict[str, dict[str, Any]]]) -> str:
 def _world_section(report: Report, s: ClosedLoopSettings,
                    stats: dict[str, dict[str, dict[str, Any]]],
                    bins: dict[str, list[dict[str, Any]]],
-                   episodes: list[dict[str, Any]]) -> None:
+                   tracking: dict[str, dict[str, Any] | None]) -> None:
     report.section("World-expected scores", f"""
 Each executed scoop rerun {s.replays} times in a copy of its world from just before it, each
 rerun with its own physics stream (the same streams for every controller in the same world):
@@ -695,8 +700,7 @@ expected share of fills inside the model's 90 % interval.""")
                 "with the log sd of the scoop's reruns, the means (points), and its noise sd "
                 "over the reruns' sd: median and share within ×1.5:")
     rows = []
-    for c in s.controllers:
-        nt = noise_tracking([e for e in episodes if e["controller"] == c])
+    for c, nt in tracking.items():
         if nt is not None:
             rows.append([c, nt["n"], fmt(nt["corr"], 2), fmt(nt["noise_corr"], 2),
                          fmt(nt["predicted_sd"]), fmt(nt["noise_sd"]), fmt(nt["scatter_sd"]),
@@ -709,7 +713,8 @@ def _write_report(report: Report, s: ClosedLoopSettings,
                   stats: dict[str, dict[str, dict[str, Any]]], episodes: list[dict[str, Any]],
                   paired: dict[str, dict[str, Any]], model_floor: dict[str, dict[str, Any]],
                   reach: dict[str, Any], goals: dict[str, Any], timings: dict[str, float],
-                  ) -> None:
+                  world_paired: dict[str, dict[str, Any]],
+                  tracking: dict[str, dict[str, Any] | None]) -> None:
     report.section("Set-up", f"""
 {s.episodes} episodes per target and controller, targets
 {', '.join(target_key(t) + ' %' for t in s.targets)}; the same seeded worlds and penetration
@@ -744,13 +749,12 @@ intervals over episodes ({s.stats.resamples} resamples).""")
     report.table(["controller"] + [f"{1000 * b['depth_lo']:.0f}–{1000 * b['depth_hi']:.0f} mm"
                                    for b in edges], rows)
     if s.replays:
-        _world_section(report, s, stats, bins, episodes)
+        _world_section(report, s, stats, bins, tracking)
     if paired:
-        world = paired_world(s, episodes)
         rows = []
         for other, per in paired.items():
             for k, d in per.items():
-                w = world.get(other, {}).get(k)
+                w = world_paired.get(other, {}).get(k)
                 rows.append([f"{k} %", f"vhgpr − {other}", fmt(d["rmse_diff"]),
                              f"[{fmt(d['ci'][0])}, {fmt(d['ci'][1])}]", fmt(d["p_better"], 2),
                              "-" if w is None else

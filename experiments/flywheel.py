@@ -36,12 +36,16 @@ from bucketfill.core.errors import InputError
 from bucketfill.core.exploration import DEFAULT_FOCUS_SHARE, ExplorationSettings
 from bucketfill.core.limits import check_targets
 from bucketfill.core.trials import TrialDataset, TrialRecord, TrialWriter
-from bucketfill.experiments.closed_loop import prediction_scores
+from bucketfill.experiments.closed_loop import (
+    paired_episodes,
+    prediction_scores,
+    realised_sq,
+    world_sq,
+)
 from bucketfill.experiments.controllers import check_exploration
 from bucketfill.experiments.replays import ReplayingSimRobot, attach_replays, world_scores
 from bucketfill.experiments.report import Report, fmt, new_figure
 from bucketfill.experiments.settings import TARGETS, check_replays, target_key
-from bucketfill.experiments.stats import paired_difference, paired_rmse_difference
 from bucketfill.models.bundleset import ControllerBundle
 
 Echo = Callable[[str], None]
@@ -176,26 +180,16 @@ def paired_scores(a: list[dict[str, Any]], b: list[dict[str, Any]], targets: Seq
                   ) -> dict[str, dict[str, Any] | None]:
     """Per target key: RMSE(a) − RMSE(b) in points on the evaluation episodes both models
     finished (paired by episode: the same world, depth and seed), with its bootstrap interval
-    (:func:`~bucketfill.experiments.stats.paired_difference`) and a verdict — "better" (the
+    (:func:`~bucketfill.experiments.closed_loop.paired_episodes`) and a verdict — "better" (the
     interval below 0), "worse" (above 0) or "same" (it holds 0); None without common episodes.
     Under ``"world"`` the same for the world-expected RMSEs of the episodes both replayed
     (:func:`~bucketfill.experiments.stats.paired_rmse_difference`; None without reruns)."""
     out: dict[str, dict[str, Any] | None] = {}
     for t in targets:
-        fa = {e["episode"]: e["fill"] for e in a if e["target"] == t and e["fill"] is not None}
-        fb = {e["episode"]: e["fill"] for e in b if e["target"] == t and e["fill"] is not None}
-        common = sorted(set(fa) & set(fb))
-        if not common:
-            out[target_key(t)] = None
-            continue
-        d = _verdict(paired_difference([fa[i] for i in common], [fb[i] for i in common], t))
-        wa = {e["episode"]: 1e4 * e["replays"]["mse"] for e in a
-              if e["target"] == t and e.get("replays")}
-        wb = {e["episode"]: 1e4 * e["replays"]["mse"] for e in b
-              if e["target"] == t and e.get("replays")}
-        both = sorted(set(wa) & set(wb))
-        d["world"] = _verdict(paired_rmse_difference([wa[i] for i in both],
-                                                     [wb[i] for i in both])) if both else None
+        d = paired_episodes(a, b, t, realised_sq)
+        if d is not None:
+            world = paired_episodes(a, b, t, world_sq)
+            d = _verdict(d) | {"world": _verdict(world) if world is not None else None}
         out[target_key(t)] = d
     return out
 

@@ -70,11 +70,12 @@ class ReplayingSimRobot(SimRobot):
         return fills
 
 
-def attach_replays(record: dict[str, Any], robot: SimRobot, replays: int, key: int) -> float:
+def attach_replays(record: dict[str, Any], robot: ReplayingSimRobot, replays: int,
+                   key: int) -> float:
     """Put the :func:`replay_record` of ``replays`` reruns of the episode's scoop under
-    ``record["replays"]`` (``None`` when the episode ran no scoop or got no fill), if ``robot``
-    is a :class:`ReplayingSimRobot` and ``replays`` > 0; returns the seconds it took."""
-    if not isinstance(robot, ReplayingSimRobot) or replays <= 0:
+    ``record["replays"]`` (``None`` when the episode ran no scoop or got no fill), if
+    ``replays`` > 0; returns the seconds it took."""
+    if replays <= 0:
         return 0.0
     t = time.perf_counter()
     fills = robot.replay(replays, key)
