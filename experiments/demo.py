@@ -304,14 +304,13 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
         sim.reset(plan.seed)
         robot.forget()
 
-    reruns: list[tuple[Any, dict[str, Any] | None]] = []  # (outcome, its reruns), one run
+    reruns: list[dict[str, Any] | None] = []  # per trial of one run, in order
 
     def rerun(plan: TrialPlan, outcome: Any) -> None:
         # the trial's scoop rerun in its world, while the rig still holds it
         fills = robot.replay(s.replays, plan.seed) \
             if s.replays and outcome.fill_factor is not None else None
-        reruns.append((outcome, None if fills is None
-                       else replay_record(fills, plan.target, None)))
+        reruns.append(None if fills is None else replay_record(fills, plan.target, None))
 
     fills: dict[tuple[str, float], list[float]] = {}
     statuses: dict[tuple[str, float], list[str]] = {}
@@ -348,13 +347,12 @@ def run_demo(workdir: Path, settings: DemoSettings, *, progress: bool = True,
                                     on_trial=rerun)
                     logs = ctrl.trials[first:]
                     # trials the controller finished itself; fallback ones are counted apart
-                    own = [(o, lg[-1] if lg else {}) for o, lg in zip(outs, logs, strict=False)
+                    own = [(o, lg[-1] if lg else {}, rec)
+                           for o, lg, rec in zip(outs, logs, reruns, strict=False)
                            if o.status == "ok" and o.fill_factor is not None]
-                    fills[(name, target)] = [o.fill_factor for o, _ in own]
-                    predictions[(name, target)] = [_predicted(lg) for _, lg in own]
-                    by_outcome = {id(o): rec for o, rec in reruns if rec is not None}
-                    world[(name, target)] = [by_outcome[id(o)] for o, _ in own
-                                             if id(o) in by_outcome]
+                    fills[(name, target)] = [o.fill_factor for o, _, _ in own]
+                    predictions[(name, target)] = [_predicted(lg) for _, lg, _ in own]
+                    world[(name, target)] = [rec for _, _, rec in own if rec is not None]
                     statuses[(name, target)] = [o.status for o in outs]
                 timings[f"run_{name}"] = time.perf_counter() - t
                 n = len(s.targets) * s.episodes
